@@ -1,0 +1,25 @@
+"""aniso_cpd_jax: Coherent Point Drift with an anisotropic noise model, in JAX.
+
+>>> import aniso_cpd_jax as acpd
+>>> res = acpd.register(X, Y)            # doctest: +SKIP
+>>> res.moved, res.cov, res.transform(Z)  # doctest: +SKIP
+"""
+
+from .api import NOISES, ORDERS, TRANSFORMS, RegistrationResult, register
+from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
+from .estep import EStats, estep
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "register",
+    "RegistrationResult",
+    "EStats",
+    "estep",
+    "TRANSFORMS",
+    "NOISES",
+    "ORDERS",
+    "STATUS_OK",
+    "STATUS_MAX_ITER",
+    "STATUS_NONFINITE",
+]

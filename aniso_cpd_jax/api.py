@@ -1,0 +1,299 @@
+"""Public API: ``register`` and its result type; input validation and normalisation."""
+
+from __future__ import annotations
+
+import numbers
+from functools import partial
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .em import run_em
+from .noise import NOISE_MODELS
+from .transforms import make_transform
+
+__all__ = ["register", "RegistrationResult", "TRANSFORMS", "NOISES", "ORDERS"]
+
+TRANSFORMS = ("nonrigid",)
+NOISES = tuple(NOISE_MODELS)
+ORDERS = ("cpd", "paper")
+
+
+class Frame(eqx.Module):
+    """Affine normalisation z_n = (z - mean) / scale for X and for Y (CPD MATLAB's cpd_normalize)."""
+
+    x_mean: Array
+    x_scale: Array
+    y_mean: Array
+    y_scale: Array
+
+
+class RegistrationResult(eqx.Module):
+    """Result of :func:`register` (a pytree: it passes through ``jit`` and ``vmap``).
+
+    Attributes:
+      moved: (M, d) T(Y), the moved model points, in X's frame.
+      cov: (d, d) the estimated noise covariance Sigma, in X's frame.
+      n_iter: number of EM iterations run.
+      converged: whether the relative change of the objective fell below ``tol``.
+      objective: the objective E (negative log-likelihood plus penalty, DESIGN §2) at the returned
+        parameters, in the normalised frame where ``normalize=True``.
+      history: (max_iter,) E at the start of each iteration (NaN past ``n_iter``); non-increasing.
+      status: 0 converged, 1 reached ``max_iter``, 2 stopped because an iteration went non-finite.
+      P1: (M,) posterior mass of each model point at the returned parameters.
+      Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
+      params: the transform's own parameters (normalised frame), e.g. ``params.W`` for nonrigid.
+    """
+
+    moved: Float[Array, "M d"]
+    cov: Float[Array, "d d"]
+    n_iter: Array
+    converged: Array
+    objective: Array
+    history: Array
+    status: Array
+    P1: Float[Array, " M"]
+    Pt1: Float[Array, " N"]
+    PX: Float[Array, "M d"]
+    params: Any
+    fitted: Any
+    frame: Frame
+    tmodel: Any = eqx.field(static=True)
+
+    @property
+    def noise_axes(self):
+        """Eigen-decomposition of ``cov``: (standard deviations ascending, axes as columns)."""
+        lam, U = jnp.linalg.eigh(self.cov)
+        return jnp.sqrt(jnp.maximum(lam, 0.0)), U
+
+    def correspondences(self) -> Float[Array, "M d"]:
+        """Posterior-mean target of each model point, (PX)_m / P1_m, in X's frame.
+
+        Rows with (numerically) no posterior mass are NaN.
+        """
+        P1 = self.P1[:, None]
+        xbar = jnp.where(P1 > 0, self.PX / jnp.where(P1 > 0, P1, 1.0), jnp.nan)
+        return xbar * self.frame.x_scale + self.frame.x_mean
+
+    def transform(self, Z: Float[Array, "K d"]) -> Float[Array, "K d"]:
+        """Apply the fitted transform to new points Z given in Y's frame; returns X's frame."""
+        Z = jnp.asarray(Z, dtype=self.moved.dtype)
+        if Z.ndim != 2 or Z.shape[1] != self.moved.shape[1]:
+            raise ValueError(f"Z: expected shape (K, {self.moved.shape[1]}), got {Z.shape}")
+        f = self.frame
+        Zn = (Z - f.y_mean) / f.y_scale
+        Tn = self.tmodel.apply_new(self.fitted, Zn)
+        return Tn * f.x_scale + f.x_mean
+
+
+# --------------------------------------------------------------------------------------------
+# validation (Python boundary; skipped for values that are tracers so vmap/jit still work)
+# --------------------------------------------------------------------------------------------
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_points(name: str, A) -> jax.Array:
+    if isinstance(A, (list, tuple)):
+        A = np.asarray(A)
+    if not hasattr(A, "shape") or not hasattr(A, "ndim"):
+        raise ValueError(f"{name}: expected an array of shape (n_points, d), got {type(A).__name__}")
+    if A.ndim != 2:
+        raise ValueError(f"{name}: expected a 2-D array of shape (n_points, d), got shape {A.shape}")
+    if A.shape[0] == 0:
+        raise ValueError(f"{name}: the point set is empty (shape {A.shape})")
+    if A.shape[1] == 0:
+        raise ValueError(f"{name}: points have dimension 0 (shape {A.shape})")
+    if _is_concrete(A):
+        a = np.asarray(A)
+        if not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+            raise ValueError(f"{name}: expected a numeric array, got dtype {a.dtype}")
+        if np.issubdtype(a.dtype, np.complexfloating):
+            raise ValueError(f"{name}: complex points are not supported")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: contains NaN or inf")
+    return A
+
+
+def _check_scalar(name, v, *, lo=None, lo_open=True, hi=None, hi_open=True):
+    if _is_concrete(v):
+        a = np.asarray(v)
+        if a.ndim != 0:
+            raise ValueError(f"{name}: expected a scalar, got shape {a.shape}")
+        if not np.isfinite(a):
+            raise ValueError(f"{name}: must be finite, got {v}")
+        f = float(a)
+        if lo is not None and (f <= lo if lo_open else f < lo):
+            raise ValueError(f"{name}: must be {'>' if lo_open else '>='} {lo}, got {v}")
+        if hi is not None and (f >= hi if hi_open else f > hi):
+            raise ValueError(f"{name}: must be {'<' if hi_open else '<='} {hi}, got {v}")
+    elif jnp.ndim(v) != 0:
+        raise ValueError(f"{name}: expected a scalar, got shape {jnp.shape(v)}")
+
+
+def _check_options(transform, noise, max_iter, low_rank, order, block, M):
+    if transform not in TRANSFORMS:
+        raise ValueError(f"transform: must be one of {TRANSFORMS}, got {transform!r}")
+    if noise not in NOISES:
+        raise ValueError(f"noise: must be one of {NOISES}, got {noise!r}")
+    if order not in ORDERS:
+        raise ValueError(f"order: must be one of {ORDERS}, got {order!r}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 1:
+        raise ValueError(f"max_iter: must be a positive integer, got {max_iter!r}")
+    if low_rank is not None:
+        if isinstance(low_rank, bool) or not isinstance(low_rank, numbers.Integral) or low_rank < 1:
+            raise ValueError(f"low_rank: must be None or a positive integer, got {low_rank!r}")
+        if transform != "nonrigid":
+            raise ValueError("low_rank: only applies to transform='nonrigid'")
+        if low_rank > M:
+            raise ValueError(f"low_rank: must be <= the number of model points M={M}, got {low_rank}")
+    if block is not None and (isinstance(block, bool) or not isinstance(block, numbers.Integral)
+                              or block < 1):
+        raise ValueError(f"block: must be None or a positive integer, got {block!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# the jitted core
+# --------------------------------------------------------------------------------------------
+
+def _normalize_frame(X, Y, x_weights, y_weights, normalize: bool) -> Frame:
+    d = X.shape[1]
+    if not normalize:
+        z = jnp.zeros((d,), X.dtype)
+        one = jnp.ones((), X.dtype)
+        return Frame(x_mean=z, x_scale=one, y_mean=z, y_scale=one)
+
+    def stats(A, wts):
+        n = jnp.sum(wts)
+        mu = jnp.sum(A * wts[:, None], axis=0) / n
+        Ac = A - mu
+        scale = jnp.sqrt(jnp.sum(wts * jnp.sum(Ac * Ac, axis=1)) / n)
+        # a single repeated point has scale 0: fall back to 1 (nothing to scale)
+        scale = jnp.where(scale > 0, scale, 1.0)
+        return mu, scale
+
+    xm, xs = stats(X, x_weights)
+    ym, ys = stats(Y, y_weights)
+    return Frame(x_mean=xm, x_scale=xs, y_mean=ym, y_scale=ys)
+
+
+@partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
+                                   "order", "block"))
+def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, noise, max_iter,
+                   normalize, low_rank, order, block):
+    frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
+    Xn = (X - frame.x_mean) / frame.x_scale
+    Yn = (Y - frame.y_mean) / frame.y_scale
+    tmodel = make_transform(transform, low_rank=low_rank)
+    nmodel = NOISE_MODELS[noise]
+    hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol}
+    out = run_em(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper, max_iter=max_iter,
+                 order=order, block=block)
+    fitted = tmodel.export(out.params, out.aux, Yn, hyper)
+    return RegistrationResult(
+        moved=out.T * frame.x_scale + frame.x_mean,
+        cov=out.Sigma * frame.x_scale**2,
+        n_iter=out.n_iter,
+        converged=out.converged,
+        objective=out.objective,
+        history=out.history,
+        status=out.status,
+        P1=out.stats.P1,
+        Pt1=out.stats.Pt1,
+        PX=out.stats.PX,
+        params=out.params,
+        fitted=fitted,
+        frame=frame,
+        tmodel=tmodel,
+    )
+
+
+def _float_dtype(*arrays):
+    dt = jnp.result_type(*arrays)
+    if not jnp.issubdtype(dt, jnp.floating):
+        dt = jnp.result_type(float)
+    return dt
+
+
+def register(
+    X: Float[Array, "N d"],
+    Y: Float[Array, "M d"],
+    *,
+    transform: str = "nonrigid",
+    noise: str = "anisotropic",
+    beta: float = 2.0,
+    lam: float = 2.0,
+    w: float = 0.0,
+    max_iter: int = 150,
+    tol: float = 1e-5,
+    normalize: bool = True,
+    low_rank: int | None = None,
+    order: str = "cpd",
+    block: int | None = None,
+    x_weights: Float[Array, " N"] | None = None,
+    y_weights: Float[Array, " M"] | None = None,
+) -> RegistrationResult:
+    """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
+
+    Args:
+      X: (N, d) fixed / observed points.
+      Y: (M, d) moving / model points (the GMM centroids).
+      transform: ``"nonrigid"`` (Gaussian-kernel displacement field T = Y + G W).
+      noise: ``"isotropic"`` (CPD's sigma^2 I), ``"diagonal"`` or ``"anisotropic"`` (full Sigma,
+        Min et al. 2019).
+      beta: width of the Gaussian kernel (normalised frame when ``normalize``).
+      lam: regularisation weight lambda (pycpd's ``alpha``).
+      w: weight of the uniform outlier component, in [0, 1).
+      max_iter: maximum number of EM iterations (static: sets the history length).
+      tol: stop when |E_k - E_{k-1}| <= tol |E_k|; 0 runs exactly ``max_iter`` iterations.
+      normalize: centre and scale X and Y separately (CPD MATLAB); outputs are mapped back to X's
+        frame.
+      low_rank: None for the exact kernel, or K for the top-K kernel eigenpairs (Woodbury solve).
+      order: ``"cpd"`` (transform then noise; default, equals CPD / pycpd) or ``"paper"``.
+      block: X points per streamed E-step block; None chooses from the problem size.
+      x_weights, y_weights: optional non-negative per-point weights (0 removes a point exactly;
+        used for padding ragged batches).
+
+    Returns:
+      A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
+      so ``jax.jit(register, static_argnames=...)`` and ``jax.vmap`` work and one compilation
+      serves repeated calls of the same shapes.
+    """
+    X = _check_points("X", X)
+    Y = _check_points("Y", Y)
+    if X.shape[1] != Y.shape[1]:
+        raise ValueError(f"X and Y: dimension mismatch, X has d={X.shape[1]} and Y has d={Y.shape[1]}")
+    _check_options(transform, noise, max_iter, low_rank, order, block, Y.shape[0])
+    _check_scalar("beta", beta, lo=0.0)
+    _check_scalar("lam", lam, lo=0.0)
+    _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)
+    _check_scalar("tol", tol, lo=0.0, lo_open=False)
+    dt = _float_dtype(X, Y)
+    X = jnp.asarray(X, dt)
+    Y = jnp.asarray(Y, dt)
+    x_weights = _check_weights("x_weights", x_weights, X.shape[0], dt)
+    y_weights = _check_weights("y_weights", y_weights, Y.shape[0], dt)
+    scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
+    return _register_impl(X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
+                          transform=transform, noise=noise, max_iter=int(max_iter),
+                          normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
+                          order=order, block=None if block is None else int(block))
+
+
+def _check_weights(name, wts, n, dt):
+    if wts is None:
+        return jnp.ones((n,), dt)
+    if jnp.ndim(wts) != 1 or jnp.shape(wts)[0] != n:
+        raise ValueError(f"{name}: expected shape ({n},), got {jnp.shape(wts)}")
+    if _is_concrete(wts):
+        a = np.asarray(wts)
+        if not np.all(np.isfinite(a)) or np.any(a < 0):
+            raise ValueError(f"{name}: weights must be finite and non-negative")
+        if not np.any(a > 0):
+            raise ValueError(f"{name}: all weights are zero")
+    return jnp.asarray(wts, dt)

@@ -1,0 +1,199 @@
+"""The one EM engine: a pure ``state -> state`` step inside ``lax.while_loop``.
+
+A registration is (noise model) x (transform model) run by this engine.  One iteration:
+
+1. E-step at the current parameters -> statistics (P1, Pt1, PX, Np) and the exact objective
+   E = -sum_n log p(x_n) + penalty (DESIGN §2), recorded in the history;
+2. M-steps that consume only those statistics.  ``order="cpd"`` (default, as CPD and pycpd):
+   transform with the old Sigma, then Sigma from the new T.  ``order="paper"`` (Min et al.):
+   Sigma from the old T, then the transform with the new Sigma.  Both are exact ECM sweeps, so E
+   never increases;
+3. convergence: |E_k - E_{k-1}| <= tol |E_k| (CPD MATLAB's relative test).
+
+Numerics inside jit: Sigma's eigenvalues are floored at a fixed fraction of sigma_0^2, the E-step
+is log-sum-exp, and an iteration whose result is not finite is rejected (the loop stops with
+``status = STATUS_NONFINITE`` and returns the last finite state), so a run never silently
+returns NaN.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .estep import EStats, estep
+from .noise import NoiseModel, initial_sigma2, relative_floor
+
+__all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
+           "STATUS_NONFINITE"]
+
+STATUS_OK = 0  # converged
+STATUS_MAX_ITER = 1  # stopped at max_iter
+STATUS_NONFINITE = 2  # an iteration produced non-finite values and was rejected
+
+
+class EMState(NamedTuple):
+    params: Any
+    Sigma: jax.Array
+    E_prev: jax.Array
+    it: jax.Array
+    converged: jax.Array
+    bad: jax.Array
+    history: jax.Array
+
+
+class EMOutput(NamedTuple):
+    params: Any
+    aux: Any
+    Sigma: jax.Array
+    T: jax.Array
+    stats: EStats  # E-step statistics at the returned parameters
+    objective: jax.Array  # E at the returned parameters
+    history: jax.Array  # (max_iter,) E at the start of each iteration, NaN after the last
+    n_iter: jax.Array
+    converged: jax.Array
+    status: jax.Array
+    sigma2_init: jax.Array
+
+
+def scatter(X, T, stats: EStats):
+    """S = sum_mn p_mn (x_n - t_m)(x_n - t_m)^T, evaluated about the weighted mean of X."""
+    mu = (stats.Pt1 @ X) / stats.Np
+    Xc = X - mu
+    Tc = T - mu
+    PXc = stats.PX - stats.P1[:, None] * mu[None, :]
+    A = Xc.T @ (stats.Pt1[:, None] * Xc)
+    Bm = PXc.T @ Tc
+    C = Tc.T @ (stats.P1[:, None] * Tc)
+    S = A - Bm - Bm.T + C
+    return 0.5 * (S + S.T)
+
+
+def _chol(Sigma):
+    return jnp.linalg.cholesky(0.5 * (Sigma + Sigma.T))
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+class EMProblem(NamedTuple):
+    """Everything fixed for one registration, and the pure pieces of an EM iteration.
+
+    ``theta = (params, Sigma)`` is the EM iterate.  ``fixed_point_map(theta)`` is one full EM
+    iteration (E-step then M-steps), the map whose fixed point a converged registration is; the
+    gradient code (implicit differentiation) and the loop below both use it.
+    """
+
+    X: jax.Array
+    Y: jax.Array
+    x_weights: jax.Array
+    y_weights: jax.Array
+    hyper: Any
+    aux: Any
+    floor: jax.Array
+    sigma2_init: jax.Array
+    tmodel: Any
+    nmodel: Any
+    order: str
+    block: Any
+
+    def theta0(self):
+        params0 = self.tmodel.init(self.Y, self.aux)
+        Sigma0, _ = self.nmodel.init(self.X, self.Y, self.x_weights, self.y_weights)
+        return params0, Sigma0
+
+    def e_step(self, theta):
+        """Returns (T, stats, E) at theta."""
+        params, Sigma = theta
+        T = self.tmodel.apply(params, self.aux, self.Y)
+        st = estep(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights, self.y_weights,
+                   self.block)
+        return T, st, st.nll + self.tmodel.penalty(params, self.aux, self.hyper)
+
+    def m_step(self, theta, T, st):
+        params, Sigma = theta
+        tm, nm, h = self.tmodel, self.nmodel, self.hyper
+        if self.order == "cpd":
+            params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
+            T = tm.apply(params, self.aux, self.Y)
+            Sigma = nm.update(scatter(self.X, T, st), st.Np, self.floor)
+        else:  # "paper"
+            Sigma = nm.update(scatter(self.X, T, st), st.Np, self.floor)
+            params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
+        return params, Sigma
+
+    def fixed_point_map(self, theta):
+        T, st, _ = self.e_step(theta)
+        return self.m_step(theta, T, st)
+
+
+def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *,
+                 order: str = "cpd", block: int | None = None) -> EMProblem:
+    aux = tmodel.prepare(Y, y_weights, hyper)
+    s2 = initial_sigma2(X, Y, x_weights, y_weights)
+    floor = s2 * relative_floor(X.dtype)
+    return EMProblem(X=X, Y=Y, x_weights=x_weights, y_weights=y_weights, hyper=hyper, aux=aux,
+                     floor=floor, sigma2_init=s2, tmodel=tmodel, nmodel=nmodel, order=order,
+                     block=block)
+
+
+def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max_iter: int,
+           order: str = "cpd", block: int | None = None) -> EMOutput:
+    """Run EM to convergence (or ``max_iter``).  Pure and jittable; options are static.
+
+    ``hyper`` is a dict of traced scalars: beta, lam, w, tol.
+    """
+    prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
+                        block=block)
+    return run_problem(prob, max_iter=max_iter)
+
+
+def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
+    """The EM loop (``lax.while_loop``) on a prepared problem."""
+    dtype = prob.X.dtype
+    tol = prob.hyper["tol"]
+    s2 = prob.sigma2_init
+    params0, Sigma0 = prob.theta0() if theta0 is None else theta0
+
+    def cond(s: EMState):
+        return (s.it < max_iter) & ~s.converged & ~s.bad
+
+    def body(s: EMState):
+        T, st, E = prob.e_step((s.params, s.Sigma))
+        params, Sigma = prob.m_step((s.params, s.Sigma), T, st)
+        ok = jnp.isfinite(E) & _all_finite((params, Sigma))
+        conv = jnp.abs(E - s.E_prev) <= tol * jnp.abs(E)
+        keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
+        return EMState(
+            params=jax.tree_util.tree_map(keep, params, s.params),
+            Sigma=keep(Sigma, s.Sigma),
+            E_prev=keep(E, s.E_prev),
+            it=s.it + ok.astype(s.it.dtype),
+            converged=ok & conv,
+            bad=~ok,
+            history=s.history.at[s.it].set(jnp.where(ok, E, jnp.nan)),
+        )
+
+    # every carry is built from the data (no bare constants): safe under vmap and sharding
+    zero = jnp.zeros((), dtype) * s2
+    init = EMState(
+        params=params0,
+        Sigma=Sigma0,
+        E_prev=zero + jnp.inf,
+        it=jnp.zeros((), jnp.int32),
+        converged=zero > 1.0,
+        bad=zero > 1.0,
+        history=jnp.zeros((max_iter,), dtype) * s2 + jnp.nan,
+    )
+    s = lax.while_loop(cond, body, init)
+    T, st, E = prob.e_step((s.params, s.Sigma))
+    status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
+    return EMOutput(params=s.params, aux=prob.aux, Sigma=s.Sigma, T=T, stats=st, objective=E,
+                    history=s.history, n_iter=s.it, converged=s.converged, status=status,
+                    sigma2_init=s2)

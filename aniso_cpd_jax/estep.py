@@ -1,0 +1,159 @@
+"""E-step: whitened Mahalanobis distances -> posterior statistics P1, Pt1, PX and the objective.
+
+The E-step is the only place that touches all M x N pairs.  It produces the sufficient
+statistics (DESIGN §2) that every M-step consumes:
+
+* ``P1``  (M,)   row sums of the posterior matrix P,
+* ``Pt1`` (N,)   column sums of P,
+* ``PX``  (M, d) P @ X,
+* ``Np``  scalar  sum of P,
+* ``nll`` scalar  -sum_n log p(x_n) at the parameters the posteriors were computed at.
+
+Everything is done in log space (log-sum-exp per column, outlier constant folded in as one
+more "component"), so no 0/0 can occur.  Per-point weights (0/1 masks for padded batches, or
+any non-negative weights) are honoured exactly: a point of weight 0 contributes nothing.
+
+X is processed in column blocks inside a ``lax.scan`` so that the M x N posterior is never
+materialised for large problems (memory O((M + N) d + M * block)); the block body is wrapped
+in ``jax.checkpoint`` so reverse-mode differentiation does not store M x N either.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Float
+
+__all__ = ["EStats", "estep", "choose_block", "whiten"]
+
+
+class EStats(NamedTuple):
+    """Posterior sufficient statistics of one E-step."""
+
+    P1: Float[Array, " M"]
+    Pt1: Float[Array, " N"]
+    PX: Float[Array, "M d"]
+    Np: Float[Array, ""]
+    nll: Float[Array, ""]
+
+
+def choose_block(M: int, N: int) -> int:
+    """Block size (number of X points per block) for the streamed E-step.
+
+    Dense (one block) while the M x N tile is small; otherwise blocks whose M x B tile holds
+    about 2^20 entries (8 MiB in float64), at least 64 and at most 1024 columns.
+    """
+    if M * N <= 2_000_000:
+        return N
+    b = max(64, min(1024, (1 << 20) // max(M, 1)))
+    return int(min(b, N))
+
+
+def whiten(Z: Float[Array, "K d"], L: Float[Array, "d d"], center: Float[Array, " d"]):
+    """Return L^{-1} (z - center) for every row z (rows of the result are whitened points)."""
+    return jax.scipy.linalg.solve_triangular(L, (Z - center).T, lower=True).T
+
+
+def _block_stats(Tw, t2, yvalid, logc, Xb, Xwb, xb_w):
+    """Statistics of one block of X.
+
+    Tw: (M, d) whitened model points; t2: (M,) their squared norms; yvalid: (M,) bool mask;
+    Xb: (B, d) raw X block (for PX); Xwb: (B, d) whitened X block; xb_w: (B,) weights.
+    """
+    x2 = jnp.sum(Xwb * Xwb, axis=1)
+    # squared Mahalanobis distances in GEMM form on centred, whitened coordinates
+    d2 = t2[:, None] + x2[None, :] - 2.0 * (Tw @ Xwb.T)
+    d2 = jnp.maximum(d2, 0.0)
+    logk = jnp.where(yvalid[:, None], -0.5 * d2, -jnp.inf)
+    mx = jnp.maximum(jnp.max(logk, axis=0), logc)  # (B,), finite because logc or a valid row
+    mx = jnp.where(jnp.isfinite(mx), mx, 0.0)
+    ek = jnp.exp(logk - mx[None, :])
+    den = jnp.sum(ek, axis=0) + jnp.exp(logc - mx)
+    lse = mx + jnp.log(den)  # log( sum_m exp(-d2/2) + c )
+    P = ek * (xb_w / den)[None, :]
+    P1 = jnp.sum(P, axis=1)
+    Pt1 = jnp.sum(P, axis=0)
+    PX = P @ Xb
+    ll = jnp.sum(jnp.where(xb_w > 0, xb_w * lse, 0.0))
+    return P1, Pt1, PX, ll
+
+
+def estep(
+    X: Float[Array, "N d"],
+    T: Float[Array, "M d"],
+    L: Float[Array, "d d"],
+    w: Float[Array, ""],
+    x_weights: Float[Array, " N"],
+    y_weights: Float[Array, " M"],
+    block: int | None = None,
+) -> EStats:
+    """Posterior statistics for the mixture of Gaussians N(t_m, Sigma) plus a uniform outlier term.
+
+    Args:
+      X: (N, d) observed points.  T: (M, d) transformed model points.
+      L: lower Cholesky factor of Sigma (Sigma = L L^T).
+      w: outlier weight in [0, 1).
+      x_weights, y_weights: non-negative point weights (1 for a real point, 0 for padding).
+      block: number of X points per block (static); ``None`` picks automatically.
+
+    Returns:
+      EStats with P1, Pt1, PX, Np and nll = -sum_n x_w[n] log p(x_n).
+    """
+    N, d = X.shape
+    M = T.shape[0]
+    dtype = X.dtype
+    if block is None:
+        block = choose_block(M, N)
+    block = int(max(1, min(block, N)))
+
+    Meff = jnp.sum(y_weights)
+    Neff = jnp.sum(x_weights)
+    logdetS = 2.0 * jnp.sum(jnp.log(jnp.diag(L)))
+    # log c = (d/2) log 2 pi + 1/2 log|Sigma| + log(w/(1-w)) + log(M/N); -inf when w = 0
+    logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
+    logc = (0.5 * d * math.log(2.0 * math.pi) + 0.5 * logdetS + logw - jnp.log1p(-w)
+            + jnp.log(Meff) - jnp.log(Neff)).astype(dtype)
+
+    # centre on a common point (weighted mean of X) before whitening: keeps the GEMM form exact
+    center = jnp.sum(X * x_weights[:, None], axis=0) / Neff
+    center = lax.stop_gradient(center)
+    Tw = whiten(T, L, center)
+    t2 = jnp.sum(Tw * Tw, axis=1)
+    yvalid = y_weights > 0
+
+    nblk = -(-N // block)
+    Npad = nblk * block
+    if Npad != N:
+        pad = Npad - N
+        Xp = jnp.concatenate([X, jnp.broadcast_to(center, (pad, d)).astype(dtype)], axis=0)
+        xwp = jnp.concatenate([x_weights, jnp.zeros((pad,), dtype)])
+    else:
+        Xp, xwp = X, x_weights
+    Xw = whiten(Xp, L, center)
+
+    if nblk == 1:
+        P1, Pt1, PX, ll = _block_stats(Tw, t2, yvalid, logc, Xp, Xw, xwp)
+    else:
+        body_fn = jax.checkpoint(_block_stats)
+
+        def body(carry, xs):
+            P1a, PXa, lla = carry
+            Xb, Xwb, xb_w = xs
+            P1b, Pt1b, PXb, llb = body_fn(Tw, t2, yvalid, logc, Xb, Xwb, xb_w)
+            return (P1a + P1b, PXa + PXb, lla + llb), Pt1b
+
+        init = (jnp.zeros_like(T[:, 0]), jnp.zeros_like(T), jnp.zeros((), dtype) + 0.0 * logc)
+        (P1, PX, ll), Pt1 = lax.scan(
+            body, init,
+            (Xp.reshape(nblk, block, d), Xw.reshape(nblk, block, d), xwp.reshape(nblk, block)))
+        Pt1 = Pt1.reshape(Npad)
+    Pt1 = Pt1[:N]
+    Np = jnp.sum(P1)
+    # -log p(x_n) = -[log((1-w)/M) - (d/2) log 2pi - 1/2 log|Sigma| + lse_n]
+    const = jnp.log1p(-w) - jnp.log(Meff) - 0.5 * d * math.log(2.0 * math.pi) - 0.5 * logdetS
+    nll = -(Neff * const + ll)
+    return EStats(P1=P1, Pt1=Pt1, PX=PX, Np=Np, nll=nll)

@@ -1,0 +1,48 @@
+"""The transform-model interface the EM engine runs.
+
+A transform model is a frozen (hashable) dataclass -- a static option of the jitted engine -- with
+pure methods on pytrees.  The engine never looks inside ``params`` or ``aux``:
+
+* ``prepare(Y, y_weights, hyper) -> aux``: per-registration constants (e.g. the kernel G or its
+  low-rank eigenpairs), computed once before the EM loop;
+* ``init(Y, aux) -> params``: the identity transform;
+* ``apply(params, aux, Y) -> T``: the transformed model points;
+* ``penalty(params, aux, hyper) -> scalar``: the regulariser added to the negative log-likelihood;
+* ``update(params, aux, Y, X, stats, Sigma, noise, hyper) -> params``: the M-step for the
+  transform at fixed Sigma; it may use only the E-step statistics (P1, Pt1, PX, Np), X and Y;
+* ``export(params, aux, Y, hyper) -> fitted``: what ``apply_new`` needs for new points;
+* ``apply_new(fitted, Z) -> T(Z)``: apply the fitted transform to new points (normalised frame).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["TransformModel"]
+
+
+@dataclass(frozen=True)
+class TransformModel:
+    name: str = "base"
+
+    def prepare(self, Y, y_weights, hyper) -> Any:
+        return ()
+
+    def init(self, Y, aux) -> Any:
+        raise NotImplementedError
+
+    def apply(self, params, aux, Y):
+        raise NotImplementedError
+
+    def penalty(self, params, aux, hyper):
+        return 0.0
+
+    def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        raise NotImplementedError
+
+    def export(self, params, aux, Y, hyper) -> Any:
+        raise NotImplementedError
+
+    def apply_new(self, fitted, Z):
+        raise NotImplementedError
