@@ -1,0 +1,144 @@
+"""Shapes the package generates itself (no data files, no downloads) and synthetic test problems.
+
+All generators are plain NumPy with an explicit ``seed`` and return float64 arrays.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "fibonacci_sphere",
+    "blob",
+    "torus",
+    "fish2d",
+    "make_shape",
+    "random_rotation",
+    "rotation_from_euler",
+    "smooth_deformation",
+    "anisotropic_noise",
+    "SyntheticCase",
+    "synthetic_case",
+]
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """n nearly uniform points on the unit sphere."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1.0 - 2.0 * i / n)
+    theta = np.pi * (1.0 + 5.0**0.5) * i
+    return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+def blob(n: int, seed: int = 0, bumps: int = 6, amplitude: float = 0.25) -> np.ndarray:
+    """A smooth bumpy closed surface ("potato"): a sphere with radial bumps, then stretched.
+
+    Deterministic for a given seed; a 3-D shape with no symmetry, good for registration tests.
+    """
+    rng = np.random.default_rng(seed)
+    S = fibonacci_sphere(n)
+    centers = fibonacci_sphere(bumps) @ random_rotation(3, rng).T
+    r = 1.0 + amplitude * np.sum(
+        rng.uniform(0.5, 1.0, bumps)[None, :] * np.exp(-np.sum((S[:, None, :] - centers[None]) ** 2, -1) / 0.3),
+        axis=1)
+    P = S * r[:, None]
+    return P * np.array([1.4, 1.0, 0.7])
+
+
+def torus(n: int, R: float = 1.0, r: float = 0.35) -> np.ndarray:
+    """n points on a torus (golden-angle sampling in both angles)."""
+    i = np.arange(n) + 0.5
+    u = 2 * np.pi * i / n
+    v = 2 * np.pi * ((i * (5.0**0.5 - 1) / 2) % 1.0)
+    return np.stack([(R + r * np.cos(v)) * np.cos(u), (R + r * np.cos(v)) * np.sin(u), r * np.sin(v)], 1)
+
+
+def fish2d(n: int = 100) -> np.ndarray:
+    """A closed 2-D fish-like outline (body plus tail), n points."""
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    x = np.cos(t) - 0.3 * np.cos(2 * t)
+    y = 0.5 * np.sin(t) * (1 + 0.4 * np.cos(t)) + 0.15 * np.sin(3 * t)
+    return np.stack([x, y], axis=1)
+
+
+def make_shape(kind: str = "blob", n: int = 500, seed: int = 0) -> np.ndarray:
+    """Named generated shape: "blob" (3-D), "sphere" (3-D), "torus" (3-D) or "fish" (2-D)."""
+    if kind == "blob":
+        return blob(n, seed)
+    if kind == "sphere":
+        return fibonacci_sphere(n)
+    if kind == "torus":
+        return torus(n)
+    if kind == "fish":
+        return fish2d(n)
+    raise ValueError(f"kind: unknown shape {kind!r}")
+
+
+def random_rotation(d: int, rng) -> np.ndarray:
+    """A uniformly random rotation (det +1) in d dimensions."""
+    rng = np.random.default_rng(rng)
+    A = rng.standard_normal((d, d))
+    Q, R = np.linalg.qr(A)
+    Q = Q * np.sign(np.diag(R))[None, :]
+    if np.linalg.det(Q) < 0:
+        Q[:, 0] = -Q[:, 0]
+    return Q
+
+
+def rotation_from_euler(ax: float, ay: float, az: float) -> np.ndarray:
+    """R = Rz(az) Ry(ay) Rx(ax), angles in radians."""
+    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def smooth_deformation(Y: np.ndarray, amplitude: float = 0.15, width: float = 0.8, n_centers: int = 8,
+                       seed: int = 0) -> np.ndarray:
+    """Y displaced by a smooth random field: a sum of Gaussian bumps with random vector weights."""
+    rng = np.random.default_rng(seed)
+    d = Y.shape[1]
+    scale = np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, 1)))
+    C = Y[rng.choice(len(Y), size=min(n_centers, len(Y)), replace=False)]
+    V = rng.standard_normal((len(C), d)) * amplitude * scale
+    K = np.exp(-np.sum((Y[:, None, :] - C[None]) ** 2, -1) / (2 * (width * scale) ** 2))
+    return Y + K @ V
+
+
+def anisotropic_noise(n: int, stds, rotation=None, seed: int = 0) -> np.ndarray:
+    """n samples of N(0, R diag(stds^2) R^T)."""
+    rng = np.random.default_rng(seed)
+    stds = np.asarray(stds, float)
+    E = rng.standard_normal((n, len(stds))) * stds[None, :]
+    return E if rotation is None else E @ np.asarray(rotation).T
+
+
+class SyntheticCase(NamedTuple):
+    X: np.ndarray  # noisy observation (N, d)
+    Y: np.ndarray  # model (M, d)
+    X_clean: np.ndarray  # noise-free deformed model = ground-truth position of each model point
+    cov: np.ndarray  # true noise covariance
+    rotation: np.ndarray  # noise axes (columns)
+
+
+def synthetic_case(n: int = 500, stds=(0.01, 0.01, 0.05), seed: int = 0, shape: str = "blob",
+                   amplitude: float = 0.15, noise_rotation=None) -> SyntheticCase:
+    """A model Y, its smooth deformation (the truth) and an observation with rotated anisotropic noise.
+
+    X[i] = deform(Y)[i] + e_i with e_i ~ N(0, R diag(stds^2) R^T) (one-to-one correspondence;
+    stds are in units of the shape's RMS radius).  The rows of X are then shuffled.
+    """
+    rng = np.random.default_rng(seed)
+    Y = make_shape(shape, n, seed=seed)
+    Y = Y - Y.mean(0)
+    Y = Y / np.sqrt(np.mean(np.sum(Y**2, 1)))
+    d = Y.shape[1]
+    Xc = smooth_deformation(Y, amplitude=amplitude, seed=seed + 1)
+    R = random_rotation(d, rng) if noise_rotation is None else np.asarray(noise_rotation)
+    stds = np.asarray(stds, float)[:d]
+    X = Xc + anisotropic_noise(len(Y), stds, R, seed=seed + 2)
+    perm = rng.permutation(len(X))
+    return SyntheticCase(X=X[perm], Y=Y, X_clean=Xc, cov=R @ np.diag(stds**2) @ R.T, rotation=R)
