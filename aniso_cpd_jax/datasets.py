@@ -125,7 +125,7 @@ class SyntheticCase(NamedTuple):
 
 
 def synthetic_case(n: int = 500, stds=(0.01, 0.01, 0.05), seed: int = 0, shape: str = "blob",
-                   amplitude: float = 0.15, noise_rotation=None) -> SyntheticCase:
+                   amplitude: float = 0.06, noise_rotation=None) -> SyntheticCase:
     """A model Y, its smooth deformation (the truth) and an observation with rotated anisotropic noise.
 
     X[i] = deform(Y)[i] + e_i with e_i ~ N(0, R diag(stds^2) R^T) (one-to-one correspondence;
