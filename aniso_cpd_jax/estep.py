@@ -146,7 +146,7 @@ def estep(
             P1b, Pt1b, PXb, llb = body_fn(Tw, t2, yvalid, logc, Xb, Xwb, xb_w)
             return (P1a + P1b, PXa + PXb, lla + llb), Pt1b
 
-        init = (jnp.zeros_like(T[:, 0]), jnp.zeros_like(T), jnp.zeros((), dtype) + 0.0 * logc)
+        init = (jnp.zeros_like(T[:, 0]), jnp.zeros_like(T), jnp.zeros_like(t2[0]))  # not 0 * logc: logc = -inf at w = 0
         (P1, PX, ll), Pt1 = lax.scan(
             body, init,
             (Xp.reshape(nblk, block, d), Xw.reshape(nblk, block, d), xwp.reshape(nblk, block)))
