@@ -1,0 +1,209 @@
+"""E-step statistics and the objective against a plain dense NumPy computation; EM is monotone.
+
+``assert_nonincreasing(res)`` is the shared check that the objective history of a registration
+never rises (to rounding); the other test files import it and apply it to every EM run they make.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import aniso_cpd_jax as acpd
+from aniso_cpd_jax import datasets
+from aniso_cpd_jax.estep import estep
+
+
+# ----------------------------------------------------------------------------------------------
+# shared helper
+# ----------------------------------------------------------------------------------------------
+
+def assert_nonincreasing(res, rtol=None):
+    """The objective E never increases over an EM run (DESIGN §6), to rounding.
+
+    Checks the recorded history E_0..E_{n-1} and then the final objective E_n; the history must
+    be finite up to ``n_iter`` and NaN after it.  ``rtol`` is relative to max |E| (default 1e-9
+    in float64, 1e-4 in float32).
+    """
+    n = int(res.n_iter)
+    hist = np.asarray(res.history, dtype=np.float64)
+    assert n >= 1
+    assert np.all(np.isfinite(hist[:n])), hist[:n]
+    assert np.all(np.isnan(hist[n:]))
+    h = np.append(hist[:n], float(res.objective))
+    assert np.isfinite(h[-1])
+    if rtol is None:
+        rtol = 1e-9 if np.asarray(res.history).dtype == np.float64 else 1e-4
+    tol = rtol * max(np.abs(h).max(), 1e-300)
+    rises = np.diff(h)
+    assert np.all(rises <= tol), (f"objective rose by {rises.max():.3e} (tolerance {tol:.3e}) at "
+                                  f"iteration {int(np.argmax(rises))}: {h}")
+
+
+# ----------------------------------------------------------------------------------------------
+# dense reference, written independently of the library
+# ----------------------------------------------------------------------------------------------
+
+def dense_estep(X, T, Sigma, w, x_weights=None, y_weights=None):
+    """p(x) = w/N + (1-w)/M sum_m N(x; t_m, Sigma); posteriors p_mn; nll = -sum_n log p(x_n).
+
+    0/1 weights select the points that exist (counts M, N taken over them).
+    """
+    X = np.asarray(X, np.float64)
+    T = np.asarray(T, np.float64)
+    N, d = X.shape
+    M = T.shape[0]
+    xv = np.ones(N, bool) if x_weights is None else np.asarray(x_weights) > 0
+    yv = np.ones(M, bool) if y_weights is None else np.asarray(y_weights) > 0
+    Xs, Ts = X[xv], T[yv]
+    Nv, Mv = len(Xs), len(Ts)
+    Om = np.linalg.inv(Sigma)
+    Z = Xs[None, :, :] - Ts[:, None, :]
+    q = np.einsum("mni,ij,mnj->mn", Z, Om, Z)
+    g = np.exp(-0.5 * q) / np.sqrt((2 * np.pi) ** d * np.linalg.det(Sigma))
+    px = w / Nv + (1 - w) / Mv * g.sum(0)
+    Psub = (1 - w) / Mv * g / px[None, :]
+    P = np.zeros((M, N))
+    P[np.ix_(yv, xv)] = Psub
+    return dict(P1=P.sum(1), Pt1=P.sum(0), PX=P @ X, Np=P.sum(), nll=-np.sum(np.log(px)), P=P)
+
+
+def _spd(rng, d, scale):
+    A = rng.standard_normal((d, d))
+    return scale * (A @ A.T / d + 0.2 * np.eye(d))
+
+
+def _compare(st, ref, rtol=1e-11):
+    for k in ("P1", "Pt1", "PX"):
+        a, b = np.asarray(getattr(st, k)), ref[k]
+        np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * np.abs(b).max(), err_msg=k)
+    np.testing.assert_allclose(float(st.Np), ref["Np"], rtol=rtol)
+    np.testing.assert_allclose(float(st.nll), ref["nll"], rtol=rtol, atol=rtol)
+
+
+_estep_jit = jax.jit(estep, static_argnames=("block",))
+
+BLOCKS = (None, 1, 7)  # dense, one point per block, padded remainder (23 = 3*7 + 2)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("w", [0.0, 0.2])
+def test_estep_matches_dense(d, w):
+    rng = np.random.default_rng(d * 10 + int(w * 10))
+    N, M = 23, 17
+    X = rng.standard_normal((N, d))
+    T = rng.standard_normal((M, d)) * 0.9
+    Sigma = _spd(rng, d, 0.3)
+    ref = dense_estep(X, T, Sigma, w)
+    L = jnp.linalg.cholesky(jnp.asarray(Sigma))
+    ones_x, ones_y = jnp.ones(N), jnp.ones(M)
+    for block in BLOCKS:
+        st = _estep_jit(jnp.asarray(X), jnp.asarray(T), L, jnp.asarray(w), ones_x, ones_y,
+                        block=block)
+        _compare(st, ref)
+    # sanity of the reference itself: columns of P sum to 1 - (outlier posterior)
+    assert np.all(ref["Pt1"] <= 1 + 1e-12)
+    if w == 0.0:
+        np.testing.assert_allclose(ref["Pt1"], 1.0, rtol=1e-12)
+
+
+@pytest.mark.parametrize("w", [0.0, 0.3])
+def test_estep_matches_dense_with_01_weights(w):
+    rng = np.random.default_rng(5)
+    N, M, d = 23, 17, 3
+    X = rng.standard_normal((N, d))
+    T = rng.standard_normal((M, d))
+    Sigma = _spd(rng, d, 0.5)
+    xw = (rng.uniform(size=N) > 0.3).astype(float)
+    yw = (rng.uniform(size=M) > 0.3).astype(float)
+    # padded points carry garbage coordinates: they must not matter at all
+    X[xw == 0] = 50.0
+    T[yw == 0] = -80.0
+    ref = dense_estep(X, T, Sigma, w, xw, yw)
+    L = jnp.linalg.cholesky(jnp.asarray(Sigma))
+    for block in BLOCKS:
+        st = _estep_jit(jnp.asarray(X), jnp.asarray(T), L, jnp.asarray(w), jnp.asarray(xw),
+                        jnp.asarray(yw), block=block)
+        _compare(st, ref)
+        assert np.all(np.asarray(st.P1)[yw == 0] == 0.0)
+        assert np.all(np.asarray(st.Pt1)[xw == 0] == 0.0)
+    # weights 0/1 == dropping the points
+    st_sub = _estep_jit(jnp.asarray(X[xw > 0]), jnp.asarray(T[yw > 0]), L, jnp.asarray(w),
+                        jnp.ones(int(xw.sum())), jnp.ones(int(yw.sum())), block=None)
+    np.testing.assert_allclose(float(st_sub.nll), ref["nll"], rtol=1e-11)
+
+
+def test_estep_large_offset_and_small_sigma():
+    """GEMM-form distances on centred whitened coordinates: exact even with a +1e4 offset."""
+    rng = np.random.default_rng(7)
+    N, M, d = 23, 17, 3
+    X = rng.standard_normal((N, d)) * 0.1 + 1e4
+    T = X[rng.choice(N, M, replace=False)] + 0.01 * rng.standard_normal((M, d))
+    Sigma = _spd(rng, d, 1e-3)
+    # the reference uses explicit differences (no cancellation)
+    ref = dense_estep(X, T, Sigma, 0.1)
+    L = jnp.linalg.cholesky(jnp.asarray(Sigma))
+    for block in (None, 7):
+        st = _estep_jit(jnp.asarray(X), jnp.asarray(T), L, jnp.asarray(0.1), jnp.ones(N),
+                        jnp.ones(M), block=block)
+        _compare(st, ref, rtol=1e-8)
+
+
+def _nonrigid_penalty(Y, W, beta, lam):
+    D2 = np.sum((Y[:, None] - Y[None]) ** 2, -1)
+    G = np.exp(-D2 / (2 * beta**2))
+    return 0.5 * lam * np.sum(W * (G @ W))
+
+
+def test_register_objective_and_stats_match_dense():
+    """res.objective is E = dense nll + penalty at the returned (moved, cov, W); res.P1/Pt1/PX are
+    the E-step statistics there."""
+    c = datasets.synthetic_case(n=60, seed=3, amplitude=0.05)
+    beta, lam, w = 2.0, 2.0, 0.1
+    res = acpd.register(c.X, c.Y, noise="anisotropic", beta=beta, lam=lam, w=w, max_iter=30,
+                        tol=0.0, normalize=False)
+    assert_nonincreasing(res)
+    ref = dense_estep(c.X, np.asarray(res.moved), np.asarray(res.cov), w)
+    E = ref["nll"] + _nonrigid_penalty(c.Y, np.asarray(res.params.W), beta, lam)
+    np.testing.assert_allclose(float(res.objective), E, rtol=1e-10)
+    for k in ("P1", "Pt1", "PX"):
+        np.testing.assert_allclose(np.asarray(getattr(res, k)), ref[k], rtol=1e-9,
+                                   atol=1e-9 * np.abs(ref[k]).max(), err_msg=k)
+
+
+@pytest.mark.parametrize("noise,low_rank", [("isotropic", None), ("diagonal", None),
+                                            ("anisotropic", None), ("anisotropic", 8)])
+def test_em_objective_nonincreasing(noise, low_rank):
+    c = datasets.synthetic_case(n=60, seed=1, amplitude=0.08)
+    for w in (0.0, 0.2):  # w is traced: one compilation for both
+        res = acpd.register(c.X, c.Y, noise=noise, low_rank=low_rank, w=w, max_iter=30, tol=0.0)
+        assert int(res.n_iter) >= 10  # tol=0 may stop early only at an exact fixed point
+        assert_nonincreasing(res)
+        # EM made progress
+        assert float(res.objective) < float(res.history[0]) - 10.0
+
+
+def test_em_objective_nonincreasing_paper_order_and_blocks():
+    c = datasets.synthetic_case(n=60, seed=2, amplitude=0.08)
+    r_paper = acpd.register(c.X, c.Y, order="paper", max_iter=30, tol=0.0)
+    assert_nonincreasing(r_paper)
+    r_dense = acpd.register(c.X, c.Y, max_iter=30, tol=0.0)
+    r_block = acpd.register(c.X, c.Y, max_iter=30, tol=0.0, block=7)
+    assert_nonincreasing(r_dense)
+    assert_nonincreasing(r_block)
+    # the streamed E-step gives the same registration as the dense one
+    np.testing.assert_allclose(np.asarray(r_block.moved), np.asarray(r_dense.moved), rtol=0,
+                               atol=1e-9)
+    np.testing.assert_allclose(np.asarray(r_block.history), np.asarray(r_dense.history),
+                               rtol=1e-10)
+
+
+def test_assert_nonincreasing_detects_a_rise():
+    """The helper itself can fail."""
+    class R:
+        n_iter = 3
+        history = np.array([5.0, 4.0, 4.5, np.nan])
+        objective = 4.4
+
+    with pytest.raises(AssertionError):
+        assert_nonincreasing(R())
