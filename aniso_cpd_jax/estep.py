@@ -44,12 +44,16 @@ class EStats(NamedTuple):
 def choose_block(M: int, N: int) -> int:
     """Block size (number of X points per block) for the streamed E-step.
 
-    Dense (one block) while the M x N tile is small; otherwise blocks whose M x B tile holds
-    about 2^20 entries (8 MiB in float64), at least 64 and at most 1024 columns.
+    Measured on a 2-core Xeon (2 MiB L2 per core), float64, d = 3, M = N (median of interleaved
+    runs, see benchmarks/bench_estep.py): the block loop's fixed cost per step is ~10-20 us, and
+    the M x B tiles are streamed through ~4 passes (GEMM, column max, exp + column sum, GEMM), so
+    the best block keeps the tile M * B near 2^18-2^19 entries (2-4 MiB, L2 to L3 resident) and
+    at least 32 columns.  One dense block is used while M * N <= 2^18 (the scan would only add
+    overhead).
     """
-    if M * N <= 2_000_000:
+    if M * N <= (1 << 18):
         return N
-    b = max(64, min(1024, (1 << 20) // max(M, 1)))
+    b = max(32, min(1024, (1 << 19) // max(M, 1)))
     return int(min(b, N))
 
 
@@ -58,28 +62,36 @@ def whiten(Z: Float[Array, "K d"], L: Float[Array, "d d"], center: Float[Array, 
     return jax.scipy.linalg.solve_triangular(L, (Z - center).T, lower=True).T
 
 
-def _block_stats(Tw, t2, yvalid, logc, Xb, Xwb, xb_w):
-    """Statistics of one block of X.
+def _block_stats(A, logc, Xb, Xwb, xb_w):
+    """Statistics of one block of X (the only O(M * B) work of the E-step).
 
-    Tw: (M, d) whitened model points; t2: (M,) their squared norms; yvalid: (M,) bool mask;
-    Xb: (B, d) raw X block (for PX); Xwb: (B, d) whitened X block; xb_w: (B,) weights.
+    A: (M, d+1) = [t~_m, -|t~_m|^2 / 2] for valid model points (a huge negative last entry for
+    padded ones); Xb: (B, d) raw X block (for PX); Xwb: (B, d) whitened centred X block;
+    xb_w: (B,) weights.
+
+    One GEMM gives g_mn = t~_m . x~_n - |t~_m|^2/2 = -d2_mn/2 + |x~_n|^2/2 (the GEMM form of
+    the squared Mahalanobis distance on centred whitened coordinates), so the per-column shift
+    of the log-sum-exp absorbs the |x~_n|^2/2 term and the M x B tile needs no elementwise
+    pre-pass.  A second GEMM with the (B, d+1) matrix [x_n c_n, c_n], c_n = w_n / den_n, gives
+    PX and P1 together; Pt1 is the column sum of the exponentials times c_n.  Passes over the
+    tile: GEMM, column max, exp + column sum, GEMM -- each exp is evaluated once.
     """
-    x2 = jnp.sum(Xwb * Xwb, axis=1)
-    # squared Mahalanobis distances in GEMM form on centred, whitened coordinates
-    d2 = t2[:, None] + x2[None, :] - 2.0 * (Tw @ Xwb.T)
-    d2 = jnp.maximum(d2, 0.0)
-    logk = jnp.where(yvalid[:, None], -0.5 * d2, -jnp.inf)
-    mx = jnp.maximum(jnp.max(logk, axis=0), logc)  # (B,), finite because logc or a valid row
-    mx = jnp.where(jnp.isfinite(mx), mx, 0.0)
-    ek = jnp.exp(logk - mx[None, :])
-    den = jnp.sum(ek, axis=0) + jnp.exp(logc - mx)
-    lse = mx + jnp.log(den)  # log( sum_m exp(-d2/2) + c )
-    P = ek * (xb_w / den)[None, :]
-    P1 = jnp.sum(P, axis=1)
-    Pt1 = jnp.sum(P, axis=0)
-    PX = P @ Xb
+    B, d = Xwb.shape
+    half_x2 = 0.5 * jnp.sum(Xwb * Xwb, axis=1)
+    Xa = jnp.concatenate([Xwb, jnp.ones_like(Xwb[:, :1])], axis=1)  # (B, d+1)
+    g = A @ Xa.T  # (M, B)
+    lc = logc + half_x2  # outlier term in the same shifted frame, -inf when w = 0
+    mx = jnp.maximum(jnp.max(g, axis=0), lc)  # finite: every column has a valid model point
+    ek = jnp.exp(g - mx[None, :])
+    s = jnp.sum(ek, axis=0)
+    den = s + jnp.exp(lc - mx)
+    lse = mx - half_x2 + jnp.log(den)  # log( sum_m exp(-d2_mn/2) + c )
+    c = xb_w / den
+    V = jnp.concatenate([Xb * c[:, None], c[:, None]], axis=1)  # (B, d+1)
+    R = ek @ V  # (M, d+1): [PX, P1]
+    Pt1 = s * c
     ll = jnp.sum(jnp.where(xb_w > 0, xb_w * lse, 0.0))
-    return P1, Pt1, PX, ll
+    return R[:, d], Pt1, R[:, :d], ll
 
 
 def estep(
@@ -122,8 +134,10 @@ def estep(
     center = jnp.sum(X * x_weights[:, None], axis=0) / Neff
     center = lax.stop_gradient(center)
     Tw = whiten(T, L, center)
-    t2 = jnp.sum(Tw * Tw, axis=1)
-    yvalid = y_weights > 0
+    # padded model points: a huge finite (not infinite: 0 * inf inside a GEMM kernel is NaN)
+    # negative log-kernel, so exp underflows to exactly 0
+    neg_half_t2 = jnp.where(y_weights > 0, -0.5 * jnp.sum(Tw * Tw, axis=1), -1e300 if dtype == jnp.float64 else -1e30)
+    A = jnp.concatenate([Tw, neg_half_t2[:, None]], axis=1)  # (M, d+1)
 
     nblk = -(-N // block)
     Npad = nblk * block
@@ -136,17 +150,18 @@ def estep(
     Xw = whiten(Xp, L, center)
 
     if nblk == 1:
-        P1, Pt1, PX, ll = _block_stats(Tw, t2, yvalid, logc, Xp, Xw, xwp)
+        P1, Pt1, PX, ll = _block_stats(A, logc, Xp, Xw, xwp)
     else:
         body_fn = jax.checkpoint(_block_stats)
 
         def body(carry, xs):
             P1a, PXa, lla = carry
             Xb, Xwb, xb_w = xs
-            P1b, Pt1b, PXb, llb = body_fn(Tw, t2, yvalid, logc, Xb, Xwb, xb_w)
+            P1b, Pt1b, PXb, llb = body_fn(A, logc, Xb, Xwb, xb_w)
             return (P1a + P1b, PXa + PXb, lla + llb), Pt1b
 
-        init = (jnp.zeros_like(T[:, 0]), jnp.zeros_like(T), jnp.zeros_like(t2[0]))  # not 0 * logc: logc = -inf at w = 0
+        # every carry built from the data, none from logc (= -inf at w = 0)
+        init = (jnp.zeros_like(T[:, 0]), jnp.zeros_like(T), jnp.zeros_like(A[0, 0]))
         (P1, PX, ll), Pt1 = lax.scan(
             body, init,
             (Xp.reshape(nblk, block, d), Xw.reshape(nblk, block, d), xwp.reshape(nblk, block)))
