@@ -23,7 +23,9 @@ def assert_nonincreasing(res, rtol=None):
 
     Checks the recorded history E_0..E_{n-1} and then the final objective E_n; the history must
     be finite up to ``n_iter`` and NaN after it.  ``rtol`` is relative to max |E| (default 1e-9
-    in float64, 1e-4 in float32).
+    in float64; 1e-3 in float32, where the GEMM-form squared distances on whitened coordinates
+    carry an error of ~eps * |x~|^2 per pair, DESIGN §9: measured jitter of E near convergence
+    ~2e-4 relative on a 60-point 3-D case).
     """
     n = int(res.n_iter)
     hist = np.asarray(res.history, dtype=np.float64)
@@ -33,7 +35,7 @@ def assert_nonincreasing(res, rtol=None):
     h = np.append(hist[:n], float(res.objective))
     assert np.isfinite(h[-1])
     if rtol is None:
-        rtol = 1e-9 if np.asarray(res.history).dtype == np.float64 else 1e-4
+        rtol = 1e-9 if np.asarray(res.history).dtype == np.float64 else 1e-3
     tol = rtol * max(np.abs(h).max(), 1e-300)
     rises = np.diff(h)
     assert np.all(rises <= tol), (f"objective rose by {rises.max():.3e} (tolerance {tol:.3e}) at "
