@@ -85,6 +85,7 @@ def test_isotropic_noise_no_loss():
                                     amplitude=0.05)
         r_iso = acpd.register(c.X, c.Y, noise="isotropic", **OPTS)
         r_ani = acpd.register(c.X, c.Y, noise="anisotropic", **OPTS)
+        assert_nonincreasing(r_iso)
         assert_nonincreasing(r_ani)
         assert _rmse(r_ani.moved, c.X_clean) < 1.1 * _rmse(r_iso.moved, c.X_clean)
         sd = np.sqrt(np.linalg.eigvalsh(np.asarray(r_ani.cov)))

@@ -49,6 +49,7 @@ def test_jit_equals_eager(case):
     assert jreg._cache_size() == n0
     r2_eager = acpd.register(c2.X, c2.Y, beta=1.5, lam=3.0, w=0.1, tol=1e-6, **OPTS)
     _close(r2, r2_eager)
+    assert_nonincreasing(r2)
     assert np.abs(np.asarray(r2.moved) - np.asarray(r_jit.moved)).max() > 1e-2
 
 

@@ -81,6 +81,7 @@ def test_valid_edge_options_pass_validation(case):
     X, Y = case
     r = acpd.register(X, Y, w=0.0, low_rank=60, max_iter=2)
     assert np.all(np.isfinite(np.asarray(r.moved)))
+    assert_nonincreasing(r)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -127,6 +128,7 @@ def test_large_common_offset(case, normalize):
     off = np.array([1e4, -1e4, 1e4])
     r0 = acpd.register(X, Y, normalize=normalize, **OPTS)
     r1 = acpd.register(X + off, Y + off, normalize=normalize, **OPTS)
+    assert_nonincreasing(r0)
     _finite(r1)
     assert int(r1.n_iter) == int(r0.n_iter)
     np.testing.assert_allclose(np.asarray(r1.moved) - off, np.asarray(r0.moved), rtol=0, atol=1e-8)
@@ -145,13 +147,14 @@ def test_float32_input_stays_float32(case):
     # and jax float32 arrays too
     res2 = acpd.register(jnp.asarray(X32), jnp.asarray(Y32), **OPTS)
     assert res2.moved.dtype == jnp.float32
+    assert_nonincreasing(res2)
     np.testing.assert_array_equal(np.asarray(res2.moved), np.asarray(res.moved))
 
 
-def test_integer_input_is_promoted_to_float():
-    rng = np.random.default_rng(0)
-    X = rng.integers(-50, 50, (40, 2))
-    Y = X[rng.permutation(40)] + rng.integers(-2, 3, (40, 2))
-    res = acpd.register(X, Y, noise="isotropic", max_iter=5)
-    assert jnp.issubdtype(res.moved.dtype, jnp.floating)
-    assert np.all(np.isfinite(np.asarray(res.moved)))
+def test_integer_input_is_promoted_to_float(case):
+    X, Y = (np.round(100 * A).astype(np.int64) for A in case)  # integer coordinates
+    res = acpd.register(X, Y, **OPTS)
+    assert res.moved.dtype == jnp.float64  # default float (x64 on in the tests)
+    _finite(res)
+    ref = acpd.register(X.astype(np.float64), Y.astype(np.float64), **OPTS)
+    np.testing.assert_allclose(np.asarray(res.moved), np.asarray(ref.moved), rtol=0, atol=1e-9)
