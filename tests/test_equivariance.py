@@ -44,6 +44,12 @@ def test_rigid_motion_equivariance(case, normalize):
     Z = Y[:7] + 0.05 * rng.standard_normal((7, 3))
     np.testing.assert_allclose(np.asarray(r1.transform(Z @ R.T + t)),
                                np.asarray(r0.transform(Z)) @ R.T + t, rtol=0, atol=1e-8)
+    # an improper orthogonal map (a reflection) is a symmetry too
+    Rm = R @ np.diag([1.0, 1.0, -1.0])
+    r3 = _reg(X @ Rm.T - t, Y @ Rm.T - t, normalize)
+    np.testing.assert_allclose(np.asarray(r3.moved), m0 @ Rm.T - t, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(r3.cov), Rm @ c0 @ Rm.T, rtol=0,
+                               atol=1e-8 * np.abs(c0).max())
     # a rotation of X alone is NOT a symmetry (guards against a test that always passes)
     r2 = _reg(X @ R.T, Y, normalize)
     assert np.abs(np.asarray(r2.moved) - m0 @ R.T).max() > 1e-3
@@ -74,3 +80,16 @@ def test_permuting_X_changes_nothing(case, normalize):
     # per-observation statistics follow the points
     np.testing.assert_allclose(np.asarray(r1.Pt1), np.asarray(r0.Pt1)[perm], rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(r1.P1), np.asarray(r0.P1), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_permuting_Y_permutes_moved(case, normalize):
+    X, Y = case.X, case.Y
+    perm = np.random.default_rng(3).permutation(len(Y))
+    r0 = _reg(X, Y, normalize)
+    r1 = _reg(X, Y[perm], normalize)
+    assert int(r0.n_iter) == int(r1.n_iter)
+    np.testing.assert_allclose(np.asarray(r1.moved), np.asarray(r0.moved)[perm], rtol=0,
+                               atol=1e-9)
+    np.testing.assert_allclose(np.asarray(r1.cov), np.asarray(r0.cov), rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(r1.P1), np.asarray(r0.P1)[perm], rtol=0, atol=1e-9)

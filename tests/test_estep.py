@@ -183,6 +183,9 @@ def test_em_objective_nonincreasing(noise, low_rank):
         assert_nonincreasing(res)
         # EM made progress
         assert float(res.objective) < float(res.history[0]) - 10.0
+        # the fitted transform applied to the model points reproduces moved (low rank too)
+        np.testing.assert_allclose(np.asarray(res.transform(c.Y)), np.asarray(res.moved),
+                                   rtol=0, atol=1e-9)
 
 
 def test_em_objective_nonincreasing_paper_order_and_blocks():
