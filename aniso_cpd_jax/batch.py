@@ -1,0 +1,238 @@
+"""Batched registration: ragged point sets padded with 0/1 weights, vmapped, sharded over devices.
+
+``register`` is a pure jittable function of the data (options static), so equal-shape batches
+need nothing but ``jax.vmap``::
+
+    f = jax.vmap(lambda X, Y: acpd.register(X, Y, beta=2.0, lam=2.0))
+    res = f(Xs, Ys)                 # Xs (B, N, d), Ys (B, M, d); res.moved (B, M, d)
+
+:func:`register_batch` handles ragged lists: every set is padded to the largest size with weight-0
+points (the E-step masks them in log space, the kernel decouples them, every count and the
+normalisation use the weights), so a padded registration equals the unpadded one (to ~1e-14 in
+float64, tested).  With more than one device the batch is sharded over a 1-D mesh ("batch" axis)
+and run as ``jit(vmap(register))``; XLA partitions the computation, each device registering its
+share of the batch.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import AxisType, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from .api import RegistrationResult, register
+
+__all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result"]
+
+
+def pad_points(sets: Sequence, size: int | None = None, weights: Sequence | None = None, dtype=None):
+    """Stack ragged (n_i, d) point sets into (B, size, d) with (B, size) weights.
+
+    Padding rows are copies of the set's weighted mean (finite, inside the data's range) with
+    weight 0.  Returns (stacked points, weights, sizes (B,) numpy ints).
+    """
+    arrs = [np.asarray(a) for a in sets]
+    if not arrs:
+        raise ValueError("pad_points: empty list of point sets")
+    d = arrs[0].shape[1] if arrs[0].ndim == 2 else None
+    for i, a in enumerate(arrs):
+        if a.ndim != 2 or a.shape[1] != d or a.shape[0] == 0:
+            raise ValueError(f"point set {i}: expected shape (n, {d}) with n > 0, got {a.shape}")
+    sizes = np.array([a.shape[0] for a in arrs])
+    size = int(sizes.max()) if size is None else int(size)
+    if size < sizes.max():
+        raise ValueError(f"pad size {size} is smaller than the largest set ({sizes.max()})")
+    dtype = dtype or jnp.result_type(*[a.dtype for a in arrs], float)
+    out = np.empty((len(arrs), size, d), dtype)
+    wts = np.zeros((len(arrs), size), dtype)
+    for i, a in enumerate(arrs):
+        wi = np.ones(len(a)) if weights is None or weights[i] is None else np.asarray(weights[i], float)
+        if wi.shape != (len(a),):
+            raise ValueError(f"weights {i}: expected shape ({len(a)},), got {wi.shape}")
+        out[i, : len(a)] = a
+        out[i, len(a):] = (wi @ a) / max(wi.sum(), 1e-300)
+        wts[i, : len(a)] = wi
+    return out, wts, sizes
+
+
+def batch_mesh(devices=None):
+    """The 1-D mesh ("batch" axis, Auto sharding) register_batch shards over."""
+    devices = list(jax.devices() if devices is None else devices)
+    return jax.make_mesh((len(devices),), ("batch",), axis_types=(AxisType.Auto,), devices=devices)
+
+
+@partial(jax.jit, static_argnames=("opts", "shared_y", "hyper_axes"))
+def _batched(X, Y, xw, yw, beta, lam, w, tol, *, opts, shared_y, hyper_axes):
+    kw = dict(opts)
+    ya = None if shared_y else 0
+
+    def one(X, Y, xw, yw, beta, lam, w, tol):
+        return register(X, Y, x_weights=xw, y_weights=yw, beta=beta, lam=lam, w=w, tol=tol, **kw)
+
+    return jax.vmap(one, in_axes=(0, ya, 0, ya) + hyper_axes)(X, Y, xw, yw, beta, lam, w, tol)
+
+
+class BatchResult(eqx.Module):
+    """Result of :func:`register_batch`.
+
+    ``result`` is a :class:`RegistrationResult` whose every array has a leading batch axis and the
+    padded sizes (``result.moved`` is (B, M_max, d)); ``n_x``/``n_y`` are the real sizes.
+    ``res[i]`` (or ``res.items()``) gives item i as an ordinary unpadded RegistrationResult.
+    """
+
+    result: RegistrationResult
+    n_x: np.ndarray = eqx.field(static=True)
+    n_y: np.ndarray = eqx.field(static=True)
+
+    def __len__(self):
+        return len(self.n_x)
+
+    def __getitem__(self, i: int) -> RegistrationResult:
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        i = i % len(self)
+        item = jax.tree_util.tree_map(lambda a: a[i], self.result)
+        return unpad_result(item, int(self.n_x[i]), int(self.n_y[i]))
+
+    def items(self) -> list[RegistrationResult]:
+        return [self[i] for i in range(len(self))]
+
+    # convenient batched views (padded rows included; mask with the sizes)
+    @property
+    def moved(self):
+        return self.result.moved
+
+    @property
+    def cov(self):
+        return self.result.cov
+
+    @property
+    def converged(self):
+        return self.result.converged
+
+    @property
+    def n_iter(self):
+        return self.result.n_iter
+
+    @property
+    def objective(self):
+        return self.result.objective
+
+    def y_mask(self):
+        """(B, M_max) bool: True for real (non-padding) model points."""
+        return np.arange(self.result.moved.shape[1])[None, :] < self.n_y[:, None]
+
+
+def unpad_result(res: RegistrationResult, n_x: int, n_y: int) -> RegistrationResult:
+    """Drop padding rows from one (unbatched) result: arrays whose leading axis is the padded M or
+    N (moved, P1, PX, Pt1, and the transform's per-point parameters) are cut to n_y / n_x."""
+    M = res.moved.shape[0]
+    N = res.Pt1.shape[0]
+
+    def cut_m(a):
+        return a[:n_y] if hasattr(a, "ndim") and a.ndim >= 1 and a.shape[0] == M else a
+
+    return eqx.tree_at(
+        lambda r: (r.moved, r.P1, r.PX, r.Pt1, r.params, r.fitted),
+        res,
+        (res.moved[:n_y], res.P1[:n_y], res.PX[:n_y], res.Pt1[:n_x] if N else res.Pt1,
+         jax.tree_util.tree_map(cut_m, res.params), jax.tree_util.tree_map(cut_m, res.fitted)),
+        is_leaf=lambda x: x is None,
+    )
+
+
+def _hyper(v, B, name, dt):
+    a = np.asarray(v, dtype=dt)
+    if a.ndim == 0:
+        return jnp.asarray(a), None
+    if a.shape != (B,):
+        raise ValueError(f"{name}: expected a scalar or shape ({B},), got {a.shape}")
+    return jnp.asarray(a), 0
+
+
+def register_batch(
+    Xs: Sequence | Any,
+    Ys: Sequence | Any,
+    *,
+    beta=2.0,
+    lam=2.0,
+    w=0.0,
+    tol=1e-5,
+    x_weights: Sequence | None = None,
+    y_weights: Sequence | None = None,
+    shard: bool | None = None,
+    devices=None,
+    **options,
+) -> BatchResult:
+    """Register B pairs (X_i, Y_i) at once: pad, vmap and (with several devices) shard.
+
+    Args:
+      Xs: a list of (N_i, d) fixed sets, or a stacked (B, N, d) array.
+      Ys: a list of (M_i, d) moving sets, a stacked (B, M, d) array, or one (M, d) array registered
+        to every X_i (a shared template, e.g. for a shape model; not copied B times).
+      beta, lam, w, tol: scalars, or (B,) arrays of per-item values.
+      x_weights, y_weights: optional lists of per-point weights (as ``register``'s).
+      shard: shard the batch over ``devices`` (default: all devices) along a "batch" mesh axis;
+        None (default) shards when more than one device is present.  The batch is padded to a
+        multiple of the device count with copies of item 0, which are dropped again.
+      **options: ``register``'s static options (transform, noise, max_iter, normalize, low_rank,
+        order, block, grad_mode, ...).
+
+    Returns:
+      :class:`BatchResult` (``res[i]`` is the unpadded result of item i).  Everything stays a
+      traced JAX computation: ``jax.grad`` through ``register_batch(...).result`` works with the
+      stacked-array form (lists are converted with NumPy and so are not traced).
+    """
+    shared_y = hasattr(Ys, "ndim") and Ys.ndim == 2
+    if hasattr(Xs, "ndim") and Xs.ndim == 3:
+        X = jnp.asarray(Xs)
+        xw = jnp.ones(X.shape[:2], X.dtype) if x_weights is None else jnp.asarray(x_weights, X.dtype)
+        n_x = np.full(X.shape[0], X.shape[1])
+    else:
+        X, xw, n_x = pad_points(Xs, weights=x_weights)
+    B = X.shape[0]
+    dt = jnp.result_type(X.dtype, float)
+    if shared_y:
+        Y = jnp.asarray(Ys, dt)
+        yw = jnp.ones((Y.shape[0],), dt) if y_weights is None else jnp.asarray(y_weights, dt)
+        n_y = np.full(B, Y.shape[0])
+    elif hasattr(Ys, "ndim") and Ys.ndim == 3:
+        Y = jnp.asarray(Ys, dt)
+        yw = jnp.ones(Y.shape[:2], dt) if y_weights is None else jnp.asarray(y_weights, dt)
+        n_y = np.full(Y.shape[0], Y.shape[1])
+    else:
+        Y, yw, n_y = pad_points(Ys, weights=y_weights, dtype=dt)
+    if not shared_y and Y.shape[0] != B:
+        raise ValueError(f"Xs and Ys: {B} fixed sets but {Y.shape[0]} moving sets")
+    X, xw = jnp.asarray(X, dt), jnp.asarray(xw, dt)
+    Y, yw = jnp.asarray(Y, dt), jnp.asarray(yw, dt)
+    hy = [_hyper(v, B, n, dt) for n, v in (("beta", beta), ("lam", lam), ("w", w), ("tol", tol))]
+    hvals = [h[0] for h in hy]
+    haxes = tuple(h[1] for h in hy)
+
+    devs = list(jax.devices() if devices is None else devices)
+    if shard is None:
+        shard = len(devs) > 1
+    n_dev = len(devs) if shard else 1
+    Bp = -(-B // n_dev) * n_dev
+    args = [X, Y, xw, yw] + hvals
+    batched = [True, not shared_y, True, not shared_y] + [a == 0 for a in haxes]
+    if Bp != B:  # pad the batch with copies of item 0 (finite, cheap, dropped below)
+        args = [jnp.concatenate([a, jnp.broadcast_to(a[:1], (Bp - B,) + a.shape[1:])]) if b else a
+                for a, b in zip(args, batched)]
+    if shard and n_dev > 1:
+        mesh = batch_mesh(devs)
+        sh = NamedSharding(mesh, P("batch"))
+        rep = NamedSharding(mesh, P())
+        args = [jax.device_put(a, sh if b else rep) for a, b in zip(args, batched)]
+    opts = tuple(sorted(options.items()))
+    res = _batched(*args, opts=opts, shared_y=bool(shared_y), hyper_axes=haxes)
+    if Bp != B:
+        res = jax.tree_util.tree_map(lambda a: a[:B], res)
+    return BatchResult(result=res, n_x=np.asarray(n_x), n_y=np.asarray(n_y))

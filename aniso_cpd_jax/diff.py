@@ -1,0 +1,316 @@
+"""Gradients through ``register``: implicit differentiation at the EM fixed point, or unrolling.
+
+A converged registration is a fixed point theta* = F(theta*, p) of one EM iteration
+``F = EMProblem.fixed_point_map`` (E-step, then the M-steps, exactly as the engine runs it:
+eigenvalue floor, isotropic sigma^2 I, padding masks and all), where theta = (transform params,
+Sigma) and p are the data (normalised X, Y, weights) and the hyper-parameters (beta through the
+kernel, lam, w).  ``lax.while_loop`` is forward-differentiable only; this module supplies the
+reverse mode.
+
+Two gradient modes (the static ``grad_mode`` option of :func:`aniso_cpd_jax.register`):
+
+``"implicit"`` (default) -- :class:`Implicit`.  The implicit function theorem at the fixed point:
+
+    d theta* = (I - dF/dtheta)^-1 (dF/dp) dp,
+
+solved matrix-free (each operator application is one JVP or VJP of one EM iteration, the M x N
+E-step streamed and never stored).  Memory does not grow with the number of EM iterations, and
+the backward pass costs a few tens of EM iterations' worth of (linearised) work, independent of
+how many iterations the forward run took.  Two rules, same numbers:
+
+* ``rule="jvp"`` (default): a ``custom_jvp`` (``lax.custom_root``) whose tangent solve is a
+  transposable GMRES (``lax.custom_linear_solve``).  JAX transposes it for reverse mode, so
+  ``jax.jvp``, ``jax.jacfwd``, ``jax.grad``, ``jax.vjp`` and ``jax.jacrev`` all work, under jit
+  and vmap.
+* ``rule="vjp"``: a hand-written ``custom_vjp`` whose backward pass is its own loop (GMRES on
+  (I - J^T) u = v).  Reverse mode only (``jax.jvp`` raises).  DESIGN §9 measured that this form is
+  the one that survives every sharding combination (shard_map, Explicit mesh axes); use it there.
+
+``"unrolled"`` -- :class:`Unrolled`.  The EM loop is a ``lax.scan`` over ``max_iter`` iterations
+(iterations after convergence are frozen with ``where``, so the forward values equal the default
+loop's) and reverse mode differentiates exactly the iterations that ran.  With ``tol=0`` this is
+the gradient of exactly K = ``max_iter`` EM iterations.  ``remat=True`` (default) checkpoints each
+iteration, so memory is O(K (M + N) d) instead of O(K M N); the cost is about one extra forward
+pass.  Always runs ``max_iter`` scan steps: set ``max_iter`` to the K you mean.
+
+Which one?  Implicit when the registration has converged and you want the derivative of the
+*solution* (shape-model fitting, hyper-parameter learning, sensitivity analysis): it is cheap,
+memory-flat and independent of the path EM took.  Unrolled when you deliberately use a truncated
+registration as a layer ("K EM steps" inside a network), when the run does not converge, or as a
+reference for the implicit gradient (the two agree as K grows, see the tests).
+
+If the run did *not* converge (``status != 0``) the implicit gradient is the implicit-function
+formula evaluated at the last iterate theta_K: the derivative of the fixed point that theta_K
+approximates, linearised at the wrong point.  Its error is of the order of the fixed-point
+residual |F(theta_K) - theta_K| / (1 - rho) (rho: EM's local rate), and it is *not* the gradient
+of the K iterations that ran -- use ``"unrolled"`` for that.  If theta_K is not near any stable
+fixed point (I - J singular or ill-conditioned), GMRES stops at its iteration limit and the result
+is meaningless; check ``res.converged``.
+
+Notes: the outlier weight w enters the E-step as log w, so the derivative at w = 0 exactly is
+returned as 0 (the one-sided derivative is finite); differentiate at w > 0.  ``tol`` and
+``max_iter`` get no gradient.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .em import (STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK, EMOutput, EMProblem, EMState,
+                 _all_finite, make_problem, run_problem)
+
+__all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
+           "solve_problem"]
+
+
+# --------------------------------------------------------------------------------------------
+# linear solvers for the adjoint / tangent system  (operator A, right side b; pytrees)
+# --------------------------------------------------------------------------------------------
+
+def _tree_dot(a, b):
+    return sum(jnp.vdot(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                              jax.tree_util.tree_leaves(b)))
+
+
+@dataclass(frozen=True)
+class GMRES:
+    """Restarted GMRES (``jax.scipy.sparse.linalg.gmres``), matrix-free.
+
+    ``tol`` is relative to |b|; None picks 1e-8 (float64) or 1e-4 (float32): the operator is
+    applied with a relative rounding error of ~1e-9 in float64 (the kernel coefficients W are
+    large where G is ill-conditioned), so tighter tolerances only burn iterations.  The operator
+    of the EM fixed point is I - J with J's spectral radius EM's local convergence rate < 1, so
+    GMRES converges in a few to a few tens of products, where plain fixed-point iteration needs
+    as many as EM itself did.  ``solve_method="incremental"`` (Givens rotations) because the
+    Krylov space of I - J saturates early when G is numerically low-rank, and the "batched"
+    variant returns NaN at such a (happy) breakdown.
+    """
+
+    tol: float | None = None
+    restart: int = 20
+    maxiter: int = 5
+    solve_method: str = "incremental"
+
+    def solve(self, A, b):
+        dt = jax.tree_util.tree_leaves(b)[0].dtype
+        tol = self.tol if self.tol is not None else (1e-8 if dt == jnp.float64 else 1e-4)
+        # x0 from shapes only: a zeros_like(b) would make the solve's constants depend on b,
+        # which custom_linear_solve cannot transpose
+        x0 = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), b)
+        x, _ = jax.scipy.sparse.linalg.gmres(A, b, x0, tol=tol, atol=0.0, restart=self.restart,
+                                             maxiter=self.maxiter,
+                                             solve_method=self.solve_method)
+        return x
+
+
+@dataclass(frozen=True)
+class Neumann:
+    """Plain fixed-point iteration x <- b + (I - A) x (a Neumann series), ``iters`` steps.
+
+    Converges at EM's own rate: simple and loop-only (no Krylov basis), but slow.  Only valid for
+    A = I - J with spectral radius of J < 1.
+    """
+
+    iters: int = 200
+
+    def solve(self, A, b):
+        def body(_, x):
+            Ax = A(x)
+            return jax.tree_util.tree_map(lambda bi, xi, ai: bi + xi - ai, b, x, Ax)
+
+        return lax.fori_loop(0, self.iters, body, b)
+
+
+# --------------------------------------------------------------------------------------------
+# gradient modes (static, hashable options)
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Implicit:
+    """Implicit differentiation at the EM fixed point (see the module docstring).
+
+    rule: ``"jvp"`` (custom_root: forward and reverse mode) or ``"vjp"`` (custom_vjp with its own
+    backward loop: reverse only, the sharding-robust form).  solver: :class:`GMRES` (default) or
+    :class:`Neumann`, or any hashable object with ``solve(A, b)``.
+    """
+
+    rule: str = "jvp"
+    solver: Any = GMRES()
+
+    def __post_init__(self):
+        if self.rule not in ("jvp", "vjp"):
+            raise ValueError(f"Implicit.rule: must be 'jvp' or 'vjp', got {self.rule!r}")
+
+
+@dataclass(frozen=True)
+class Unrolled:
+    """Differentiate the iterations themselves: ``lax.scan`` over ``max_iter`` EM iterations.
+
+    remat: checkpoint each iteration (memory O(K (M + N) d) instead of O(K M N)).
+    """
+
+    remat: bool = True
+
+
+GRAD_MODES = ("implicit", "unrolled")
+
+
+def as_grad_mode(grad_mode):
+    """``"implicit"`` / ``"unrolled"`` / an :class:`Implicit` or :class:`Unrolled` instance."""
+    if isinstance(grad_mode, (Implicit, Unrolled)):
+        return grad_mode
+    if grad_mode == "implicit":
+        return Implicit()
+    if grad_mode == "unrolled":
+        return Unrolled()
+    raise ValueError(f"grad_mode: must be one of {GRAD_MODES} (or an aniso_cpd_jax.diff.Implicit / "
+                     f"Unrolled instance), got {grad_mode!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# the three ways of obtaining theta*
+# --------------------------------------------------------------------------------------------
+
+def _tsub(a, b):
+    return jax.tree_util.tree_map(jnp.subtract, a, b)
+
+
+def _loop_info(out: EMOutput):
+    sg = lax.stop_gradient
+    return (out.n_iter, out.converged, out.status, sg(out.history))
+
+
+def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
+    """theta* by the while-loop engine, derivative by the implicit function theorem (custom_jvp)."""
+    solver = mode.solver
+
+    def f(theta):
+        return _tsub(prob.fixed_point_map(theta), theta)
+
+    dt = prob.X.dtype
+
+    def solve(_f, guess):
+        out = run_problem(prob, max_iter=max_iter, theta0=guess)
+        # custom_root's aux must be floating (its tangent rule cannot carry float0)
+        n, c, st, h = _loop_info(out)
+        return (out.params, out.Sigma), (n.astype(dt), c.astype(dt), st.astype(dt), h)
+
+    def tangent_solve(g, y):
+        # g = (J - I) linearised at theta*.  Wrapped in custom_linear_solve so that JAX treats
+        # the solve as linear in y (GMRES's stopping rule is not) and can transpose it: the
+        # transpose is the same solver applied to (J - I)^T -- the adjoint system.
+        return lax.custom_linear_solve(g, y, solve=solver.solve, transpose_solve=solver.solve)
+
+    theta, (n, c, st, h) = lax.custom_root(f, theta0, solve, tangent_solve, has_aux=True)
+    sg = lax.stop_gradient
+    return theta, (sg(n).astype(jnp.int32), sg(c) > 0, sg(st).astype(jnp.int32), sg(h))
+
+
+def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
+    """theta* by the while-loop engine, reverse-mode derivative by a hand-written custom_vjp."""
+    dyn, static = eqx.partition(prob, eqx.is_inexact_array)
+    solver = mode.solver
+
+    def F(theta, dyn_):
+        return eqx.combine(dyn_, static).fixed_point_map(theta)
+
+    @jax.custom_vjp
+    def fp(dyn_, theta0_):
+        out = run_problem(eqx.combine(dyn_, static), max_iter=max_iter, theta0=theta0_)
+        return (out.params, out.Sigma), _loop_info(out)
+
+    def fp_fwd(dyn_, theta0_):
+        theta, info = fp(dyn_, theta0_)
+        return (theta, info), (dyn_, theta, theta0_)
+
+    def fp_bwd(res, cts):
+        dyn_, theta, theta0_ = res
+        ct_theta, _ = cts
+        _, vjp_theta = jax.vjp(lambda th: F(th, dyn_), theta)
+
+        def A(u):  # (I - J^T) u
+            return _tsub(u, vjp_theta(u)[0])
+
+        u = solver.solve(A, ct_theta)
+        _, vjp_dyn = jax.vjp(lambda d: F(theta, d), dyn_)
+        g_dyn = vjp_dyn(u)[0]
+        return g_dyn, jax.tree_util.tree_map(jnp.zeros_like, theta0_)
+
+    fp.defvjp(fp_fwd, fp_bwd)
+    return fp(dyn, theta0)
+
+
+def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled):
+    """The engine's loop as a ``lax.scan`` of ``max_iter`` steps; frozen once converged/bad."""
+    dtype = prob.X.dtype
+    tol = prob.hyper["tol"]
+    s2 = prob.sigma2_init
+    warm = getattr(prob.nmodel, "warm_iters", 0)  # mirror the engine's loop body (em.run_problem)
+
+    def body(s: EMState, _):
+        T, st, E = prob.e_step((s.params, s.Sigma))
+        params, Sigma = prob.m_step((s.params, s.Sigma), T, st, s.it)
+        ok = jnp.isfinite(E) & _all_finite((params, Sigma))
+        conv = (jnp.abs(E - s.E_prev) <= tol * jnp.abs(E)) & (s.it > warm)
+        active = ~s.converged & ~s.bad
+        upd = active & ok
+        keep = lambda new, old: jnp.where(upd, new, old)  # noqa: E731
+        hist = jnp.where(active, jnp.where(ok, E, jnp.nan), s.history[s.it])
+        return EMState(
+            params=jax.tree_util.tree_map(keep, params, s.params),
+            Sigma=keep(Sigma, s.Sigma),
+            E_prev=keep(E, s.E_prev),
+            it=s.it + upd.astype(s.it.dtype),
+            converged=s.converged | (upd & conv),
+            bad=s.bad | (active & ~ok),
+            history=s.history.at[s.it].set(lax.stop_gradient(hist)),
+        ), None
+
+    if mode.remat:
+        body = jax.checkpoint(body)
+    zero = jnp.zeros((), dtype) * lax.stop_gradient(s2)
+    params0, Sigma0 = theta0
+    init = EMState(params=params0, Sigma=Sigma0, E_prev=zero + jnp.inf,
+                   it=jnp.zeros((), jnp.int32), converged=zero > 1.0, bad=zero > 1.0,
+                   history=jnp.zeros((max_iter,), dtype) * lax.stop_gradient(s2) + jnp.nan)
+    s, _ = lax.scan(body, init, None, length=max_iter)
+    status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
+    return (s.params, s.Sigma), (s.it, s.converged, status, lax.stop_gradient(s.history))
+
+
+def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta0=None) -> EMOutput:
+    """Run EM on a prepared problem with the chosen differentiation rule; returns an EMOutput.
+
+    The forward values are those of :func:`aniso_cpd_jax.em.run_problem` in every mode; only the
+    derivative differs.  The statistics and the objective are recomputed at theta* by ordinary
+    autodiff, so d(objective) includes the explicit dependence on the data.
+    """
+    mode = as_grad_mode(grad_mode)
+    if theta0 is None:
+        theta0 = prob.theta0()
+    if isinstance(mode, Unrolled):
+        theta, info = _unrolled(prob, theta0, max_iter, mode)
+    elif mode.rule == "jvp":
+        theta, info = _fixed_point_root(prob, theta0, max_iter, mode)
+    else:
+        theta, info = _fixed_point_vjp(prob, theta0, max_iter, mode)
+    n_iter, converged, status, history = info
+    params, Sigma = theta
+    T, st, E = prob.e_step(theta)
+    return EMOutput(params=params, aux=prob.aux, Sigma=Sigma, T=T, stats=st, objective=E,
+                    history=history, n_iter=n_iter, converged=converged, status=status,
+                    sigma2_init=prob.sigma2_init)
+
+
+def run_em_diff(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, *, max_iter: int,
+                order: str = "cpd", block: int | None = None, grad_mode="implicit") -> EMOutput:
+    """:func:`aniso_cpd_jax.em.run_em` with a differentiation rule (``grad_mode``)."""
+    prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
+                        block=block)
+    return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode)

@@ -1,0 +1,229 @@
+"""Statistical shape models (point distribution models) built by batched registration.
+
+Pipeline (:func:`build_shape_model`):
+
+1. **correspondence** -- register one template (M points) non-rigidly, with the anisotropic noise
+   model, to every shape in the batch (:func:`aniso_cpd_jax.register_batch`: padded, vmapped,
+   sharded over devices).  Point m of every shape is then the template's point m moved onto it
+   (``"moved"``: T(y_m), smooth and always defined) or its posterior-mean target on the shape
+   (``"posterior"``: (PX)_m / P1_m, on the data, noisier);
+2. **alignment** -- generalised Procrustes analysis (:func:`generalized_procrustes`): remove
+   translation, rotation and (optionally) scale, iterating alignment to the running mean;
+3. **PCA** of the aligned, corresponded shapes: mean shape, orthonormal modes and their variances.
+
+:class:`ShapeModel` projects a corresponded shape onto the modes (after aligning it to the
+mean) and reconstructs it in its own frame; :meth:`ShapeModel.fit` does registration, projection
+and reconstruction for a raw point set.  Everything is JAX (jit/vmap/grad-friendly).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .api import register
+from .batch import register_batch
+
+__all__ = ["procrustes", "generalized_procrustes", "ShapeModel", "build_shape_model", "pca",
+           "correspondences"]
+
+
+def procrustes(A: Float[Array, "M d"], B: Float[Array, "M d"], scale: bool = True):
+    """Similarity (or rigid) transform mapping A onto B in the least-squares sense (Umeyama).
+
+    Returns (s, R, t) with B ~ s A R^T + t, R a proper rotation (det +1).
+    """
+    ma, mb = A.mean(0), B.mean(0)
+    Ac, Bc = A - ma, B - mb
+    H = Ac.T @ Bc  # d x d
+    U, S, Vt = jnp.linalg.svd(H)
+    d = A.shape[1]
+    sgn = jnp.sign(jnp.linalg.det(U @ Vt))
+    D = jnp.ones((d,), A.dtype).at[-1].set(sgn)
+    R = (Vt.T * D[None, :]) @ U.T  # R maps a -> b:  b = R a
+    s = jnp.sum(S * D) / jnp.sum(Ac * Ac) if scale else jnp.ones((), A.dtype)
+    t = mb - s * ma @ R.T
+    return s, R, t
+
+
+def _apply(A, s, R, t):
+    return s * A @ R.T + t
+
+
+def generalized_procrustes(shapes: Float[Array, "S M d"], *, scale: bool = True, iters: int = 20,
+                           tol: float = 1e-10):
+    """Generalised Procrustes analysis of corresponded shapes.
+
+    Every shape is aligned (similarity with ``scale=True``, else rigid) to the running mean,
+    which is re-estimated and normalised to unit centroid size each round, until the mean moves
+    less than ``tol`` (relative) or ``iters`` rounds.  Returns (aligned (S, M, d), mean (M, d),
+    (s, R, t) per shape mapping the original shape onto the aligned one).
+    """
+    shapes = jnp.asarray(shapes)
+
+    def unit(m):
+        m = m - m.mean(0)
+        return m / jnp.sqrt(jnp.sum(m * m))
+
+    mean = unit(shapes[0])
+
+    def align_all(mean):
+        s, R, t = jax.vmap(lambda A: procrustes(A, mean, scale))(shapes)
+        aligned = jax.vmap(_apply)(shapes, s, R, t)
+        return aligned, (s, R, t)
+
+    def body(carry):
+        mean, _, k = carry
+        aligned, _ = align_all(mean)
+        new = aligned.mean(0)
+        # keep the mean's orientation fixed to the previous one, unit size
+        s, R, t = procrustes(new, mean, scale=False)
+        new = unit(_apply(new, s, R, t))
+        return new, jnp.linalg.norm(new - mean), k + 1
+
+    def cond(carry):
+        _, delta, k = carry
+        return (k < iters) & (delta > tol)
+
+    zero = jnp.zeros((), shapes.dtype) * shapes[0, 0, 0]
+    mean, _, _ = jax.lax.while_loop(cond, body, (mean, zero + jnp.inf, jnp.zeros((), jnp.int32)))
+    aligned, sRt = align_all(mean)
+    if not scale:  # rigid GPA: keep the shapes' size; the mean is then their average
+        mean = aligned.mean(0)
+    return aligned, mean, sRt
+
+
+def pca(aligned: Float[Array, "S M d"], n_modes: int | None = None):
+    """PCA of aligned shapes: (mean (M, d), modes (K, M, d) orthonormal, variances (K,), total)."""
+    S, M, d = aligned.shape
+    flat = aligned.reshape(S, M * d)
+    mean = flat.mean(0)
+    Z = flat - mean
+    _, sv, Vt = jnp.linalg.svd(Z, full_matrices=False)
+    var = sv**2 / max(S - 1, 1)
+    K = min(S - 1, M * d) if n_modes is None else int(n_modes)
+    return mean.reshape(M, d), Vt[:K].reshape(K, M, d), var[:K], jnp.sum(var)
+
+
+class ShapeModel(eqx.Module):
+    """A point distribution model: shape ~ mean + sum_k b_k modes_k (aligned frame).
+
+    Attributes:
+      mean: (M, d) mean shape (aligned frame: centred, unit centroid size with ``scale=True``).
+      modes: (K, M, d) orthonormal modes of variation (as flattened (M d) vectors).
+      variances: (K,) variance of the training shapes along each mode (descending).
+      total_variance: total variance of the training shapes (all modes).
+      template: (M, d) the template registered to every shape (its points define the order).
+      scores: (S, K) coefficients of the training shapes.
+      aligned: (S, M, d) the aligned training shapes.
+    """
+
+    mean: Float[Array, "M d"]
+    modes: Float[Array, "K M d"]
+    variances: Float[Array, " K"]
+    total_variance: Array
+    template: Float[Array, "M d"]
+    scores: Float[Array, "S K"]
+    aligned: Float[Array, "S M d"]
+    scale: bool = eqx.field(static=True, default=True)
+    register_options: Any = eqx.field(static=True, default=())
+
+    @property
+    def n_modes(self) -> int:
+        return self.modes.shape[0]
+
+    @property
+    def explained_variance_ratio(self):
+        """Fraction of the total variance along each mode."""
+        return self.variances / self.total_variance
+
+    def align(self, shape: Float[Array, "M d"]):
+        """(aligned shape, (s, R, t)) mapping a corresponded shape onto the mean's frame."""
+        s, R, t = procrustes(shape, self.mean, self.scale)
+        return _apply(shape, s, R, t), (s, R, t)
+
+    def project(self, shape: Float[Array, "M d"], n_modes: int | None = None):
+        """Mode coefficients b (n_modes,) of a corresponded (M, d) shape (aligned first)."""
+        K = self.n_modes if n_modes is None else int(n_modes)
+        a, _ = self.align(shape)
+        return jnp.einsum("kmd,md->k", self.modes[:K], a - self.mean)
+
+    def reconstruct(self, b, sRt=None):
+        """mean + sum_k b_k modes_k (aligned frame), or mapped to a shape's frame with ``sRt``
+        (the alignment returned by :meth:`align`)."""
+        b = jnp.asarray(b)
+        K = b.shape[0]
+        A = self.mean + jnp.einsum("k,kmd->md", b, self.modes[:K])
+        if sRt is None:
+            return A
+        s, R, t = sRt
+        return ((A - t) @ R) / s  # inverse of a -> s a R^T + t
+
+    def approximate(self, shape: Float[Array, "M d"], n_modes: int | None = None):
+        """Best n_modes-mode approximation of a corresponded shape, in the shape's own frame."""
+        b = self.project(shape, n_modes)
+        _, sRt = self.align(shape)
+        return self.reconstruct(b, sRt)
+
+    def correspond(self, X: Float[Array, "N d"], **options):
+        """Register the template to a raw point set X (the model's own options, overridable);
+        returns the (M, d) corresponded shape (template points moved onto X)."""
+        opts = dict(self.register_options)
+        how = opts.pop("correspondence", "moved")
+        opts.update(options)
+        return correspondences(register(X, self.template, **opts), how)
+
+    def fit(self, X: Float[Array, "N d"], n_modes: int | None = None, **options):
+        """Register, project and reconstruct a raw point set: (coefficients, reconstruction in
+        X's frame, corresponded shape)."""
+        C = self.correspond(X, **options)
+        b = self.project(C, n_modes)
+        return b, self.approximate(C, n_modes), C
+
+
+def correspondences(res, how: str = "moved"):
+    """Corresponded points from a registration result: ``"moved"`` (T(Y)) or ``"posterior"``
+    ((PX)_m / P1_m; rows without posterior mass fall back to T(y_m))."""
+    if how == "moved":
+        return res.moved
+    if how == "posterior":
+        c = res.correspondences()
+        return jnp.where(jnp.isfinite(c), c, res.moved)
+    raise ValueError(f"correspondence: must be 'moved' or 'posterior', got {how!r}")
+
+
+def build_shape_model(shapes, template, *, n_modes: int | None = None, correspondence: str = "moved",
+                      scale: bool = True, procrustes_iters: int = 20, transform: str = "nonrigid",
+                      noise: str = "anisotropic", **options):
+    """Build a :class:`ShapeModel` from raw point sets by registering ``template`` to each.
+
+    Args:
+      shapes: list of (N_i, d) point sets (ragged is fine) or a (S, N, d) array.
+      template: (M, d) template; the model's points are the template's, in its order.
+      n_modes: modes kept (default: all, S - 1).
+      correspondence: ``"moved"`` (T(y_m), default) or ``"posterior"`` ((PX)_m / P1_m).
+      scale: similarity (True) or rigid (False) generalised Procrustes alignment.
+      transform, noise, **options: passed to :func:`aniso_cpd_jax.register_batch` (beta, lam, w,
+        max_iter, low_rank, ...).
+
+    Returns:
+      (model, batch_result): the :class:`ShapeModel` and the :class:`BatchResult` of the
+      registrations (check ``batch_result.converged``).
+    """
+    template = jnp.asarray(template)
+    br = register_batch(shapes, template, transform=transform, noise=noise, **options)
+    C = jax.vmap(lambda r: correspondences(r, correspondence))(br.result)
+    aligned, _, _ = generalized_procrustes(C, scale=scale, iters=procrustes_iters)
+    mean, modes, var, total = pca(aligned, n_modes)
+    scores = jnp.einsum("kmd,smd->sk", modes, aligned - mean)
+    reg_opts = dict(options, transform=transform, noise=noise, correspondence=correspondence)
+    reg_opts.pop("shard", None)
+    reg_opts.pop("devices", None)
+    model = ShapeModel(mean=mean, modes=modes, variances=var, total_variance=total,
+                       template=template, scores=scores, aligned=aligned, scale=scale,
+                       register_options=tuple(sorted(reg_opts.items())))
+    return model, br
