@@ -12,15 +12,18 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .diff import as_grad_mode, run_em_diff
 from .em import run_em
-from .noise import NOISE_MODELS
+from .noise import NOISE_MODELS, WarmUp
 from .transforms import make_transform
 
 __all__ = ["register", "RegistrationResult", "TRANSFORMS", "NOISES", "ORDERS"]
 
-TRANSFORMS = ("nonrigid",)
+TRANSFORMS = ("nonrigid", "rigid", "affine")
 NOISES = tuple(NOISE_MODELS)
 ORDERS = ("cpd", "paper")
+#: default isotropic warm-up (iterations) for transform="rigid" with a non-isotropic noise model
+ISO_ITERS_RIGID = 20
 
 
 class Frame(eqx.Module):
@@ -47,6 +50,8 @@ class RegistrationResult(eqx.Module):
       P1: (M,) posterior mass of each model point at the returned parameters.
       Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
       params: the transform's own parameters (normalised frame), e.g. ``params.W`` for nonrigid.
+      R, s, t: (rigid) rotation (det +1), scale and translation in the original frames:
+        ``moved = s * Y @ R.T + t``.  B, t: (affine) ``moved = Y @ B.T + t``.
     """
 
     moved: Float[Array, "M d"]
@@ -69,6 +74,33 @@ class RegistrationResult(eqx.Module):
         """Eigen-decomposition of ``cov``: (standard deviations ascending, axes as columns)."""
         lam, U = jnp.linalg.eigh(self.cov)
         return jnp.sqrt(jnp.maximum(lam, 0.0)), U
+
+    def _parameter(self, name):
+        p = self.tmodel.parameters(self.fitted, self.frame)
+        if name not in p:
+            raise AttributeError(f"{name}: the {self.tmodel.name!r} transform has no parameter "
+                                 f"{name!r} (it has {sorted(p) or 'none'})")
+        return p[name]
+
+    @property
+    def R(self) -> Float[Array, "d d"]:
+        """Rigid: rotation matrix (det +1), T(y) = s R y + t."""
+        return self._parameter("R")
+
+    @property
+    def s(self) -> Array:
+        """Rigid: scale factor in the original frames (1 with ``scale=False``)."""
+        return self._parameter("s")
+
+    @property
+    def t(self) -> Float[Array, " d"]:
+        """Rigid / affine: translation in X's frame."""
+        return self._parameter("t")
+
+    @property
+    def B(self) -> Float[Array, "d d"]:
+        """Affine: linear part, T(y) = B y + t."""
+        return self._parameter("B")
 
     def correspondences(self) -> Float[Array, "M d"]:
         """Posterior-mean target of each model point, (PX)_m / P1_m, in X's frame.
@@ -157,6 +189,21 @@ def _check_options(transform, noise, max_iter, low_rank, order, block, M):
         raise ValueError(f"block: must be None or a positive integer, got {block!r}")
 
 
+def _rigid_options(transform, noise, scale, iso_iters, max_iter):
+    """Validate ``scale`` / ``iso_iters``; resolve the default warm-up length (static ints)."""
+    if not isinstance(scale, (bool, np.bool_)):
+        raise ValueError(f"scale: must be True or False, got {scale!r}")
+    if not scale and transform != "rigid":
+        raise ValueError("scale: scale=False only applies to transform='rigid'")
+    if iso_iters is None:
+        # anisotropy from iteration 0 shrinks the rigid basin (DESIGN §6): start isotropic
+        iso_iters = min(ISO_ITERS_RIGID, max_iter // 2) if (transform == "rigid"
+                                                               and noise != "isotropic") else 0
+    if isinstance(iso_iters, bool) or not isinstance(iso_iters, numbers.Integral) or iso_iters < 0:
+        raise ValueError(f"iso_iters: must be None or a non-negative integer, got {iso_iters!r}")
+    return bool(scale), (0 if noise == "isotropic" else int(iso_iters))
+
+
 # --------------------------------------------------------------------------------------------
 # the jitted core
 # --------------------------------------------------------------------------------------------
@@ -183,17 +230,21 @@ def _normalize_frame(X, Y, x_weights, y_weights, normalize: bool) -> Frame:
 
 
 @partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
-                                   "order", "block"))
+                                   "order", "block", "grad_mode", "scale", "iso_iters"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, noise, max_iter,
-                   normalize, low_rank, order, block):
+                   normalize, low_rank, order, block, grad_mode="implicit", scale=True,
+                   iso_iters=0):
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
-    tmodel = make_transform(transform, low_rank=low_rank)
+    tmodel = make_transform(transform, low_rank=low_rank, scale=scale)
     nmodel = NOISE_MODELS[noise]
-    hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol}
-    out = run_em(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper, max_iter=max_iter,
-                 order=order, block=block)
+    if iso_iters:
+        nmodel = WarmUp(main=nmodel, warm_iters=iso_iters)
+    hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
+             "scale_ratio": frame.y_scale / frame.x_scale}  # s of a scale-free rigid motion
+    out = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper, max_iter=max_iter,
+                      order=order, block=block, grad_mode=grad_mode)
     fitted = tmodel.export(out.params, out.aux, Yn, hyper)
     return RegistrationResult(
         moved=out.T * frame.x_scale + frame.x_mean,
@@ -237,13 +288,17 @@ def register(
     block: int | None = None,
     x_weights: Float[Array, " N"] | None = None,
     y_weights: Float[Array, " M"] | None = None,
+    grad_mode="implicit",
+    scale: bool = True,
+    iso_iters: int | None = None,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
     Args:
       X: (N, d) fixed / observed points.
       Y: (M, d) moving / model points (the GMM centroids).
-      transform: ``"nonrigid"`` (Gaussian-kernel displacement field T = Y + G W).
+      transform: ``"nonrigid"`` (Gaussian-kernel displacement field T = Y + G W), ``"rigid"``
+        (T = s R Y + t, R a rotation) or ``"affine"`` (T = B Y + t).
       noise: ``"isotropic"`` (CPD's sigma^2 I), ``"diagonal"`` or ``"anisotropic"`` (full Sigma,
         Min et al. 2019).
       beta: width of the Gaussian kernel (normalised frame when ``normalize``).
@@ -258,6 +313,15 @@ def register(
       block: X points per streamed E-step block; None chooses from the problem size.
       x_weights, y_weights: optional non-negative per-point weights (0 removes a point exactly;
         used for padding ragged batches).
+      grad_mode: how ``jax.grad`` / ``jax.jvp`` differentiate the result (static):
+        ``"implicit"`` (default; implicit function theorem at the EM fixed point, matrix-free
+        GMRES adjoint) or ``"unrolled"`` (``lax.scan`` over ``max_iter`` iterations: the gradient
+        of exactly the iterations run).  See :mod:`aniso_cpd_jax.diff`.
+      scale: rigid only: estimate the scale s (default, as CPD) or keep s = 1.
+      iso_iters: update Sigma isotropically for the first ``iso_iters`` iterations, then with
+        ``noise``'s model (static).  None: ``min(20, max_iter // 2)`` for ``transform="rigid"``
+        with a non-isotropic noise model (anisotropy from iteration 0 shrinks the rigid basin),
+        else 0.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -269,6 +333,7 @@ def register(
     if X.shape[1] != Y.shape[1]:
         raise ValueError(f"X and Y: dimension mismatch, X has d={X.shape[1]} and Y has d={Y.shape[1]}")
     _check_options(transform, noise, max_iter, low_rank, order, block, Y.shape[0])
+    scale, iso_iters = _rigid_options(transform, noise, scale, iso_iters, max_iter)
     _check_scalar("beta", beta, lo=0.0)
     _check_scalar("lam", lam, lo=0.0)
     _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)
@@ -282,7 +347,8 @@ def register(
     return _register_impl(X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
                           transform=transform, noise=noise, max_iter=int(max_iter),
                           normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
-                          order=order, block=None if block is None else int(block))
+                          order=order, block=None if block is None else int(block),
+                          grad_mode=as_grad_mode(grad_mode), scale=scale, iso_iters=iso_iters)
 
 
 def _check_weights(name, wts, n, dt):

@@ -10,6 +10,11 @@ A registration is (noise model) x (transform model) run by this engine.  One ite
    never increases;
 3. convergence: |E_k - E_{k-1}| <= tol |E_k| (CPD MATLAB's relative test).
 
+The loop passes the iteration count to the noise model's ``update_at`` (generic hook: a plain
+model ignores it; :class:`~aniso_cpd_jax.noise.WarmUp` updates Sigma isotropically for its first
+``warm_iters`` iterations), and convergence is not declared before iteration ``warm_iters + 1``.
+``fixed_point_map`` (no iteration count) always uses the final noise model.
+
 Numerics inside jit: Sigma's eigenvalues are floored at a fixed fraction of sigma_0^2, the E-step
 is log-sum-exp, and an iteration whose result is not finite is rejected (the loop stops with
 ``status = STATUS_NONFINITE`` and returns the last finite state), so a run never silently
@@ -116,15 +121,16 @@ class EMProblem(NamedTuple):
                    self.block)
         return T, st, st.nll + self.tmodel.penalty(params, self.aux, self.hyper)
 
-    def m_step(self, theta, T, st):
+    def m_step(self, theta, T, st, it=None):
+        """The M-steps of one iteration; ``it`` (iteration count, or None) goes to the noise model."""
         params, Sigma = theta
         tm, nm, h = self.tmodel, self.nmodel, self.hyper
         if self.order == "cpd":
             params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
             T = tm.apply(params, self.aux, self.Y)
-            Sigma = nm.update(scatter(self.X, T, st), st.Np, self.floor)
+            Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, it)
         else:  # "paper"
-            Sigma = nm.update(scatter(self.X, T, st), st.Np, self.floor)
+            Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, it)
             params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
         return params, Sigma
 
@@ -166,9 +172,10 @@ def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
 
     def body(s: EMState):
         T, st, E = prob.e_step((s.params, s.Sigma))
-        params, Sigma = prob.m_step((s.params, s.Sigma), T, st)
+        params, Sigma = prob.m_step((s.params, s.Sigma), T, st, s.it)
         ok = jnp.isfinite(E) & _all_finite((params, Sigma))
-        conv = jnp.abs(E - s.E_prev) <= tol * jnp.abs(E)
+        # not converged before the final noise model has acted (warm-up)
+        conv = (jnp.abs(E - s.E_prev) <= tol * jnp.abs(E)) & (s.it > prob.nmodel.warm_iters)
         keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
         return EMState(
             params=jax.tree_util.tree_map(keep, params, s.params),

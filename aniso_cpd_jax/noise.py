@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -20,6 +21,7 @@ __all__ = [
     "Isotropic",
     "Diagonal",
     "Anisotropic",
+    "WarmUp",
     "NOISE_MODELS",
     "initial_sigma2",
     "relative_floor",
@@ -58,6 +60,8 @@ class NoiseModel:
     name: str = "base"
     #: True when every principal axis has the same variance (one shift in the M-W step)
     shared_shift: bool = False
+    #: iterations of a warm-up phase (see :class:`WarmUp`); 0 for a plain model
+    warm_iters: int = 0
 
     def init(self, X, Y, x_weights, y_weights) -> tuple[Float[Array, "d d"], Float[Array, ""]]:
         """Initial Sigma_0 = sigma_0^2 I (DESIGN §6: the isotropic start is the better default)."""
@@ -71,6 +75,10 @@ class NoiseModel:
     def eig(self, Sigma: Float[Array, "d d"]) -> tuple[Float[Array, " d"], Float[Array, "d d"]]:
         """Sigma = U diag(lam) U^T."""
         raise NotImplementedError
+
+    def update_at(self, S, Np, floor, it=None):
+        """The update the engine calls at iteration ``it`` (None: at the fixed point)."""
+        return self.update(S, Np, floor)
 
 
 @dataclass(frozen=True)
@@ -123,8 +131,72 @@ class Anisotropic(NoiseModel):
         return 0.5 * (Sig + Sig.T)
 
     def eig(self, Sigma):
-        lam, U = jnp.linalg.eigh(0.5 * (Sigma + Sigma.T))
+        lam, U = eigh_split(0.5 * (Sigma + Sigma.T))
         return lam, U
+
+
+@jax.custom_jvp
+def eigh_split(A):
+    """``jnp.linalg.eigh`` whose derivative is finite at repeated eigenvalues.
+
+    The eigenvector derivative has terms (u_i^T dA u_j) / (lam_j - lam_i); where lam_i = lam_j
+    exactly (e.g. the isotropic start Sigma_0 = sigma_0^2 I) ``eigh``'s own rule gives 0 * inf = NaN.
+    Here those pairs get 0, which is exact for every quantity invariant to the choice of basis
+    inside the repeated eigenspace when dA does not split it (an isotropic dA) -- what the M-W step
+    sees when differentiated through the first EM iteration.  Used only for the M-W step's
+    eigenbasis (``Anisotropic.eig``); the derivative elsewhere is eigh's own.
+    """
+    lam, U = jnp.linalg.eigh(A)
+    return lam, U
+
+
+@eigh_split.defjvp
+def _eigh_split_jvp(primals, tangents):
+    (A,), (dA,) = primals, tangents
+    lam, U = jnp.linalg.eigh(A)
+    dA = 0.5 * (dA + dA.T)
+    Ad = U.T @ dA @ U
+    gap = lam[None, :] - lam[:, None]
+    tiny = 64 * jnp.finfo(A.dtype).eps * jnp.max(jnp.abs(lam))
+    F = jnp.where(jnp.abs(gap) > tiny, 1.0 / jnp.where(jnp.abs(gap) > tiny, gap, 1.0), 0.0)
+    return (lam, U), (jnp.diag(Ad), U @ (F * Ad))
+
+
+@dataclass(frozen=True)
+class WarmUp(NoiseModel):
+    """``warm`` (default isotropic) for the first ``warm_iters`` iterations, then ``main``.
+
+    The objective is the same function of (transform, Sigma) in both phases (a constrained Sigma
+    is a feasible full one) and each phase's update is an exact constrained M-Cov step, so EM
+    stays monotone across the switch.  Everything but ``update_at`` is ``main``'s: the transform
+    M-step sees ``main`` (its anisotropic solvers handle an isotropic Sigma exactly), and the
+    fixed point (``update``, ``eig``) is the main model's.  Used by ``register(iso_iters=...)``:
+    anisotropy from iteration 0 shrinks the rigid basin of convergence (DESIGN §6).
+    """
+
+    main: NoiseModel = None
+    warm: NoiseModel = None
+
+    def __post_init__(self):
+        warm = Isotropic() if self.warm is None else self.warm
+        object.__setattr__(self, "warm", warm)
+        object.__setattr__(self, "name", self.main.name)
+        object.__setattr__(self, "shared_shift", self.main.shared_shift)
+
+    def init(self, X, Y, x_weights, y_weights):
+        return self.main.init(X, Y, x_weights, y_weights)
+
+    def update(self, S, Np, floor):
+        return self.main.update(S, Np, floor)
+
+    def eig(self, Sigma):
+        return self.main.eig(Sigma)
+
+    def update_at(self, S, Np, floor, it=None):
+        Sigma = self.main.update(S, Np, floor)
+        if it is None or self.warm_iters == 0:
+            return Sigma
+        return jnp.where(it < self.warm_iters, self.warm.update(S, Np, floor), Sigma)
 
 
 NOISE_MODELS = {

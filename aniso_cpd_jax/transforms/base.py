@@ -11,7 +11,9 @@ pure methods on pytrees.  The engine never looks inside ``params`` or ``aux``:
 * ``update(params, aux, Y, X, stats, Sigma, noise, hyper) -> params``: the M-step for the
   transform at fixed Sigma; it may use only the E-step statistics (P1, Pt1, PX, Np), X and Y;
 * ``export(params, aux, Y, hyper) -> fitted``: what ``apply_new`` needs for new points;
-* ``apply_new(fitted, Z) -> T(Z)``: apply the fitted transform to new points (normalised frame).
+* ``apply_new(fitted, Z) -> T(Z)``: apply the fitted transform to new points (normalised frame);
+* ``parameters(fitted, frame) -> dict``: named parameters mapped to the original frames (e.g.
+  ``R, s, t`` for rigid, ``B, t`` for affine); empty where a transform has none to expose.
 """
 
 from __future__ import annotations
@@ -46,3 +48,6 @@ class TransformModel:
 
     def apply_new(self, fitted, Z):
         raise NotImplementedError
+
+    def parameters(self, fitted, frame) -> dict:
+        return {}

@@ -1,0 +1,250 @@
+"""Rigid (similarity) transform: T = s R Y + t, R in SO(d), s > 0 (DESIGN §6).
+
+Row convention: row m of T is s R y_m + t.  (pycpd writes TY = s Y R_p + t with R_p = R^T.)
+
+M-step at fixed posteriors and fixed Sigma (Omega = Sigma^-1).  With the weighted means
+mu_x = X^T Pt1 / Np, mu_y = Y^T P1 / Np and the centred moments
+
+    A   = sum_mn p_mn (x_n - mu_x)(y_m - mu_y)^T      (d x d),
+    Syy = sum_m P1_m (y_m - mu_y)(y_m - mu_y)^T      (d x d),
+
+the surrogate reduces to  Q = 1/2 tr(Omega Sxx) + q(R, s),  q = -s a(R) + 1/2 s^2 b(R),
+a = tr(R^T Omega A), b = tr(R^T Omega R Syy), and t = mu_x - s R mu_y for any Omega.
+
+* Isotropic Sigma (the noise model's ``shared_shift``): b does not depend on R, so R is CPD's
+  closed-form Procrustes solution R = U diag(1, .., det(U V^T)) V^T of A = U S V^T (det R = +1,
+  never a reflection) and s = tr(A^T R) / tr(Syy).
+* Anisotropic Sigma: no closed form for R.  s(R) = max(a/b, 0) is closed form, so R minimises the
+  reduced function q(R, s(R)) on SO(d).  Warm-started from the previous R (or the Procrustes
+  solutions of A and Omega A, whichever is best), a fixed number of inner iterations each proposes
+
+  - a majorise-minimise step: since Syy (x) Omega <= lam_max(Omega) Syy (x) I and tr(R^T R Syy)
+    is constant on SO(d), q(., s) is majorised by a function linear in R whose minimiser is the
+    Procrustes solution of  s Omega A + s^2 (lam_max I - Omega) R Syy  (never increases q);
+  - a Riemannian Newton step on SO(d): R cay(K(w)) with the Cayley retraction (second order, so
+    the Hessian of w -> q(R cay(K(w))) at 0 is the Riemannian Hessian), the Hessian made positive
+    definite by taking absolute eigenvalues;
+
+  and keeps the best of {current, MM, Newton}: q never increases across the inner iterations, so
+  the M-step (and EM) stays monotone.  The loop has a static trip count (``lax.fori_loop``),
+  so the step is jittable, vmappable and reverse-differentiable.
+
+``scale=False`` fixes s to ``hyper["scale_ratio"]`` (y_scale / x_scale: 1 in the original frames
+when ``register`` normalises X and Y separately; 1 when it does not).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .base import TransformModel
+
+__all__ = ["Rigid", "RigidParams", "procrustes", "rigid_moments", "rigid_rotation_step",
+           "cayley"]
+
+
+class RigidParams(NamedTuple):
+    R: jax.Array  # (d, d) rotation, det +1
+    s: jax.Array  # () scale
+    t: jax.Array  # (d,) translation
+
+
+def procrustes(A):
+    """argmax_{R in SO(d)} tr(R^T A): U diag(1, .., 1, det(U V^T)) V^T (never a reflection)."""
+    U, _, Vt = jnp.linalg.svd(A)
+    d = A.shape[-1]
+    c = jnp.sign(jnp.linalg.det(U @ Vt))
+    c = jnp.where(c == 0, 1.0, c)
+    D = jnp.ones((d,), A.dtype).at[d - 1].set(c)
+    return (U * D[None, :]) @ Vt
+
+
+def _skew_basis(d):
+    iu = np.triu_indices(d, 1)
+    k = len(iu[0])
+    E = np.zeros((k, d, d))
+    E[np.arange(k), iu[0], iu[1]] = 1.0
+    E[np.arange(k), iu[1], iu[0]] = -1.0
+    return E
+
+
+def skew(w, d):
+    """The skew-symmetric d x d matrix whose strict upper triangle (row-major) is w."""
+    return jnp.tensordot(w, jnp.asarray(_skew_basis(d), w.dtype), 1)
+
+
+def cayley(K):
+    """Cayley retraction (I - K/2)^-1 (I + K/2): skew K -> SO(d) (det +1 for every K)."""
+    d = K.shape[0]
+    eye = jnp.eye(d, dtype=K.dtype)
+    return jnp.linalg.solve(eye - 0.5 * K, eye + 0.5 * K)
+
+
+def rigid_moments(X, Y, stats):
+    """(mu_x, mu_y, A, Syy, Sxx) of the rigid / affine M-step, evaluated on centred data."""
+    Np = stats.Np
+    mux = (stats.Pt1 @ X) / Np
+    muy = (stats.P1 @ Y) / Np
+    Yh = Y - muy
+    Xh = X - mux
+    PXc = stats.PX - stats.P1[:, None] * mux[None, :]
+    A = PXc.T @ Yh
+    Syy = Yh.T @ (stats.P1[:, None] * Yh)
+    Sxx = Xh.T @ (stats.Pt1[:, None] * Xh)
+    return mux, muy, A, 0.5 * (Syy + Syy.T), 0.5 * (Sxx + Sxx.T)
+
+
+def _ab(R, Om, A, Syy):
+    """a = tr(R^T Omega A), b = tr(R^T Omega R Syy)."""
+    return jnp.sum(R * (Om @ A)), jnp.sum((Om @ R) * (R @ Syy))
+
+
+def _s_of(a, b, scale, s_fixed):
+    if not scale:
+        return s_fixed + jnp.zeros_like(a)
+    bpos = b > 0
+    return jnp.where(bpos, jnp.maximum(a, 0.0) / jnp.where(bpos, b, 1.0), 0.0)
+
+
+def _q_of(a, b, scale, s_fixed):
+    """q(R, s(R)) = -s a + s^2 b / 2 (s = s(R) with ``scale``, else s_fixed)."""
+    s = _s_of(a, b, scale, s_fixed)
+    return -s * a + 0.5 * s * s * b
+
+
+def _dq(R, dR, Om, A, Syy, scale, s_fixed):
+    """q(R + dR) - q(R), evaluated from dR without cancellation (accurate for tiny steps)."""
+    a, b = _ab(R, Om, A, Syy)
+    da = jnp.sum(dR * (Om @ A))
+    db = 2.0 * jnp.sum(dR * (Om @ R @ Syy)) + jnp.sum((Om @ dR) * (dR @ Syy))
+    if not scale:
+        return -s_fixed * da + 0.5 * s_fixed * s_fixed * db
+    a1, b1 = a + da, b + db
+    both = (a > 0) & (a1 > 0) & (b > 0) & (b1 > 0)
+    # -1/2 [a1^2/b1 - a^2/b] = -1/2 (2 a b da + b da^2 - a^2 db) / (b b1)
+    exact = -0.5 * (2.0 * a * b * da + b * da * da - a * a * db) / jnp.where(both, b * b1, 1.0)
+    return jnp.where(both, exact, _q_of(a1, b1, scale, s_fixed) - _q_of(a, b, scale, s_fixed))
+
+
+def rigid_rotation_step(R0, Om, A, Syy, *, scale: bool, s_fixed, n_inner: int = 8):
+    """Minimise q(R, s) over R in SO(d) (and s when ``scale``) for a general SPD Omega.
+
+    Returns (R, s, trace) where trace (n_inner + 1,) holds q(R, s(R)) after the start-point
+    selection and after each inner iteration.  A candidate is accepted only if it does not
+    increase q, judged by q(R + dR) - q(R) evaluated from dR (no cancellation), so the trace is
+    non-increasing and Newton steps keep being accepted down to a gradient at rounding level.
+    """
+    d = A.shape[0]
+    k = d * (d - 1) // 2
+    Om = 0.5 * (Om + Om.T)
+    lam_max = jnp.linalg.eigvalsh(Om)[-1]
+    eye = jnp.eye(d, dtype=A.dtype)
+    qR = lambda R: _q_of(*_ab(R, Om, A, Syy), scale, s_fixed)  # noqa: E731
+
+    def best(R, steps):
+        """The best of R and R + dR for dR in steps (ties -> R)."""
+        dqs = jnp.stack([jnp.zeros((), A.dtype)] + [_dq(R, dR, Om, A, Syy, scale, s_fixed)
+                                                     for dR in steps])
+        dqs = jnp.where(jnp.isfinite(dqs), dqs, jnp.inf)
+        i = jnp.argmin(dqs)
+        dR = jnp.stack([jnp.zeros_like(R)] + list(steps))[i]
+        return R + dR, dqs[i]
+
+    R, _ = best(R0, [procrustes(A) - R0, procrustes(Om @ A) - R0])
+    q = qR(R)
+    trace = jnp.zeros((n_inner + 1,), A.dtype) + q
+    if k == 0:
+        return R, _s_of(*_ab(R, Om, A, Syy), scale, s_fixed), trace
+
+    def body(i, carry):
+        R, q, trace = carry
+        s = _s_of(*_ab(R, Om, A, Syy), scale, s_fixed)
+        # majorise-minimise step
+        R_mm = procrustes(s * (Om @ A) + s * s * ((lam_max * eye - Om) @ R @ Syy))
+        # Riemannian Newton step in the body frame.  Gradient and Hessian at w = 0 are those of
+        # any second-order retraction, so take them from R (I + K + K^2/2) (cheap to
+        # differentiate); the step itself uses the Cayley retraction, R cay(K) - R =
+        # R (I - K/2)^-1 K.
+        def phi(w):
+            K = skew(w, d)
+            return qR(R @ (eye + K + 0.5 * (K @ K)))
+
+        w0 = jnp.zeros((k,), A.dtype)
+        g = jax.jacfwd(phi)(w0)
+        H = jax.jacfwd(jax.jacfwd(phi))(w0)
+        h, V = jnp.linalg.eigh(0.5 * (H + H.T))
+        ha = jnp.abs(h)
+        ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(A.dtype).tiny)
+        K = skew(-V @ ((V.T @ g) / ha), d)
+        dR_nt = R @ jnp.linalg.solve(eye - 0.5 * K, K)
+        R, dq = best(R, [R_mm - R, dR_nt])
+        q = q + dq
+        return R, q, trace.at[i + 1].set(q)
+
+    R, q, trace = lax.fori_loop(0, n_inner, body, (R, q, trace))
+    # re-project onto SO(d) (removes the rounding drift of R + dR)
+    R = procrustes(R)
+    return R, _s_of(*_ab(R, Om, A, Syy), scale, s_fixed), trace
+
+
+@dataclass(frozen=True)
+class Rigid(TransformModel):
+    """T = s R Y + t.  ``scale``: estimate s (CPD's default) or keep it fixed."""
+
+    name: str = "rigid"
+    scale: bool = True
+    #: inner iterations of the anisotropic rotation solver (MM + Riemannian Newton)
+    n_inner: int = 8
+
+    def prepare(self, Y, y_weights, hyper):
+        return {"s_fixed": jnp.asarray(hyper.get("scale_ratio", 1.0), Y.dtype)}
+
+    def init(self, Y, aux):
+        d = Y.shape[1]
+        s0 = jnp.ones((), Y.dtype) if self.scale else aux["s_fixed"] + jnp.zeros((), Y.dtype)
+        return RigidParams(R=jnp.eye(d, dtype=Y.dtype), s=s0, t=jnp.zeros((d,), Y.dtype))
+
+    def apply(self, params, aux, Y):
+        return params.s * (Y @ params.R.T) + params.t
+
+    def penalty(self, params, aux, hyper):
+        return jnp.zeros((), params.R.dtype)
+
+    def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        mux, muy, A, Syy, _ = rigid_moments(X, Y, stats)
+        if noise.shared_shift:  # Sigma = sigma^2 I: CPD's closed form
+            R = procrustes(A)
+            if self.scale:
+                tr = jnp.trace(Syy)
+                s = jnp.where(tr > 0, jnp.sum(A * R) / jnp.where(tr > 0, tr, 1.0), 1.0)
+            else:
+                s = aux["s_fixed"] + jnp.zeros_like(params.s)
+        else:
+            L = jnp.linalg.cholesky(0.5 * (Sigma + Sigma.T))
+            Li = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+            Om = Li.T @ Li
+            R, s, _ = rigid_rotation_step(params.R, Om, A, Syy, scale=self.scale,
+                                          s_fixed=aux["s_fixed"], n_inner=self.n_inner)
+        t = mux - s * (R @ muy)
+        return RigidParams(R=R, s=s, t=t)
+
+    def export(self, params, aux, Y, hyper):
+        return params
+
+    def apply_new(self, fitted, Z):
+        return fitted.s * (Z @ fitted.R.T) + fitted.t
+
+    def parameters(self, fitted, frame):
+        """R, s, t in the original frames: T(y) = s R y + t maps Y's frame to X's frame."""
+        ratio = frame.x_scale / frame.y_scale
+        s = fitted.s * ratio
+        R = fitted.R
+        t = (frame.x_scale[..., None] * fitted.t + frame.x_mean
+             - s[..., None] * jnp.einsum("...ij,...j->...i", R, frame.y_mean))
+        return {"R": R, "s": s, "t": t}
