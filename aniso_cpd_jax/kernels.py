@@ -1,11 +1,81 @@
-"""Gaussian (coherence) kernel and its low-rank eigen-approximation."""
+"""Gaussian (coherence) kernel, matrix-free kernel products and low-rank factorisations.
+
+Three ways to get a factor of the M x M kernel G (G_ij = exp(-|y_i - y_j|^2 / (2 beta^2))):
+
+* ``low_rank_eig(G, K)``: dense ``eigh`` of a formed G, top-K eigenpairs (exact; O(M^3), only for
+  moderate M);
+* ``pivoted_cholesky(Y, beta, rank, tol)``: greedy (diagonally pivoted) partial Cholesky
+  G ~= F F^T, computed column by column from the points -- it never forms G (O(M r) kernel
+  evaluations and O(M r^2) flops for rank r).  It stops when the largest diagonal entry of the
+  PSD residual G - F F^T falls below ``tol``; since ||G - F F^T||_2 <= trace(G - F F^T) <= M * tol
+  that is an exact, checkable error bound.  The Gaussian kernel's spectrum decays very fast
+  (measured at M = 2000, beta = 2 on a unit-scale 3-D shape: 129 eigenvalues above 1e-15 lambda_max),
+  so a small r resolves G to rounding level;
+* ``factor_eig(F, K)``: top-K eigenpairs of F F^T from a thin QR of F (O(M r^2)); with a pivoted
+  Cholesky factor of rank r > K this is the matrix-free low-rank eigen-solver (a Nystrom
+  approximation on greedily chosen landmarks, refined to the exact eigenpairs of F F^T).
+
+``kernel_matmul`` computes G(A, B) @ V in row blocks (memory O(block * L)), never the full kernel.
+"""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+from jax import lax
 from jaxtyping import Array, Float
 
-__all__ = ["gaussian_kernel", "sqdist", "low_rank_eig"]
+__all__ = ["gaussian_kernel", "sqdist", "low_rank_eig", "kernel_matmul", "pivoted_cholesky",
+           "factor_eig", "limit_lapack_threads"]
+
+_LAPACK_LIMITED = False
+
+
+def limit_lapack_threads(n: int = 1) -> bool:
+    """Run the LAPACK that jaxlib's CPU linear algebra calls (SciPy's bundled OpenBLAS) on n threads.
+
+    jaxlib's CPU ``cholesky`` / ``eigh`` / triangular solves call SciPy's OpenBLAS, whose own
+    thread pool competes with XLA's for the same cores.  Measured on the 2-core benchmark machine
+    under load: one non-rigid M-step at M = 2000 took 730 ms with OpenBLAS's default threading and
+    29 ms with one thread (a 512 x 512 Cholesky: 49 ms vs < 1 ms).  Called once (at trace time) by
+    the non-rigid transform; only SciPy's OpenBLAS is touched (NumPy's own BLAS is a separate
+    library and is left alone).  Set ``ACPD_LAPACK_THREADS=0`` to leave it alone too.  Returns
+    whether a limit was applied.
+    """
+    global _LAPACK_LIMITED
+    if _LAPACK_LIMITED:
+        return True
+    import ctypes
+    import os
+
+    env = os.environ.get("ACPD_LAPACK_THREADS")
+    if env is not None:
+        if int(env) <= 0:
+            _LAPACK_LIMITED = True
+            return False
+        n = int(env)
+    try:  # jaxlib takes its LAPACK from scipy.linalg.cython_lapack, loaded lazily: load it now
+        import scipy.linalg.cython_lapack  # noqa: F401
+    except ImportError:
+        pass
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = {ln.split()[-1] for ln in fh if "scipy.libs" in ln and "openblas" in ln}
+    except OSError:  # not Linux
+        libs = set()
+    done = False
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+            fn = getattr(lib, "scipy_openblas_set_num_threads", None) or getattr(
+                lib, "openblas_set_num_threads", None)
+            if fn is not None:
+                fn(ctypes.c_int(n))
+                done = True
+        except OSError:
+            pass
+    _LAPACK_LIMITED = True
+    return done
 
 
 def sqdist(A: Float[Array, "K d"], B: Float[Array, "L d"]) -> Float[Array, "K L"]:
@@ -28,3 +98,69 @@ def low_rank_eig(G: Float[Array, "M M"], K: int) -> tuple[Float[Array, "M K"], F
     lam = lam[::-1][:K]
     V = V[:, ::-1][:, :K]
     return V, jnp.maximum(lam, 0.0)
+
+
+def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float[Array, "L p"],
+                  block: int = 512) -> Float[Array, "K p"]:
+    """G(A, B) @ V computed in blocks of ``block`` rows of A (never the K x L kernel)."""
+    K, d = A.shape
+    block = int(max(1, min(block, K)))
+    nblk = -(-K // block)
+    pad = nblk * block - K
+    Ap = jnp.concatenate([A, jnp.broadcast_to(A[:1], (pad, d))], axis=0) if pad else A
+
+    def one(Ab):
+        return gaussian_kernel(Ab, B, beta) @ V
+
+    out = lax.map(jax.checkpoint(one), Ap.reshape(nblk, block, d))
+    return out.reshape(nblk * block, -1)[:K]
+
+
+def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
+    """Greedy pivoted partial Cholesky G ~= F F^T of the Gaussian kernel of Y, matrix-free.
+
+    Args:
+      Y: (M, d) points; beta: kernel width; rank: maximum rank r (static, the width of F);
+      tol: stop once the largest residual diagonal entry is <= tol (G_ii = 1, so tol is
+      relative to the diagonal); valid: optional (M,) bool, invalid (padded) points get zero rows.
+
+    Returns:
+      (F, err): F (M, rank) with trailing zero columns when it stopped early, and
+      err = max_i (G - F F^T)_ii >= 0 (an upper bound on ||G - F F^T||_2 / M).
+    """
+    M, d = Y.shape
+    dtype = Y.dtype
+    rank = int(min(rank, M))
+    v = jnp.ones((M,), dtype) if valid is None else valid.astype(dtype)
+    inv2b2 = 1.0 / (2.0 * beta * beta)
+    F0 = jnp.zeros((M, rank), dtype)
+    diag0 = v * 1.0
+
+    def cond(c):
+        j, F, dg = c
+        return (j < rank) & (jnp.max(dg) > tol)
+
+    def body(c):
+        j, F, dg = c
+        p = jnp.argmax(dg)
+        dp = dg[p]
+        yp = Y[p]
+        g = jnp.exp(-jnp.sum((Y - yp) ** 2, axis=1) * inv2b2) * v
+        g = g - F @ F[p]
+        col = g / jnp.sqrt(dp)
+        col = col.at[p].set(jnp.sqrt(dp))
+        F = lax.dynamic_update_slice_in_dim(F, col[:, None], j, axis=1)
+        dg = jnp.maximum(dg - col * col, 0.0).at[p].set(0.0)
+        return j + 1, F, dg
+
+    _, F, dg = lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), F0, diag0))
+    return F, jnp.max(dg)
+
+
+def factor_eig(F: Float[Array, "M r"], K: int) -> tuple[Float[Array, "M K"], Float[Array, " K"]]:
+    """Top-K eigenpairs of F F^T (F: M x r, r >= K) via a thin QR of F; O(M r^2)."""
+    Qf, R = jnp.linalg.qr(F, mode="reduced")
+    lam, V = jnp.linalg.eigh(R @ R.T)
+    lam = lam[::-1][:K]
+    V = V[:, ::-1][:, :K]
+    return Qf @ V, jnp.maximum(lam, 0.0)

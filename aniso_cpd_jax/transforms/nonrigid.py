@@ -10,21 +10,62 @@ factorisation serves all d columns (CPD itself).
 Low rank (``low_rank=K``): G ~ Q_K Lam_K Q_K^T, used consistently in T, in the penalty and in the
 solve, which is then the Woodbury identity in a symmetric, well-conditioned form
 w_j = (1/s_j) [b_j - D Q L^1/2 (s_j I + L^1/2 Q^T D Q L^1/2)^-1 L^1/2 Q^T b_j]  (O(M K^2 + d K^3)).
+
+Exact M-W solve: which method (measured, M = N = 2000, 3-D, float64, 2-core Xeon; see
+benchmarks/bench_mw.py and the README's speed section).  The d shifted systems cost, per EM
+iteration:
+
+* d dense Cholesky factorisations (the textbook method): 3 x one factorisation -- the anisotropic
+  iteration was ~3x the isotropic one;
+* one ``eigh`` of D^1/2 G D^1/2 reused for all shifts: ~10 factorisations (D changes every
+  iteration, so it cannot be amortised) -- slower;
+* one Cholesky at the smallest shift as preconditioner + CG for the others: 26-46 CG iterations
+  (shift ratio 4-25) of 2 triangular solves + 1 matvec each -- no faster than the Cholesky it
+  replaces;
+* **chosen**: a factor of the *fixed* kernel, G = F F^T + R, computed once per registration by a
+  matrix-free pivoted Cholesky and resolved to rounding level (max diag R <= 1e-14, so
+  ||R||_2 <= 1e-14 M, measured ||R||_2 / ||G||_2 ~ 3e-16 at rank ~150 of 2000), then the Woodbury
+  identity per iteration: (D G + s I)^-1 b = (1/s) [b - D F (s I + F^T D F)^-1 F^T b].  F^T D F
+  (O(M r^2)) is shared by all d shifts and the d r x r factorisations are negligible, so the
+  anisotropic M-step costs what the isotropic one does, and both are O(M r^2) instead of O(M^3).
+  Exactness: perturbing G by R moves W by ~ kappa ||R|| / ||G||, the same order as the rounding
+  error of the dense factorisation itself; isotropic results still equal pycpd to < 1e-8.  When
+  the kernel's spectrum does not decay within the rank cap (small beta relative to the shape) the
+  residual check fails and the solve falls back, inside jit (``lax.cond``), to the d Cholesky
+  factorisations.  Derivatives: a ``custom_jvp`` differentiates the exact linear system
+  (dW = A^-1 (dB - dA W)), so gradients do not see the truncation or the pivoting loop.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from ..kernels import gaussian_kernel, low_rank_eig
+from ..kernels import (factor_eig, gaussian_kernel, limit_lapack_threads, low_rank_eig,
+                       pivoted_cholesky)
 from .base import TransformModel
 
-__all__ = ["Nonrigid", "NonrigidParams", "NonrigidFitted"]
+__all__ = ["Nonrigid", "NonrigidParams", "NonrigidFitted", "EXACT_RANK_CAP", "EXACT_TOL",
+           "DENSE_EIG_MAX_M"]
+
+#: largest rank of the kernel factor F used by the exact solve (static width of F is
+#: min(EXACT_RANK_CAP, max(256, M // 8)): the per-iteration cost is O(M r^2) for F^T D F)
+EXACT_RANK_CAP = 512
+#: the factor must resolve G to this (max residual diagonal; G_ii = 1); else Cholesky fallback
+EXACT_TOL = 1e-14
+#: smallest M for which the factored exact solve is used (below, d Choleskys are cheap)
+FACTORED_MIN_M = 512
+#: low_rank=K uses a dense eigh of G up to this M, above it the matrix-free pivoted Cholesky
+DENSE_EIG_MAX_M = 2048
+
+
+def _exact_rank(M: int) -> int:
+    return int(min(EXACT_RANK_CAP, max(256, M // 8), M // 2))
 
 
 class NonrigidParams(NamedTuple):
@@ -45,12 +86,30 @@ class Nonrigid(TransformModel):
 
     # --- constants ---------------------------------------------------------------------------
     def prepare(self, Y, y_weights, hyper):
-        G = gaussian_kernel(Y, Y, hyper["beta"])
+        limit_lapack_threads()  # once per process, at trace time (see kernels.limit_lapack_threads)
+        M = Y.shape[0]
+        valid_b = y_weights > 0
+        beta = hyper["beta"]
+        if self.low_rank is not None and M > DENSE_EIG_MAX_M:
+            # matrix-free: never forms the M x M kernel.  Pivoted Cholesky to rank 2K (or until
+            # the residual is at rounding level), then the exact top-K eigenpairs of F F^T.
+            r = int(min(M, max(2 * self.low_rank, self.low_rank + 64)))
+            F, _ = pivoted_cholesky(jax.lax.stop_gradient(Y), jax.lax.stop_gradient(beta), r,
+                                    EXACT_TOL, valid=valid_b)
+            Q, lam = factor_eig(F, self.low_rank)
+            return {"Q": Q, "lam": lam}
+        G = gaussian_kernel(Y, Y, beta)
         # padded (weight-0) model points must not couple to the real ones
-        valid = (y_weights > 0).astype(G.dtype)
+        valid = valid_b.astype(G.dtype)
         G = G * valid[:, None] * valid[None, :]
         if self.low_rank is None:
-            return {"G": G}
+            if M < FACTORED_MIN_M:
+                return {"G": G}
+            # factor of the fixed kernel for the exact solve (not differentiated: the solve's
+            # custom_jvp differentiates the exact system through G)
+            F, err = pivoted_cholesky(jax.lax.stop_gradient(Y), jax.lax.stop_gradient(beta),
+                                      _exact_rank(M), EXACT_TOL, valid=valid_b)
+            return {"G": G, "F": F, "F_ok": err <= EXACT_TOL}
         Q, lam = low_rank_eig(G, self.low_rank)
         return {"Q": Q, "lam": lam}
 
@@ -74,7 +133,9 @@ class Nonrigid(TransformModel):
         lamS, U = noise.eig(Sigma)
         shifts = hyper["lam"] * lamS  # (d,)
         B = (stats.PX - P1[:, None] * Y) @ U  # b' = (PX - diag(P1) Y) U
-        if self.low_rank is None:
+        if self.low_rank is None and "F" in aux:
+            Wp = _solve_exact(aux["G"], aux["F"], aux["F_ok"], P1, B, shifts, noise.shared_shift)
+        elif self.low_rank is None:
             Wp = self._solve_full(aux["G"], P1, B, shifts, noise.shared_shift)
         else:
             Wp = self._solve_low_rank(aux["Q"], aux["lam"], P1, B, shifts)
@@ -92,11 +153,10 @@ class Nonrigid(TransformModel):
             c = cho_factor(K + shifts[0] * eye, lower=True)
             U = cho_solve(c, rhs)
         else:
-            def one(s, r):
-                c = cho_factor(K + s * eye, lower=True)
-                return cho_solve(c, r)
-
-            U = jax.vmap(one, in_axes=(0, 1), out_axes=1)(shifts, rhs)
+            # a Python loop over the d axes, not vmap: a vmapped (batched) cho_factor runs far
+            # slower on CPU than d separate LAPACK calls (measured 0.4 ms vs 200 ms at 128 x 128)
+            U = jnp.stack([cho_solve(cho_factor(K + shifts[j] * eye, lower=True), rhs[:, j])
+                           for j in range(rhs.shape[1])], axis=1)
         return sq[:, None] * U
 
     @staticmethod
@@ -108,12 +168,9 @@ class Nonrigid(TransformModel):
         eye = jnp.eye(K, dtype=Q.dtype)
         QtB = Qs.T @ B  # (K, d)
 
-        def one(s, qb, b):
-            c = cho_factor(C + s * eye, lower=True)
-            z = cho_solve(c, qb)
-            return (b - P1 * (Qs @ z)) / s
-
-        return jax.vmap(one, in_axes=(0, 1, 1), out_axes=1)(shifts, QtB, B)
+        Z = jnp.stack([cho_solve(cho_factor(C + shifts[j] * eye, lower=True), QtB[:, j])
+                       for j in range(B.shape[1])], axis=1)  # loop, not vmap (see _solve_full)
+        return (B - P1[:, None] * (Qs @ Z)) / shifts[None, :]
 
     # --- new points --------------------------------------------------------------------------
     def export(self, params, aux, Y, hyper):
@@ -124,3 +181,46 @@ class Nonrigid(TransformModel):
         if fitted.Q is None:
             return Z + Gz @ fitted.W
         return Z + (Gz @ fitted.Q) @ (fitted.Q.T @ fitted.W)
+
+
+def _solve_factored(F, P1, B, shifts, shared=False):
+    """Columns w_j of (D F F^T + s_j I) w_j = b_j by Woodbury; D = diag(P1), never D^-1.
+
+    w_j = (1/s_j) [b_j - D F (s_j I + F^T D F)^-1 F^T b_j]; F^T D F is shared by all shifts and
+    the r x r matrices s_j I + F^T D F are SPD with eigenvalues >= s_j (Cholesky-safe).
+    """
+    r = F.shape[1]
+    C = F.T @ (P1[:, None] * F)
+    C = 0.5 * (C + C.T)
+    eye = jnp.eye(r, dtype=F.dtype)
+    FtB = F.T @ B  # (r, d)
+
+    if shared:  # isotropic: one factorisation for all d columns
+        Z = cho_solve(cho_factor(C + shifts[0] * eye, lower=True), FtB)
+    else:  # a loop over the d axes, not vmap (batched cho_factor is slow on CPU)
+        Z = jnp.stack([cho_solve(cho_factor(C + shifts[j] * eye, lower=True), FtB[:, j])
+                       for j in range(B.shape[1])], axis=1)
+    return (B - P1[:, None] * (F @ Z)) / shifts[None, :]
+
+
+def _solve_exact_primal(G, F, ok, P1, B, shifts, shared):
+    return jax.lax.cond(ok, lambda: _solve_factored(F, P1, B, shifts, shared),
+                        lambda: Nonrigid._solve_full(G, P1, B, shifts, shared))
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(6,))
+def _solve_exact(G, F, ok, P1, B, shifts, shared):
+    """Exact solve of (diag(P1) G + s_j I) w_j = b_j (factored when F resolves G, else Cholesky)."""
+    return _solve_exact_primal(G, F, ok, P1, B, shifts, shared)
+
+
+@_solve_exact.defjvp
+def _solve_exact_jvp(shared, primals, tangents):
+    G, F, ok, P1, B, shifts = primals
+    dG, _, _, dP1, dB, dshifts = tangents
+    W = _solve_exact_primal(G, F, ok, P1, B, shifts, shared)
+    # d[(D G + S) w] = 0  =>  (D G + S) dw = dB - dD G w - D dG w - dS w   (exact system)
+    GW = G @ W
+    rhs = dB - dP1[:, None] * GW - P1[:, None] * (dG @ W) - W * dshifts[None, :]
+    dW = _solve_exact_primal(G, F, ok, P1, rhs, shifts, shared)
+    return W, dW
