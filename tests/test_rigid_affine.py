@@ -214,7 +214,7 @@ def test_isotropic_omega_gives_procrustes():
     for d in (2, 3):
         A = jnp.asarray(rng.standard_normal((d, d)))
         Syy = jnp.eye(d) * 2.0
-        R, s, _ = _step(jnp.eye(d), 3.0 * jnp.eye(d), A, Syy, scale=True, s_fixed=1.0)
+        R, s, _ = _step(jnp.eye(d), 3.0 * jnp.eye(d), A, Syy, scale=True, s_fixed=1.0, n_inner=8)
         Rp = procrustes(A)
         assert float(jnp.max(jnp.abs(R - Rp))) < 1e-12
         assert float(s) == pytest.approx(float(jnp.sum(A * Rp)) / 2.0 / d, rel=1e-12)
@@ -257,6 +257,14 @@ def test_recovers_known_similarity_from_clean_data(noise):
     assert np.max(np.abs(np.asarray(res.moved) - (s * Y @ R.T + t))) < 1e-7
     # (noise-free: Sigma reaches its floor, 1e-10 sigma_0^2, where E carries rounding ~1e-8 |E|;
     # monotonicity is checked on the noisy problems)
+    # 2-D, with scale
+    Y2 = datasets.fish2d(80)
+    X2 = (0.8 * Y2 @ rot2(1.0).T + np.array([0.3, -0.2]))[rng.permutation(80)]
+    res = acpd.register(X2, Y2, transform="rigid", noise=noise, max_iter=150, tol=1e-12)
+    assert rot_deg(res.R, rot2(1.0)) < 1e-6 and abs(float(res.s) - 0.8) < 1e-8
+    assert np.max(np.abs(np.asarray(res.t) - [0.3, -0.2])) < 1e-8
+    if noise == "isotropic":
+        return  # (the isotropic scale-free and affine steps are pycpd's, tested above)
     # 3-D, scale fixed (rotation within the basin of the scale-free model)
     R1 = datasets.rotation_from_euler(0.3, -0.15, 0.3)
     X1 = (Y @ R1.T + t)[rng.permutation(150)]
@@ -264,12 +272,7 @@ def test_recovers_known_similarity_from_clean_data(noise):
                         tol=1e-12)
     assert rot_deg(res.R, R1) < 1e-6 and float(res.s) == pytest.approx(1.0, abs=1e-12)
     assert np.max(np.abs(np.asarray(res.t) - t)) < 1e-8
-    # 2-D, with scale; and affine on the same data
-    Y2 = datasets.fish2d(80)
-    X2 = (0.8 * Y2 @ rot2(1.0).T + np.array([0.3, -0.2]))[rng.permutation(80)]
-    res = acpd.register(X2, Y2, transform="rigid", noise=noise, max_iter=150, tol=1e-12)
-    assert rot_deg(res.R, rot2(1.0)) < 1e-6 and abs(float(res.s) - 0.8) < 1e-8
-    assert np.max(np.abs(np.asarray(res.t) - [0.3, -0.2])) < 1e-8
+    # 2-D affine
     res = acpd.register(X2, Y2, transform="affine", noise=noise, max_iter=150, tol=1e-12)
     assert np.max(np.abs(np.asarray(res.B) - 0.8 * rot2(1.0))) < 1e-8
     assert np.max(np.abs(np.asarray(res.t) - [0.3, -0.2])) < 1e-8
@@ -371,3 +374,27 @@ def test_options_and_parameter_errors():
         res.R
     assert res.t.shape == (2,)
     assert set(acpd.TRANSFORMS) >= {"rigid", "affine", "nonrigid"}
+
+
+def test_gradient_through_anisotropic_rigid_registration():
+    """Reverse mode through the anisotropic rigid M-step (no NaN from degenerate SVDs / eigh):
+    the implicit gradient matches central finite differences."""
+    rng = np.random.default_rng(8)
+    Y = datasets.blob(60, seed=1)
+    X = Y @ datasets.rotation_from_euler(0.2, 0.1, 0.3).T + 0.3 + datasets.anisotropic_noise(
+        60, (0.01, 0.01, 0.05), datasets.random_rotation(3, rng), seed=2)
+    c = jnp.asarray(rng.standard_normal((3, 3)))
+
+    @jax.jit
+    def f(X):
+        # tol=0: a fixed number of iterations, so f is smooth (no jump in the stopping iteration)
+        res = acpd.register(X, Y, transform="rigid", noise="anisotropic", max_iter=80, tol=0.0)
+        return jnp.sum(res.R * c) + res.s + jnp.sum(res.t)
+
+    X = jnp.asarray(X)
+    g = jax.jit(jax.grad(f))(X)
+    assert bool(jnp.all(jnp.isfinite(g)))
+    V = jnp.asarray(rng.standard_normal(X.shape))
+    eps = 1e-6
+    fd = (f(X + eps * V) - f(X - eps * V)) / (2 * eps)
+    assert float(jnp.sum(g * V)) == pytest.approx(float(fd), rel=1e-5)

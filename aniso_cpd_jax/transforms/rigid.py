@@ -132,17 +132,36 @@ def _dq(R, dR, Om, A, Syy, scale, s_fixed):
     return jnp.where(both, exact, _q_of(a1, b1, scale, s_fixed) - _q_of(a, b, scale, s_fixed))
 
 
-def rigid_rotation_step(R0, Om, A, Syy, *, scale: bool, s_fixed, n_inner: int = 8):
-    """Minimise q(R, s) over R in SO(d) (and s when ``scale``) for a general SPD Omega.
+def _newton_step(R, Om, A, Syy, scale, s_fixed):
+    """dR of one Riemannian Newton step from R (Cayley retraction, body frame).
 
-    Returns (R, s, trace) where trace (n_inner + 1,) holds q(R, s(R)) after the start-point
-    selection and after each inner iteration.  A candidate is accepted only if it does not
-    increase q, judged by q(R + dR) - q(R) evaluated from dR (no cancellation), so the trace is
-    non-increasing and Newton steps keep being accepted down to a gradient at rounding level.
+    Gradient and Hessian at w = 0 are those of any second-order retraction, so they are taken
+    from R (I + K + K^2/2) (a polynomial: cheap to differentiate); the step itself is
+    R cay(K) - R = R (I - K/2)^-1 K.  The Hessian is made positive definite by taking absolute
+    eigenvalues, and carries no derivative (at a stationary point the derivative of the step is
+    -H^-1 dg whatever H's derivative is).
     """
     d = A.shape[0]
     k = d * (d - 1) // 2
-    Om = 0.5 * (Om + Om.T)
+    eye = jnp.eye(d, dtype=A.dtype)
+
+    def phi(w):
+        K = skew(w, d)
+        return _q_of(*_ab(R @ (eye + K + 0.5 * (K @ K)), Om, A, Syy), scale, s_fixed)
+
+    w0 = jnp.zeros((k,), A.dtype)
+    g = jax.jacfwd(phi)(w0)
+    H = lax.stop_gradient(jax.jacfwd(jax.jacfwd(phi))(w0))
+    h, V = jnp.linalg.eigh(0.5 * (H + H.T))
+    ha = jnp.abs(h)
+    ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(A.dtype).tiny)
+    K = skew(-V @ ((V.T @ g) / ha), d)
+    return R @ jnp.linalg.solve(eye - 0.5 * K, K)
+
+
+def _solve_rotation(R0, Om, A, Syy, scale, s_fixed, n_inner):
+    d = A.shape[0]
+    k = d * (d - 1) // 2
     lam_max = jnp.linalg.eigvalsh(Om)[-1]
     eye = jnp.eye(d, dtype=A.dtype)
     qR = lambda R: _q_of(*_ab(R, Om, A, Syy), scale, s_fixed)  # noqa: E731
@@ -160,36 +179,43 @@ def rigid_rotation_step(R0, Om, A, Syy, *, scale: bool, s_fixed, n_inner: int = 
     q = qR(R)
     trace = jnp.zeros((n_inner + 1,), A.dtype) + q
     if k == 0:
-        return R, _s_of(*_ab(R, Om, A, Syy), scale, s_fixed), trace
+        return R, trace
 
     def body(i, carry):
         R, q, trace = carry
         s = _s_of(*_ab(R, Om, A, Syy), scale, s_fixed)
         # majorise-minimise step
         R_mm = procrustes(s * (Om @ A) + s * s * ((lam_max * eye - Om) @ R @ Syy))
-        # Riemannian Newton step in the body frame.  Gradient and Hessian at w = 0 are those of
-        # any second-order retraction, so take them from R (I + K + K^2/2) (cheap to
-        # differentiate); the step itself uses the Cayley retraction, R cay(K) - R =
-        # R (I - K/2)^-1 K.
-        def phi(w):
-            K = skew(w, d)
-            return qR(R @ (eye + K + 0.5 * (K @ K)))
-
-        w0 = jnp.zeros((k,), A.dtype)
-        g = jax.jacfwd(phi)(w0)
-        H = jax.jacfwd(jax.jacfwd(phi))(w0)
-        h, V = jnp.linalg.eigh(0.5 * (H + H.T))
-        ha = jnp.abs(h)
-        ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(A.dtype).tiny)
-        K = skew(-V @ ((V.T @ g) / ha), d)
-        dR_nt = R @ jnp.linalg.solve(eye - 0.5 * K, K)
+        dR_nt = _newton_step(R, Om, A, Syy, scale, s_fixed)
         R, dq = best(R, [R_mm - R, dR_nt])
         q = q + dq
         return R, q, trace.at[i + 1].set(q)
 
     R, q, trace = lax.fori_loop(0, n_inner, body, (R, q, trace))
     # re-project onto SO(d) (removes the rounding drift of R + dR)
-    R = procrustes(R)
+    return procrustes(R), trace
+
+
+def rigid_rotation_step(R0, Om, A, Syy, *, scale: bool, s_fixed, n_inner: int = 8):
+    """Minimise q(R, s) over R in SO(d) (and s when ``scale``) for a general SPD Omega.
+
+    Returns (R, s, trace) where trace (n_inner + 1,) holds q(R, s(R)) after the start-point
+    selection and after each inner iteration.  A candidate is accepted only if it does not
+    increase q, judged by q(R + dR) - q(R) evaluated from dR (no cancellation), so the trace is
+    non-increasing and Newton steps keep being accepted down to a gradient at rounding level.
+
+    Derivatives: the iterations themselves are not differentiated (candidate selection, SVDs
+    of possibly degenerate matrices).  The returned R carries the derivative of one Newton step
+    taken from the solution (its value is not changed): at a stationary point that is exactly
+    the implicit-function derivative of the argmin, dR = R K(-H^-1 dg).
+    """
+    d = A.shape[0]
+    sg = lax.stop_gradient
+    Om = 0.5 * (Om + Om.T)
+    R, trace = _solve_rotation(sg(R0), sg(Om), sg(A), sg(Syy), scale, sg(s_fixed), n_inner)
+    if d > 1:
+        dR = _newton_step(R, Om, A, Syy, scale, s_fixed)
+        R = R + (dR - sg(dR))  # value: R exactly; derivative: that of the Newton step
     return R, _s_of(*_ab(R, Om, A, Syy), scale, s_fixed), trace
 
 
