@@ -169,3 +169,33 @@ def test_low_rank_matrix_free_switch(monkeypatch):
     np.testing.assert_allclose(np.asarray(r_free.moved), np.asarray(r_dense.moved), rtol=0,
                                atol=1e-7 * np.abs(np.asarray(r_dense.moved)).max())
     np.testing.assert_allclose(np.asarray(r_free.history), np.asarray(r_dense.history), rtol=1e-9)
+
+
+@pytest.mark.parametrize("w", [0.0, 0.1])
+def test_estep_far_outlier_uses_exact_shift(w):
+    """A point ~60 sigma from every model point underflows the fast shift; the block falls back to
+    the column-max log-sum-exp and still matches the dense reference."""
+    from scipy.special import logsumexp
+
+    from aniso_cpd_jax.estep import estep
+    from test_estep import _compare
+
+    rng = np.random.default_rng(8)
+    N, M, d = 23, 17, 3
+    X = rng.standard_normal((N, d)) * 0.1
+    T = X[:M] + 0.01 * rng.standard_normal((M, d))
+    X[5] = [3.0, 0.0, 0.0]  # ~ 60 sigma away from every t_m
+    Sigma = np.eye(d) * 0.0025
+    # log-space dense reference (a plain one underflows to 0/0 for this point at w = 0)
+    q = np.einsum("mni,ij,mnj->mn", X[None] - T[:, None], np.linalg.inv(Sigma), X[None] - T[:, None])
+    logg = -0.5 * q - 0.5 * np.log((2 * np.pi) ** d * np.linalg.det(Sigma)) + np.log((1 - w) / M)
+    terms = np.vstack([logg, np.full((1, N), np.log(w / N) if w > 0 else -np.inf)])
+    lpx = logsumexp(terms, axis=0)
+    P = np.exp(logg - lpx[None])
+    ref = dict(P1=P.sum(1), Pt1=P.sum(0), PX=P @ X, Np=P.sum(), nll=-lpx.sum())
+    L = jnp.linalg.cholesky(jnp.asarray(Sigma))
+    for block in (None, 7):
+        st = jax.jit(estep, static_argnames="block")(jnp.asarray(X), jnp.asarray(T), L,
+                                                    jnp.asarray(w), jnp.ones(N), jnp.ones(M),
+                                                    block=block)
+        _compare(st, ref, rtol=1e-10)
