@@ -61,7 +61,7 @@ EXACT_TOL = 1e-14
 #: smallest M for which the factored exact solve is used (below, d Choleskys are cheap)
 FACTORED_MIN_M = 512
 #: low_rank=K uses a dense eigh of G up to this M, above it the matrix-free pivoted Cholesky
-DENSE_EIG_MAX_M = 2048
+DENSE_EIG_MAX_M = 512
 
 
 def _exact_rank(M: int) -> int:
