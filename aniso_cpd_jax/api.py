@@ -22,8 +22,6 @@ __all__ = ["register", "RegistrationResult", "TRANSFORMS", "NOISES", "ORDERS"]
 TRANSFORMS = ("nonrigid", "rigid", "affine")
 NOISES = tuple(NOISE_MODELS)
 ORDERS = ("cpd", "paper")
-#: default isotropic warm-up (iterations) for transform="rigid" with a non-isotropic noise model
-ISO_ITERS_RIGID = 20
 
 
 class Frame(eqx.Module):
@@ -197,8 +195,7 @@ def _rigid_options(transform, noise, scale, iso_iters, max_iter):
         raise ValueError("scale: scale=False only applies to transform='rigid'")
     if iso_iters is None:
         # anisotropy from iteration 0 shrinks the rigid basin (DESIGN §6): start isotropic
-        iso_iters = min(ISO_ITERS_RIGID, max_iter // 2) if (transform == "rigid"
-                                                               and noise != "isotropic") else 0
+        iso_iters = max_iter // 2 if (transform == "rigid" and noise != "isotropic") else 0
     if isinstance(iso_iters, bool) or not isinstance(iso_iters, numbers.Integral) or iso_iters < 0:
         raise ValueError(f"iso_iters: must be None or a non-negative integer, got {iso_iters!r}")
     return bool(scale), (0 if noise == "isotropic" else int(iso_iters))
@@ -318,10 +315,10 @@ def register(
         GMRES adjoint) or ``"unrolled"`` (``lax.scan`` over ``max_iter`` iterations: the gradient
         of exactly the iterations run).  See :mod:`aniso_cpd_jax.diff`.
       scale: rigid only: estimate the scale s (default, as CPD) or keep s = 1.
-      iso_iters: update Sigma isotropically for the first ``iso_iters`` iterations, then with
-        ``noise``'s model (static).  None: ``min(20, max_iter // 2)`` for ``transform="rigid"``
-        with a non-isotropic noise model (anisotropy from iteration 0 shrinks the rigid basin),
-        else 0.
+      iso_iters: isotropic warm-up (static): Sigma is updated isotropically until that phase has
+        converged (the same ``tol`` test) or ``iso_iters`` iterations have run, then with
+        ``noise``'s model.  None: ``max_iter // 2`` for ``transform="rigid"`` with a
+        non-isotropic noise model (anisotropy from iteration 0 shrinks the rigid basin), else 0.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,

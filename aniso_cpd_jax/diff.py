@@ -63,7 +63,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .em import (STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK, EMOutput, EMProblem, EMState,
-                 _all_finite, make_problem, run_problem)
+                 _all_finite, initial_warm, make_problem, run_problem, warm_phase)
 
 __all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
            "solve_problem"]
@@ -249,15 +249,14 @@ def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
 def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled):
     """The engine's loop as a ``lax.scan`` of ``max_iter`` steps; frozen once converged/bad."""
     dtype = prob.X.dtype
-    tol = prob.hyper["tol"]
     s2 = prob.sigma2_init
-    warm = getattr(prob.nmodel, "warm_iters", 0)  # mirror the engine's loop body (em.run_problem)
+    has_warm = getattr(prob.nmodel, "warm_iters", 0) > 0
 
     def body(s: EMState, _):
         T, st, E = prob.e_step((s.params, s.Sigma))
-        params, Sigma = prob.m_step((s.params, s.Sigma), T, st, s.it)
+        warm, conv = warm_phase(prob, s, E)  # mirror the engine's loop body (em.run_problem)
+        params, Sigma = prob.m_step((s.params, s.Sigma), T, st, warm=warm)
         ok = jnp.isfinite(E) & _all_finite((params, Sigma))
-        conv = (jnp.abs(E - s.E_prev) <= tol * jnp.abs(E)) & (s.it > warm)
         active = ~s.converged & ~s.bad
         upd = active & ok
         keep = lambda new, old: jnp.where(upd, new, old)  # noqa: E731
@@ -270,6 +269,7 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled):
             converged=s.converged | (upd & conv),
             bad=s.bad | (active & ~ok),
             history=s.history.at[s.it].set(lax.stop_gradient(hist)),
+            warm=None if warm is None else keep(warm, s.warm),
         ), None
 
     if mode.remat:
@@ -278,7 +278,8 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled):
     params0, Sigma0 = theta0
     init = EMState(params=params0, Sigma=Sigma0, E_prev=zero + jnp.inf,
                    it=jnp.zeros((), jnp.int32), converged=zero > 1.0, bad=zero > 1.0,
-                   history=jnp.zeros((max_iter,), dtype) * lax.stop_gradient(s2) + jnp.nan)
+                   history=jnp.zeros((max_iter,), dtype) * lax.stop_gradient(s2) + jnp.nan,
+                   warm=initial_warm(prob, zero) if has_warm else None)
     s, _ = lax.scan(body, init, None, length=max_iter)
     status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
     return (s.params, s.Sigma), (s.it, s.converged, status, lax.stop_gradient(s.history))

@@ -10,10 +10,11 @@ A registration is (noise model) x (transform model) run by this engine.  One ite
    never increases;
 3. convergence: |E_k - E_{k-1}| <= tol |E_k| (CPD MATLAB's relative test).
 
-The loop passes the iteration count to the noise model's ``update_at`` (generic hook: a plain
-model ignores it; :class:`~aniso_cpd_jax.noise.WarmUp` updates Sigma isotropically for its first
-``warm_iters`` iterations), and convergence is not declared before iteration ``warm_iters + 1``.
-``fixed_point_map`` (no iteration count) always uses the final noise model.
+Warm-up (generic hook, :func:`warm_phase`): a noise model with ``warm_iters > 0`` (e.g.
+:class:`~aniso_cpd_jax.noise.WarmUp`) gets ``warm=True`` in ``update_at`` while the warm-up lasts:
+from the start until the warm-up phase itself has converged (the same tol test) or ``warm_iters``
+iterations have run; then ``warm=False`` for good.  Convergence is declared only after an M-step
+of the final model.  ``fixed_point_map`` (``warm=None``) always uses the final model.
 
 Numerics inside jit: Sigma's eigenvalues are floored at a fixed fraction of sigma_0^2, the E-step
 is log-sum-exp, and an iteration whose result is not finite is rejected (the loop stops with
@@ -33,7 +34,7 @@ from .estep import EStats, estep
 from .noise import NoiseModel, initial_sigma2, relative_floor
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
-           "STATUS_NONFINITE"]
+           "STATUS_NONFINITE", "warm_phase", "initial_warm"]
 
 STATUS_OK = 0  # converged
 STATUS_MAX_ITER = 1  # stopped at max_iter
@@ -48,6 +49,26 @@ class EMState(NamedTuple):
     converged: jax.Array
     bad: jax.Array
     history: jax.Array
+    warm: Any = None  # bool: the last M-step was a warm-up step (None: no warm-up)
+
+
+def initial_warm(prob, zero):
+    """The ``warm`` carry of the first iteration, built from the data (``zero`` = 0 * data)."""
+    return zero < 1.0 if getattr(prob.nmodel, "warm_iters", 0) > 0 else zero > 1.0
+
+
+def warm_phase(prob, s: EMState, E):
+    """(warm, conv) of an iteration with objective E at state s; every EM loop uses this.
+
+    ``warm``: this iteration's M-step is a warm-up step -- the previous one was, the relative change
+    of E still exceeds tol (the warm-up phase has not converged) and fewer than ``warm_iters``
+    iterations have run.  ``conv``: the change is below tol after an M-step of the final model.
+    """
+    small = jnp.abs(E - s.E_prev) <= prob.hyper["tol"] * jnp.abs(E)
+    if s.warm is None:
+        return None, small
+    warm = s.warm & ~small & (s.it < getattr(prob.nmodel, "warm_iters", 0))
+    return warm, small & ~s.warm
 
 
 class EMOutput(NamedTuple):
@@ -121,16 +142,16 @@ class EMProblem(NamedTuple):
                    self.block)
         return T, st, st.nll + self.tmodel.penalty(params, self.aux, self.hyper)
 
-    def m_step(self, theta, T, st, it=None):
-        """The M-steps of one iteration; ``it`` (iteration count, or None) goes to the noise model."""
+    def m_step(self, theta, T, st, *, warm=None):
+        """The M-steps of one iteration; ``warm`` (see :func:`warm_phase`) goes to the noise model."""
         params, Sigma = theta
         tm, nm, h = self.tmodel, self.nmodel, self.hyper
         if self.order == "cpd":
             params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
             T = tm.apply(params, self.aux, self.Y)
-            Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, it)
+            Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, warm)
         else:  # "paper"
-            Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, it)
+            Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, warm)
             params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
         return params, Sigma
 
@@ -163,7 +184,6 @@ def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max
 def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
     """The EM loop (``lax.while_loop``) on a prepared problem."""
     dtype = prob.X.dtype
-    tol = prob.hyper["tol"]
     s2 = prob.sigma2_init
     params0, Sigma0 = prob.theta0() if theta0 is None else theta0
 
@@ -172,10 +192,9 @@ def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
 
     def body(s: EMState):
         T, st, E = prob.e_step((s.params, s.Sigma))
-        params, Sigma = prob.m_step((s.params, s.Sigma), T, st, s.it)
+        warm, conv = warm_phase(prob, s, E)
+        params, Sigma = prob.m_step((s.params, s.Sigma), T, st, warm=warm)
         ok = jnp.isfinite(E) & _all_finite((params, Sigma))
-        # not converged before the final noise model has acted (warm-up)
-        conv = (jnp.abs(E - s.E_prev) <= tol * jnp.abs(E)) & (s.it > prob.nmodel.warm_iters)
         keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
         return EMState(
             params=jax.tree_util.tree_map(keep, params, s.params),
@@ -185,6 +204,7 @@ def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
             converged=ok & conv,
             bad=~ok,
             history=s.history.at[s.it].set(jnp.where(ok, E, jnp.nan)),
+            warm=None if warm is None else keep(warm, s.warm),
         )
 
     # every carry is built from the data (no bare constants): safe under vmap and sharding
@@ -197,6 +217,7 @@ def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
         converged=zero > 1.0,
         bad=zero > 1.0,
         history=jnp.zeros((max_iter,), dtype) * s2 + jnp.nan,
+        warm=initial_warm(prob, zero) if getattr(prob.nmodel, "warm_iters", 0) > 0 else None,
     )
     s = lax.while_loop(cond, body, init)
     T, st, E = prob.e_step((s.params, s.Sigma))

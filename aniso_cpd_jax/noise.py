@@ -60,7 +60,7 @@ class NoiseModel:
     name: str = "base"
     #: True when every principal axis has the same variance (one shift in the M-W step)
     shared_shift: bool = False
-    #: iterations of a warm-up phase (see :class:`WarmUp`); 0 for a plain model
+    #: maximum length of a warm-up phase (see :class:`WarmUp`); 0 for a plain model
     warm_iters: int = 0
 
     def init(self, X, Y, x_weights, y_weights) -> tuple[Float[Array, "d d"], Float[Array, ""]]:
@@ -76,8 +76,8 @@ class NoiseModel:
         """Sigma = U diag(lam) U^T."""
         raise NotImplementedError
 
-    def update_at(self, S, Np, floor, it=None):
-        """The update the engine calls at iteration ``it`` (None: at the fixed point)."""
+    def update_at(self, S, Np, floor, warm=None):
+        """The update the engine calls; ``warm``: bool, True during a warm-up phase (None: none)."""
         return self.update(S, Np, floor)
 
 
@@ -164,7 +164,11 @@ def _eigh_split_jvp(primals, tangents):
 
 @dataclass(frozen=True)
 class WarmUp(NoiseModel):
-    """``warm`` (default isotropic) for the first ``warm_iters`` iterations, then ``main``.
+    """``warm`` (default isotropic) during a warm-up phase, then ``main`` for good.
+
+    The engine decides the phase (:func:`aniso_cpd_jax.em.warm_phase`): the warm-up lasts until
+    EM under the warm model has converged (the registration's tol test) or ``warm_iters``
+    iterations have run, whichever comes first.
 
     The objective is the same function of (transform, Sigma) in both phases (a constrained Sigma
     is a feasible full one) and each phase's update is an exact constrained M-Cov step, so EM
@@ -192,11 +196,11 @@ class WarmUp(NoiseModel):
     def eig(self, Sigma):
         return self.main.eig(Sigma)
 
-    def update_at(self, S, Np, floor, it=None):
+    def update_at(self, S, Np, floor, warm=None):
         Sigma = self.main.update(S, Np, floor)
-        if it is None or self.warm_iters == 0:
+        if warm is None or self.warm_iters == 0:
             return Sigma
-        return jnp.where(it < self.warm_iters, self.warm.update(S, Np, floor), Sigma)
+        return jnp.where(warm, self.warm.update(S, Np, floor), Sigma)
 
 
 NOISE_MODELS = {

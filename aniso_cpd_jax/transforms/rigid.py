@@ -36,6 +36,7 @@ when ``register`` normalises X and Y separately; 1 when it does not).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -132,27 +133,56 @@ def _dq(R, dR, Om, A, Syy, scale, s_fixed):
     return jnp.where(both, exact, _q_of(a1, b1, scale, s_fixed) - _q_of(a, b, scale, s_fixed))
 
 
+def _grad_hess(R, Om, A, Syy, scale, s_fixed):
+    """Gradient and Hessian at w = 0 of w -> q(R J(w)), J = I + K + K^2/2, K = sum_k w_k E_k.
+
+    (Those of any second-order retraction, i.e. the Riemannian gradient and Hessian of q on SO(d)
+    in the body frame.)  With Ma = R^T Omega A, Op = R^T Omega R, P = Op Syy:
+    a_k = <E_k, Ma>, a_kl = <E_k E_l + E_l E_k, Ma> / 2, b_k = 2 <E_k, P>,
+    b_kl = <E_k, Op E_l Syy> + <E_l, Op E_k Syy> + <E_k E_l + E_l E_k, P>, composed with
+    q = -s a + s^2 b / 2 (s fixed) or q = -a^2 / (2 b) (s = a / b).
+    """
+    d = A.shape[0]
+    E = jnp.asarray(_skew_basis(d), A.dtype)
+    Ma = R.T @ Om @ A
+    Op = R.T @ Om @ R
+    P = Op @ Syy
+    EE = jnp.einsum("kij,ljm->klim", E, E)
+    EEs = EE + jnp.swapaxes(EE, 0, 1)
+    a1 = jnp.einsum("kij,ij->k", E, Ma)
+    a2 = 0.5 * jnp.einsum("klij,ij->kl", EEs, Ma)
+    C = jnp.einsum("kij,ia,lab,bj->kl", E, Op, E, Syy)
+    b1 = 2.0 * jnp.einsum("kij,ij->k", E, P)
+    b2 = C + C.T + jnp.einsum("klij,ij->kl", EEs, P)
+    a0, b0 = jnp.sum(Ma * jnp.eye(d, dtype=A.dtype)), jnp.trace(P)
+    if scale:
+        ok = (a0 > 0) & (b0 > 0)
+        bb = jnp.where(ok, b0, 1.0)
+        s = jnp.where(ok, a0 / bb, 0.0)
+        qa, qb = -s, 0.5 * s * s
+        H2 = (-1.0 / bb) * jnp.outer(a1, a1) + (s / bb) * (jnp.outer(a1, b1) + jnp.outer(b1, a1)) \
+            - (s * s / bb) * jnp.outer(b1, b1)
+        H2 = jnp.where(ok, H2, 0.0)
+    else:
+        s = s_fixed
+        qa, qb = -s, 0.5 * s * s
+        H2 = 0.0
+    g = qa * a1 + qb * b1
+    H = qa * a2 + qb * b2 + H2
+    return g, 0.5 * (H + H.T)
+
+
 def _newton_step(R, Om, A, Syy, scale, s_fixed):
     """dR of one Riemannian Newton step from R (Cayley retraction, body frame).
 
-    Gradient and Hessian at w = 0 are those of any second-order retraction, so they are taken
-    from R (I + K + K^2/2) (a polynomial: cheap to differentiate); the step itself is
-    R cay(K) - R = R (I - K/2)^-1 K.  The Hessian is made positive definite by taking absolute
-    eigenvalues, and carries no derivative (at a stationary point the derivative of the step is
-    -H^-1 dg whatever H's derivative is).
+    The step is R cay(K) - R = R (I - K/2)^-1 K with K = K(-H^-1 g) (:func:`_grad_hess`); the
+    Hessian is made positive definite by taking absolute eigenvalues, and carries no derivative
+    (at a stationary point the derivative of the step is -H^-1 dg whatever H's derivative is).
     """
     d = A.shape[0]
-    k = d * (d - 1) // 2
     eye = jnp.eye(d, dtype=A.dtype)
-
-    def phi(w):
-        K = skew(w, d)
-        return _q_of(*_ab(R @ (eye + K + 0.5 * (K @ K)), Om, A, Syy), scale, s_fixed)
-
-    w0 = jnp.zeros((k,), A.dtype)
-    g = jax.jacfwd(phi)(w0)
-    H = lax.stop_gradient(jax.jacfwd(jax.jacfwd(phi))(w0))
-    h, V = jnp.linalg.eigh(0.5 * (H + H.T))
+    g, H = _grad_hess(R, Om, A, Syy, scale, s_fixed)
+    h, V = jnp.linalg.eigh(lax.stop_gradient(H))
     ha = jnp.abs(h)
     ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(A.dtype).tiny)
     K = skew(-V @ ((V.T @ g) / ha), d)
@@ -204,19 +234,33 @@ def rigid_rotation_step(R0, Om, A, Syy, *, scale: bool, s_fixed, n_inner: int = 
     increase q, judged by q(R + dR) - q(R) evaluated from dR (no cancellation), so the trace is
     non-increasing and Newton steps keep being accepted down to a gradient at rounding level.
 
-    Derivatives: the iterations themselves are not differentiated (candidate selection, SVDs
-    of possibly degenerate matrices).  The returned R carries the derivative of one Newton step
-    taken from the solution (its value is not changed): at a stationary point that is exactly
-    the implicit-function derivative of the argmin, dR = R K(-H^-1 dg).
+    Derivatives (a ``custom_jvp``; reverse mode by transposition): the iterations themselves are
+    not differentiated (candidate selection, SVDs of possibly degenerate matrices).  The tangent
+    of R is that of one Newton step taken from the solution: at a stationary point that is exactly
+    the implicit-function derivative of the argmin, dR = R K(-H^-1 dg); R0 gets no derivative.
     """
-    d = A.shape[0]
-    sg = lax.stop_gradient
     Om = 0.5 * (Om + Om.T)
-    R, trace = _solve_rotation(sg(R0), sg(Om), sg(A), sg(Syy), scale, sg(s_fixed), n_inner)
-    if d > 1:
-        dR = _newton_step(R, Om, A, Syy, scale, s_fixed)
-        R = R + (dR - sg(dR))  # value: R exactly; derivative: that of the Newton step
+    s_fixed = jnp.asarray(s_fixed, A.dtype)
+    R, trace = _rotation(R0, Om, A, Syy, s_fixed, scale, n_inner)
     return R, _s_of(*_ab(R, Om, A, Syy), scale, s_fixed), trace
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(5, 6))
+def _rotation(R0, Om, A, Syy, s_fixed, scale, n_inner):
+    return _solve_rotation(R0, Om, A, Syy, scale, s_fixed, n_inner)
+
+
+@_rotation.defjvp
+def _rotation_jvp(scale, n_inner, primals, tangents):
+    """Tangent of the argmin: that of one Newton step from the solution (IFT, see above)."""
+    R0, Om, A, Syy, s_fixed = primals
+    _, dOm, dA, dSyy, ds = tangents
+    R, trace = _rotation(R0, Om, A, Syy, s_fixed, scale, n_inner)
+    if A.shape[0] == 1:
+        return (R, trace), (jnp.zeros_like(R), jnp.zeros_like(trace))
+    step = lambda Om, A, Syy, s: _newton_step(R, Om, A, Syy, scale, s)  # noqa: E731
+    _, dR = jax.jvp(step, (Om, A, Syy, s_fixed), (dOm, dA, dSyy, ds))
+    return (R, trace), (dR, jnp.zeros_like(trace))
 
 
 @dataclass(frozen=True)
