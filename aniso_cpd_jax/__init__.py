@@ -6,6 +6,7 @@
 """
 
 from .api import NOISES, ORDERS, TRANSFORMS, RegistrationResult, register
+from .batch import BatchResult, register_batch
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
 
@@ -14,6 +15,8 @@ __version__ = "0.1.0"
 __all__ = [
     "register",
     "RegistrationResult",
+    "register_batch",
+    "BatchResult",
     "EStats",
     "estep",
     "TRANSFORMS",

@@ -87,8 +87,8 @@ class BatchResult(eqx.Module):
     """
 
     result: RegistrationResult
-    n_x: np.ndarray = eqx.field(static=True)
-    n_y: np.ndarray = eqx.field(static=True)
+    n_x: tuple = eqx.field(static=True)
+    n_y: tuple = eqx.field(static=True)
 
     def __len__(self):
         return len(self.n_x)
@@ -126,7 +126,7 @@ class BatchResult(eqx.Module):
 
     def y_mask(self):
         """(B, M_max) bool: True for real (non-padding) model points."""
-        return np.arange(self.result.moved.shape[1])[None, :] < self.n_y[:, None]
+        return np.arange(self.result.moved.shape[1])[None, :] < np.asarray(self.n_y)[:, None]
 
 
 def unpad_result(res: RegistrationResult, n_x: int, n_y: int) -> RegistrationResult:
@@ -235,4 +235,4 @@ def register_batch(
     res = _batched(*args, opts=opts, shared_y=bool(shared_y), hyper_axes=haxes)
     if Bp != B:
         res = jax.tree_util.tree_map(lambda a: a[:B], res)
-    return BatchResult(result=res, n_x=np.asarray(n_x), n_y=np.asarray(n_y))
+    return BatchResult(result=res, n_x=tuple(int(v) for v in n_x), n_y=tuple(int(v) for v in n_y))

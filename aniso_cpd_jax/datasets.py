@@ -21,6 +21,8 @@ __all__ = [
     "anisotropic_noise",
     "SyntheticCase",
     "synthetic_case",
+    "ShapeFamily",
+    "shape_family",
 ]
 
 
@@ -142,3 +144,66 @@ def synthetic_case(n: int = 500, stds=(0.01, 0.01, 0.05), seed: int = 0, shape: 
     X = Xc + anisotropic_noise(len(Y), stds, R, seed=seed + 2)
     perm = rng.permutation(len(X))
     return SyntheticCase(X=X[perm], Y=Y, X_clean=Xc, cov=R @ np.diag(stds**2) @ R.T, rotation=R)
+
+
+class ShapeFamily(NamedTuple):
+    template: np.ndarray  # (M, d) the mean shape the family varies around
+    shapes: list  # S point sets (n_i, d): deformed, noisy, rigidly moved, shuffled, resampled
+    truth: np.ndarray  # (S, M, d) noise-free deformed template points (before motion/shuffling)
+    coefficients: np.ndarray  # (S, K) the standardised mode coefficients c_ik ~ N(0, 1)
+    modes: np.ndarray  # (K, M, d) the known displacement modes (orthonormal as (M d) vectors)
+    stds: np.ndarray  # (K,) RMS per-point displacement of each mode at c = 1 (RMS radius units)
+
+
+def shape_family(n_shapes: int = 20, n: int = 120, n_modes: int = 3, stds=(0.25, 0.15, 0.08),
+                 noise: float = 0.005, keep: float = 1.0, rotate: float = 0.0, seed: int = 0,
+                 shape: str = "blob") -> ShapeFamily:
+    """A family of shapes with known smooth modes of variation (for shape-model tests).
+
+    Shape i = template + sum_k stds[k] * c_ik * mode_k (c_ik ~ N(0, 1)), each mode a smooth
+    displacement field (a Gaussian-bump field with its similarity-transform part removed,
+    orthonormalised), plus isotropic noise of std
+    ``noise``; then a random rotation of up to ``rotate`` radians (3-D: about a random axis) and
+    a random shift, a random subset of ``keep`` * n points, and a shuffle.  Units: the template is
+    centred with unit RMS radius.
+    """
+    rng = np.random.default_rng(seed)
+    Y = make_shape(shape, n, seed=seed)
+    Y = Y - Y.mean(0)
+    Y = Y / np.sqrt(np.mean(np.sum(Y**2, 1)))
+    M, d = Y.shape
+    stds = np.asarray(stds, float)[:n_modes]
+    fields = [smooth_deformation(Y, amplitude=1.0, width=0.9, n_centers=6, seed=seed + 100 + k) - Y
+              for k in range(n_modes)]
+    Fm = np.stack([f.ravel() for f in fields], 1)  # (M d, K)
+    # remove the similarity part (translation, infinitesimal rotation, scale) from the fields, so
+    # that Procrustes alignment leaves the modes intact and they are pure shape changes
+    sim = [np.tile(np.eye(d)[e], (M, 1)) for e in range(d)] + [Y]
+    if d == 2:
+        sim.append(np.stack([-Y[:, 1], Y[:, 0]], 1))
+    elif d == 3:
+        sim += [np.cross(Y, np.eye(3)[e]) for e in range(3)]
+    Sb, _ = np.linalg.qr(np.stack([v.ravel() for v in sim], 1))
+    Q, _ = np.linalg.qr(Fm - Sb @ (Sb.T @ Fm))
+    modes = Q.T.reshape(n_modes, M, d) * np.sqrt(M)  # unit RMS displacement per mode
+    C = rng.standard_normal((n_shapes, n_modes))
+    truth = Y[None] + np.einsum("sk,k,kmd->smd", C, stds, modes)
+    shapes = []
+    for i in range(n_shapes):
+        P = truth[i] + noise * rng.standard_normal((M, d))
+        if rotate > 0:
+            if d == 3:
+                ax = rng.standard_normal(3)
+                ax /= np.linalg.norm(ax)
+                ang = rng.uniform(-rotate, rotate)
+                Kx = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
+                R = np.eye(3) + np.sin(ang) * Kx + (1 - np.cos(ang)) * Kx @ Kx
+            else:
+                ang = rng.uniform(-rotate, rotate)
+                R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+            P = P @ R.T + 0.1 * rng.standard_normal(d)
+        idx = rng.permutation(M)[: max(1, int(round(keep * M)))]
+        shapes.append(P[idx])
+    # returned modes: orthonormal as flattened (M d) vectors; stds: RMS displacement per point
+    return ShapeFamily(template=Y, shapes=shapes, truth=truth, coefficients=C,
+                       modes=modes / np.sqrt(M), stds=stds)

@@ -54,14 +54,28 @@ def _apply(A, s, R, t):
     return s * A @ R.T + t
 
 
+def _to_tangent(a, mean, s, t):
+    """Project a unit-size aligned shape onto the tangent plane at the (unit) mean: a / <a, mean>.
+
+    Scaling every shape to unit size is non-linear: a mode orthogonal to the mean changes the size
+    at second order, and PCA then reports a spurious extra mode (measured: 1.6 % of the variance
+    of a 3-mode family).  The tangent projection removes it (Cootes et al.'s standard step).
+    Folded into the alignment: (s, t) -> (k s, k t).
+    """
+    k = 1.0 / jnp.vdot(a, mean)
+    return k * a, k * s, k * t
+
+
 def generalized_procrustes(shapes: Float[Array, "S M d"], *, scale: bool = True, iters: int = 20,
-                           tol: float = 1e-10):
+                           tol: float = 1e-10, tangent: bool = True):
     """Generalised Procrustes analysis of corresponded shapes.
 
     Every shape is aligned (similarity with ``scale=True``, else rigid) to the running mean,
     which is re-estimated and normalised to unit centroid size each round, until the mean moves
-    less than ``tol`` (relative) or ``iters`` rounds.  Returns (aligned (S, M, d), mean (M, d),
-    (s, R, t) per shape mapping the original shape onto the aligned one).
+    less than ``tol`` (relative) or ``iters`` rounds.  With ``scale`` and ``tangent`` the aligned
+    shapes are finally projected onto the tangent plane at the mean (see ``_to_tangent``).
+    Returns (aligned (S, M, d), mean (M, d), (s, R, t) per shape mapping the original shape onto
+    the aligned one: aligned = s * shape @ R.T + t).
     """
     shapes = jnp.asarray(shapes)
 
@@ -92,6 +106,9 @@ def generalized_procrustes(shapes: Float[Array, "S M d"], *, scale: bool = True,
     zero = jnp.zeros((), shapes.dtype) * shapes[0, 0, 0]
     mean, _, _ = jax.lax.while_loop(cond, body, (mean, zero + jnp.inf, jnp.zeros((), jnp.int32)))
     aligned, sRt = align_all(mean)
+    if scale and tangent:
+        aligned, s_, t_ = jax.vmap(_to_tangent, in_axes=(0, None, 0, 0))(aligned, mean, sRt[0], sRt[2])
+        sRt = (s_, sRt[1], t_)
     if not scale:  # rigid GPA: keep the shapes' size; the mean is then their average
         mean = aligned.mean(0)
     return aligned, mean, sRt
@@ -130,6 +147,7 @@ class ShapeModel(eqx.Module):
     scores: Float[Array, "S K"]
     aligned: Float[Array, "S M d"]
     scale: bool = eqx.field(static=True, default=True)
+    tangent: bool = eqx.field(static=True, default=True)
     register_options: Any = eqx.field(static=True, default=())
 
     @property
@@ -144,7 +162,10 @@ class ShapeModel(eqx.Module):
     def align(self, shape: Float[Array, "M d"]):
         """(aligned shape, (s, R, t)) mapping a corresponded shape onto the mean's frame."""
         s, R, t = procrustes(shape, self.mean, self.scale)
-        return _apply(shape, s, R, t), (s, R, t)
+        a = _apply(shape, s, R, t)
+        if self.scale and self.tangent:
+            a, s, t = _to_tangent(a, self.mean, s, t)
+        return a, (s, R, t)
 
     def project(self, shape: Float[Array, "M d"], n_modes: int | None = None):
         """Mode coefficients b (n_modes,) of a corresponded (M, d) shape (aligned first)."""
@@ -197,7 +218,8 @@ def correspondences(res, how: str = "moved"):
 
 
 def build_shape_model(shapes, template, *, n_modes: int | None = None, correspondence: str = "moved",
-                      scale: bool = True, procrustes_iters: int = 20, transform: str = "nonrigid",
+                      scale: bool = True, tangent: bool = True, procrustes_iters: int = 20,
+                      transform: str = "nonrigid",
                       noise: str = "anisotropic", **options):
     """Build a :class:`ShapeModel` from raw point sets by registering ``template`` to each.
 
@@ -207,6 +229,7 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
       n_modes: modes kept (default: all, S - 1).
       correspondence: ``"moved"`` (T(y_m), default) or ``"posterior"`` ((PX)_m / P1_m).
       scale: similarity (True) or rigid (False) generalised Procrustes alignment.
+      tangent: with ``scale``, project the aligned shapes onto the tangent plane at the mean.
       transform, noise, **options: passed to :func:`aniso_cpd_jax.register_batch` (beta, lam, w,
         max_iter, low_rank, ...).
 
@@ -217,7 +240,7 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
     template = jnp.asarray(template)
     br = register_batch(shapes, template, transform=transform, noise=noise, **options)
     C = jax.vmap(lambda r: correspondences(r, correspondence))(br.result)
-    aligned, _, _ = generalized_procrustes(C, scale=scale, iters=procrustes_iters)
+    aligned, _, _ = generalized_procrustes(C, scale=scale, iters=procrustes_iters, tangent=tangent)
     mean, modes, var, total = pca(aligned, n_modes)
     scores = jnp.einsum("kmd,smd->sk", modes, aligned - mean)
     reg_opts = dict(options, transform=transform, noise=noise, correspondence=correspondence)
@@ -225,5 +248,6 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
     reg_opts.pop("devices", None)
     model = ShapeModel(mean=mean, modes=modes, variances=var, total_variance=total,
                        template=template, scores=scores, aligned=aligned, scale=scale,
+                       tangent=tangent,
                        register_options=tuple(sorted(reg_opts.items())))
     return model, br
