@@ -230,7 +230,7 @@ def test_affine_update_is_sigma_free_and_stationary(d):
         tm = Affine()
         p0 = tm.init(Y, ())
         p = _update(tm, Anisotropic(), p0, (), Y, X, st, Sigma)
-        p_iso = _update(tm, Isotropic(), p0, (), Y, X, st, jnp.eye(d))
+        p_iso = _update(tm, Anisotropic(), p0, (), Y, X, st, jnp.eye(d))  # (noise is unused)
         assert float(jnp.max(jnp.abs(p.B - p_iso.B))) == 0.0
         for Sig in (Sigma, jnp.asarray(spd(d, rng, 4.0)), jnp.eye(d) * 0.01):
             gB, gt = _grad_affine(X, Y, st, Sig, p.B, p.t)

@@ -60,7 +60,7 @@ def procrustes(A):
     """argmax_{R in SO(d)} tr(R^T A): U diag(1, .., 1, det(U V^T)) V^T (never a reflection)."""
     U, _, Vt = jnp.linalg.svd(A)
     d = A.shape[-1]
-    c = jnp.sign(jnp.linalg.det(U @ Vt))
+    c = jnp.sign(_det(U @ Vt))
     c = jnp.where(c == 0, 1.0, c)
     D = jnp.ones((d,), A.dtype).at[d - 1].set(c)
     return (U * D[None, :]) @ Vt
@@ -75,6 +75,18 @@ def _skew_basis(d):
     return E
 
 
+def _det(A):
+    """det for small d in closed form (no LU), else jnp.linalg.det."""
+    d = A.shape[-1]
+    if d == 1:
+        return A[0, 0]
+    if d == 2:
+        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    if d == 3:
+        return jnp.dot(A[0], jnp.cross(A[1], A[2]))
+    return jnp.linalg.det(A)
+
+
 def skew(w, d):
     """The skew-symmetric d x d matrix whose strict upper triangle (row-major) is w."""
     return jnp.tensordot(w, jnp.asarray(_skew_basis(d), w.dtype), 1)
@@ -82,9 +94,7 @@ def skew(w, d):
 
 def cayley(K):
     """Cayley retraction (I - K/2)^-1 (I + K/2): skew K -> SO(d) (det +1 for every K)."""
-    d = K.shape[0]
-    eye = jnp.eye(d, dtype=K.dtype)
-    return jnp.linalg.solve(eye - 0.5 * K, eye + 0.5 * K)
+    return jnp.eye(K.shape[0], dtype=K.dtype) + _cayley_minus_eye(K)
 
 
 def rigid_moments(X, Y, stats):
@@ -143,17 +153,19 @@ def _grad_hess(R, Om, A, Syy, scale, s_fixed):
     q = -s a + s^2 b / 2 (s fixed) or q = -a^2 / (2 b) (s = a / b).
     """
     d = A.shape[0]
-    E = jnp.asarray(_skew_basis(d), A.dtype)
+    E = _skew_basis(d)
+    k = E.shape[0]
+    Ef = jnp.asarray(E.reshape(k, d * d), A.dtype)  # row-major vec(E_k)
+    EE = np.einsum("kij,ljm->klim", E, E)
+    EEs = jnp.asarray((EE + EE.transpose(1, 0, 2, 3)).reshape(k * k, d * d), A.dtype)
     Ma = R.T @ Om @ A
     Op = R.T @ Om @ R
     P = Op @ Syy
-    EE = jnp.einsum("kij,ljm->klim", E, E)
-    EEs = EE + jnp.swapaxes(EE, 0, 1)
-    a1 = jnp.einsum("kij,ij->k", E, Ma)
-    a2 = 0.5 * jnp.einsum("klij,ij->kl", EEs, Ma)
-    C = jnp.einsum("kij,ia,lab,bj->kl", E, Op, E, Syy)
-    b1 = 2.0 * jnp.einsum("kij,ij->k", E, P)
-    b2 = C + C.T + jnp.einsum("klij,ij->kl", EEs, P)
+    a1 = Ef @ Ma.reshape(-1)
+    a2 = 0.5 * (EEs @ Ma.reshape(-1)).reshape(k, k)
+    C = Ef @ jnp.kron(Op, Syy.T) @ Ef.T  # <E_k, Op E_l Syy>: vec(Op X Syy) = (Op (x) Syy^T) vec X
+    b1 = 2.0 * (Ef @ P.reshape(-1))
+    b2 = C + C.T + (EEs @ P.reshape(-1)).reshape(k, k)
     a0, b0 = jnp.sum(Ma * jnp.eye(d, dtype=A.dtype)), jnp.trace(P)
     if scale:
         ok = (a0 > 0) & (b0 > 0)
@@ -186,7 +198,18 @@ def _newton_step(R, Om, A, Syy, scale, s_fixed):
     ha = jnp.abs(h)
     ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(A.dtype).tiny)
     K = skew(-V @ ((V.T @ g) / ha), d)
-    return R @ jnp.linalg.solve(eye - 0.5 * K, K)
+    return R @ _cayley_minus_eye(K)
+
+
+def _cayley_minus_eye(K):
+    """cay(K) - I = (I - K/2)^-1 K; closed form for d <= 3, where M^3 = -(|M|_F^2 / 2) M
+    for skew M = K/2, so (I - M)^-1 = I + (M + M^2) / (1 + |M|_F^2 / 2)."""
+    d = K.shape[0]
+    if d > 3:
+        return jnp.linalg.solve(jnp.eye(d, dtype=K.dtype) - 0.5 * K, K)
+    M = 0.5 * K
+    inv = jnp.eye(d, dtype=K.dtype) + (M + M @ M) / (1.0 + 0.5 * jnp.sum(M * M))
+    return inv @ K
 
 
 def _solve_rotation(R0, Om, A, Syy, scale, s_fixed, n_inner):
