@@ -27,7 +27,9 @@ a = tr(R^T Omega A), b = tr(R^T Omega R Syy), and t = mu_x - s R mu_y for any Om
 
   and keeps the best of {current, MM, Newton}: q never increases across the inner iterations, so
   the M-step (and EM) stays monotone.  The loop has a static trip count (``lax.fori_loop``),
-  so the step is jittable, vmappable and reverse-differentiable.
+  so the step is jittable and vmappable.  Derivatives (forward and reverse) are those of the
+  argmin by the implicit function theorem (a ``custom_jvp``: one Newton step's tangent at the
+  solution), not of the iterations.
 
 ``scale=False`` fixes s to ``hyper["scale_ratio"]`` (y_scale / x_scale: 1 in the original frames
 when ``register`` normalises X and Y separately; 1 when it does not).
