@@ -243,7 +243,7 @@ def peer_available(lib: str) -> bool:
     return r.returncode == 0
 
 
-def configs(sizes, ranks, peers, shapes, big):
+def configs(sizes, ranks, peers, shapes, big, exact=True):
     out = []
     for shape in shapes:
         for n in sizes:
@@ -251,7 +251,7 @@ def configs(sizes, ranks, peers, shapes, big):
                 continue
             it = 20 if n <= 2000 else 10
             base = dict(shape=shape, n=n, iters=it)
-            if n <= OURS_EXACT_MAX:
+            if exact and n <= OURS_EXACT_MAX:
                 out.append(dict(base, lib="ours", noise="isotropic", low_rank=None))
                 out.append(dict(base, lib="ours", noise="anisotropic", low_rank=None))
                 for p in peers:
@@ -365,6 +365,7 @@ def main(argv=None):
     ap.add_argument("--peers", default="pycpd,cycpd,rustcpd,probreg")
     ap.add_argument("--shapes", default="blob", help="blob (generated) and/or bunny (shared data)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-exact", action="store_true", help="only the low-rank configurations")
     ap.add_argument("--big", action="store_true", help="30000 aniso K=100 and 100000 (once each)")
     ap.add_argument("--floor", default="2000,5000", help="sizes for the E-step floor ('' for none)")
     ap.add_argument("--floor-only", action="store_true")
@@ -400,7 +401,7 @@ def main(argv=None):
         shapes.remove("bunny")
     sizes = [int(s) for s in a.sizes.split(",") if s]
     ranks = [int(s) for s in a.ranks.split(",") if s]
-    cfgs = configs(sizes, ranks, peers, shapes, a.big)
+    cfgs = configs(sizes, ranks, peers, shapes, a.big, exact=not a.no_exact)
     results = []
     for rep in range(a.repeats):
         order = cfgs[rep % max(len(cfgs), 1):] + cfgs[:rep % max(len(cfgs), 1)]  # rotate
