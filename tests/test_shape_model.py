@@ -38,7 +38,9 @@ def test_procrustes_recovers_similarity():
 def _family_check():
     fam = datasets.shape_family(22, n=80, seed=2, rotate=0.1, stds=(0.15, 0.1, 0.06), noise=0.005)
     train, test = fam.shapes[:18], fam.shapes[18:]
-    model, br = sm.build_shape_model(train, fam.template, beta=2.0, lam=2.0, max_iter=100)
+    # batched=False: see _run_isolated (vmapped batches of 80+ points have stalled here)
+    model, br = sm.build_shape_model(train, fam.template, beta=2.0, lam=2.0, max_iter=100,
+                                     batched=False)
     assert bool(np.all(np.asarray(br.converged)))
     evr = np.asarray(model.explained_variance_ratio)
     # the three known modes carry (almost) all the variation, in the right proportions
@@ -95,7 +97,7 @@ def _face50_check():
     assert errs[-1] < 0.5 * errs[0], errs
 
 
-def _run_isolated(name, timeout=240):
+def _run_isolated(name, timeout=120):
     """Run a check in a fresh process with a time limit.  Batched registrations of some inputs
     have stalled inside XLA's CPU runtime on this machine (threads parked on a futex, no CPU
     used; not reproducible one registration at a time); a stall must not hang the suite."""
