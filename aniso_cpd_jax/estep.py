@@ -62,18 +62,31 @@ def whiten(Z: Float[Array, "K d"], L: Float[Array, "d d"], center: Float[Array, 
     return jax.scipy.linalg.solve_triangular(L, (Z - center).T, lower=True).T
 
 
-def _block_stats_shifted(A, logc, Xb, Xwb, xb_w, shift_max: bool):
+def _block_stats(A, logc, Xb, Xwb, xb_w):
+    """Statistics of one block of X (the only O(M * B) work of the E-step).
+
+    A: (M, d+1) = [t~_m, -|t~_m|^2 / 2] for valid model points (a huge negative last entry for
+    padded ones); Xb: (B, d) raw X block (for PX); Xwb: (B, d) whitened centred X block;
+    xb_w: (B,) weights.
+
+    One GEMM gives g_mn = t~_m . x~_n - |t~_m|^2/2 = -d2_mn/2 + |x~_n|^2/2 (the GEMM form of
+    the squared Mahalanobis distance on centred whitened coordinates); the |x~_n|^2/2 term is
+    carried in the log-sum-exp shift, so the M x B tile needs no elementwise pre-pass.  A second
+    GEMM with the (B, d+1) matrix [x_n c_n, c_n], c_n = w_n / den_n, gives PX and P1 together;
+    Pt1 is the column sum of the exponentials times c_n.  Each exp is evaluated once.
+
+    The shift is the exact column max (stable for far outliers too).  A cheaper bound shift
+    (|x~_n|^2/2, no max pass) with a ``lax.cond`` fallback for far columns was tried: on a quiet
+    machine it saved nothing measurable (M = N = 2000: 14.6 vs 15.3 ms; 5000: 90 vs 87 ms) and
+    the cond, batched into a select under ``vmap``, broke reverse-mode differentiation of a
+    vmapped ``register`` ("transpose rule for stop_gradient"), so the exact max is kept.
+    """
     B, d = Xwb.shape
     half_x2 = 0.5 * jnp.sum(Xwb * Xwb, axis=1)
     Xa = jnp.concatenate([Xwb, jnp.ones_like(Xwb[:, :1])], axis=1)  # (B, d+1)
     g = A @ Xa.T  # (M, B)
     lc = logc + half_x2  # outlier term in the same shifted frame, -inf when w = 0
-    if shift_max:
-        mx = jnp.maximum(jnp.max(g, axis=0), lc)  # finite: every column has a valid model point
-    else:
-        # g_mn <= |x~_n|^2 / 2 always (it is -d2_mn/2 + |x~_n|^2/2): a safe shift without the
-        # column-max pass; exact whenever some model point lies within ~36 sigma of x_n
-        mx = jnp.maximum(half_x2, lc)
+    mx = jnp.maximum(jnp.max(g, axis=0), lc)  # finite: every column has a valid model point
     ek = jnp.exp(g - mx[None, :])
     s = jnp.sum(ek, axis=0)
     den = s + jnp.exp(lc - mx)
@@ -85,35 +98,7 @@ def _block_stats_shifted(A, logc, Xb, Xwb, xb_w, shift_max: bool):
     R = ek @ V  # (M, d+1): [PX, P1]
     Pt1 = s * c
     ll = jnp.sum(jnp.where(xb_w > 0, xb_w * lse, 0.0))
-    return (R[:, d], Pt1, R[:, :d], ll), den
-
-
-#: a column whose shifted sum falls below this is recomputed with the exact column-max shift
-_TINY = {jnp.dtype(jnp.float64): 1e-200, jnp.dtype(jnp.float32): 1e-25}
-
-
-def _block_stats(A, logc, Xb, Xwb, xb_w):
-    """Statistics of one block of X (the only O(M * B) work of the E-step).
-
-    A: (M, d+1) = [t~_m, -|t~_m|^2 / 2] for valid model points (a huge negative last entry for
-    padded ones); Xb: (B, d) raw X block (for PX); Xwb: (B, d) whitened centred X block;
-    xb_w: (B,) weights.
-
-    One GEMM gives g_mn = t~_m . x~_n - |t~_m|^2/2 = -d2_mn/2 + |x~_n|^2/2 (the GEMM form of
-    the squared Mahalanobis distance on centred whitened coordinates), so the per-column shift
-    of the log-sum-exp absorbs the |x~_n|^2/2 term and the M x B tile needs no elementwise
-    pre-pass.  A second GEMM with the (B, d+1) matrix [x_n c_n, c_n], c_n = w_n / den_n, gives
-    PX and P1 together; Pt1 is the column sum of the exponentials times c_n.  Passes over the
-    tile: GEMM, exp + column sum, GEMM -- each exp is evaluated once.  The shift is the bound
-    |x~_n|^2/2 (no column-max pass, measured ~25 % of the block's time); only if some column's
-    sum is tiny (no model point within ~20 sigma: far outliers) is the block recomputed with
-    the exact column max (``lax.cond``), so the result is always the stable log-sum-exp.
-    """
-    out, den = _block_stats_shifted(A, logc, Xb, Xwb, xb_w, False)
-    tiny = _TINY.get(jnp.dtype(den.dtype), 1e-25)
-    bad = jnp.any((den < tiny) & (xb_w > 0))
-    return lax.cond(bad, lambda: _block_stats_shifted(A, logc, Xb, Xwb, xb_w, True)[0],
-                    lambda: out)
+    return R[:, d], Pt1, R[:, :d], ll
 
 
 def estep(

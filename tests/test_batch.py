@@ -38,6 +38,27 @@ def test_vmap_equals_loop():
         assert int(rb.n_iter[i]) == int(r.n_iter)
 
 
+def test_grad_through_vmap_equals_loop():
+    """jax.grad of a loss summed over a vmapped batch equals the per-item gradients (reverse mode
+    through vmap: used when a batch of registrations sits inside a training step)."""
+    cases = _cases([40, 40])
+    Xs = jnp.stack([c[0] for c in cases])
+    Ys = jnp.stack([c[1] for c in cases])
+
+    def one(X, Y):
+        return jnp.sum(acpd.register(X, Y, **OPTS).moved ** 2)
+
+    gX, gY = jax.jit(jax.grad(lambda A, B: jnp.sum(jax.vmap(one)(A, B)), argnums=(0, 1)))(Xs, Ys)
+    assert np.all(np.isfinite(np.asarray(gX))) and np.all(np.isfinite(np.asarray(gY)))
+    g1 = jax.jit(jax.grad(one, argnums=(0, 1)))
+    for i, (X, Y) in enumerate(cases):
+        rX, rY = g1(X, Y)
+        scale = float(jnp.abs(rY).max())
+        assert scale > 0
+        np.testing.assert_allclose(gX[i], rX, rtol=0, atol=1e-7 * scale)
+        np.testing.assert_allclose(gY[i], rY, rtol=0, atol=1e-7 * scale)
+
+
 def test_padded_equals_unpadded():
     """Ragged batch: padding with weight-0 points (both X and Y) changes nothing."""
     cases = _cases([30, 40])
@@ -52,7 +73,7 @@ def test_padded_equals_unpadded():
         assert ri.moved.shape == r.moved.shape and ri.Pt1.shape == r.Pt1.shape
         np.testing.assert_allclose(ri.moved, r.moved, rtol=0, atol=1e-12)
         np.testing.assert_allclose(ri.cov, r.cov, rtol=0, atol=1e-14)
-        np.testing.assert_allclose(ri.P1, r.P1, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ri.P1, r.P1, rtol=0, atol=1e-10)  # 60 EM iterations of rounding
         np.testing.assert_allclose(ri.objective, r.objective, rtol=1e-12)
         assert int(ri.n_iter) == int(r.n_iter)
         Z = np.asarray(Ys[i][:5]) + 0.01

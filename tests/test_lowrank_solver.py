@@ -173,8 +173,8 @@ def test_low_rank_matrix_free_switch(monkeypatch):
 
 @pytest.mark.parametrize("w", [0.0, 0.1])
 def test_estep_far_outlier_uses_exact_shift(w):
-    """A point ~60 sigma from every model point underflows the fast shift; the block falls back to
-    the column-max log-sum-exp and still matches the dense reference."""
+    """A point ~60 sigma from every model point: the column-max log-sum-exp keeps it finite and
+    equal to the dense log-space reference (a |x|^2/2 bound shift would underflow here)."""
     from scipy.special import logsumexp
 
     from aniso_cpd_jax.estep import estep
