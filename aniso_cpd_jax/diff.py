@@ -62,8 +62,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .em import (STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK, EMOutput, EMProblem, EMState,
-                 _all_finite, initial_warm, make_problem, run_problem, warm_phase)
+from .em import (STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK, EMOutput, EMProblem, em_step,
+                 init_state, make_problem, run_problem)
 
 __all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
            "solve_problem"]
@@ -247,40 +247,12 @@ def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
 
 
 def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled):
-    """The engine's loop as a ``lax.scan`` of ``max_iter`` steps; frozen once converged/bad."""
-    dtype = prob.X.dtype
-    s2 = prob.sigma2_init
-    has_warm = getattr(prob.nmodel, "warm_iters", 0) > 0
-
-    def body(s: EMState, _):
-        T, st, E = prob.e_step((s.params, s.Sigma))
-        warm, conv = warm_phase(prob, s, E)  # mirror the engine's loop body (em.run_problem)
-        params, Sigma = prob.m_step((s.params, s.Sigma), T, st, warm=warm)
-        ok = jnp.isfinite(E) & _all_finite((params, Sigma))
-        active = ~s.converged & ~s.bad
-        upd = active & ok
-        keep = lambda new, old: jnp.where(upd, new, old)  # noqa: E731
-        hist = jnp.where(active, jnp.where(ok, E, jnp.nan), s.history[s.it])
-        return EMState(
-            params=jax.tree_util.tree_map(keep, params, s.params),
-            Sigma=keep(Sigma, s.Sigma),
-            E_prev=keep(E, s.E_prev),
-            it=s.it + upd.astype(s.it.dtype),
-            converged=s.converged | (upd & conv),
-            bad=s.bad | (active & ~ok),
-            history=s.history.at[s.it].set(lax.stop_gradient(hist)),
-            warm=None if warm is None else keep(warm, s.warm),
-        ), None
-
+    """The engine's loop as a ``lax.scan`` of ``max_iter`` :func:`~aniso_cpd_jax.em.em_step`
+    steps (each a no-op once converged/bad), so its derivative is that of the iterations run."""
+    step = lambda s, _: (em_step(prob, s), None)  # noqa: E731
     if mode.remat:
-        body = jax.checkpoint(body)
-    zero = jnp.zeros((), dtype) * lax.stop_gradient(s2)
-    params0, Sigma0 = theta0
-    init = EMState(params=params0, Sigma=Sigma0, E_prev=zero + jnp.inf,
-                   it=jnp.zeros((), jnp.int32), converged=zero > 1.0, bad=zero > 1.0,
-                   history=jnp.zeros((max_iter,), dtype) * lax.stop_gradient(s2) + jnp.nan,
-                   warm=initial_warm(prob, zero) if has_warm else None)
-    s, _ = lax.scan(body, init, None, length=max_iter)
+        step = jax.checkpoint(step)
+    s, _ = lax.scan(step, init_state(prob, theta0, max_iter), None, length=max_iter)
     status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
     return (s.params, s.Sigma), (s.it, s.converged, status, lax.stop_gradient(s.history))
 

@@ -181,47 +181,65 @@ def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max
     return run_problem(prob, max_iter=max_iter)
 
 
-def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
-    """The EM loop (``lax.while_loop``) on a prepared problem."""
-    dtype = prob.X.dtype
-    s2 = prob.sigma2_init
-    params0, Sigma0 = prob.theta0() if theta0 is None else theta0
-
-    def cond(s: EMState):
-        return (s.it < max_iter) & ~s.converged & ~s.bad
-
-    def body(s: EMState):
-        T, st, E = prob.e_step((s.params, s.Sigma))
-        warm, conv = warm_phase(prob, s, E)
-        params, Sigma = prob.m_step((s.params, s.Sigma), T, st, warm=warm)
-        ok = jnp.isfinite(E) & _all_finite((params, Sigma))
-        keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
-        return EMState(
-            params=jax.tree_util.tree_map(keep, params, s.params),
-            Sigma=keep(Sigma, s.Sigma),
-            E_prev=keep(E, s.E_prev),
-            it=s.it + ok.astype(s.it.dtype),
-            converged=ok & conv,
-            bad=~ok,
-            history=s.history.at[s.it].set(jnp.where(ok, E, jnp.nan)),
-            warm=None if warm is None else keep(warm, s.warm),
-        )
-
-    # every carry is built from the data (no bare constants): safe under vmap and sharding
-    zero = jnp.zeros((), dtype) * s2
-    init = EMState(
+def init_state(prob: EMProblem, theta0, max_iter: int) -> EMState:
+    """The loop's initial state.  Every carry is built from the data (no bare constants): safe
+    under vmap and sharding."""
+    params0, Sigma0 = theta0
+    zero = jnp.zeros((), prob.X.dtype) * lax.stop_gradient(prob.sigma2_init)
+    return EMState(
         params=params0,
         Sigma=Sigma0,
         E_prev=zero + jnp.inf,
         it=jnp.zeros((), jnp.int32),
         converged=zero > 1.0,
         bad=zero > 1.0,
-        history=jnp.zeros((max_iter,), dtype) * s2 + jnp.nan,
+        history=jnp.zeros((max_iter,), zero.dtype) + zero + jnp.nan,
         warm=initial_warm(prob, zero) if getattr(prob.nmodel, "warm_iters", 0) > 0 else None,
     )
-    s = lax.while_loop(cond, body, init)
+
+
+def em_step(prob: EMProblem, s: EMState) -> EMState:
+    """One EM iteration on the loop state; a no-op once the state has converged or gone bad.
+
+    The single loop body of the engine: ``run_problem`` calls it inside ``lax.while_loop`` (where
+    it is only reached while active) and the unrolled gradient mode inside ``lax.scan`` (where the
+    freeze makes the trailing steps no-ops).
+    """
+    T, st, E = prob.e_step((s.params, s.Sigma))
+    warm, conv = warm_phase(prob, s, E)
+    params, Sigma = prob.m_step((s.params, s.Sigma), T, st, warm=warm)
+    ok = jnp.isfinite(E) & _all_finite((params, Sigma))
+    active = ~s.converged & ~s.bad
+    upd = active & ok
+    keep = lambda new, old: jnp.where(upd, new, old)  # noqa: E731
+    hist = jnp.where(active, jnp.where(ok, E, jnp.nan), s.history[s.it])
+    return EMState(
+        params=jax.tree_util.tree_map(keep, params, s.params),
+        Sigma=keep(Sigma, s.Sigma),
+        E_prev=keep(E, s.E_prev),
+        it=s.it + upd.astype(s.it.dtype),
+        converged=s.converged | (upd & conv),
+        bad=s.bad | (active & ~ok),
+        history=s.history.at[s.it].set(lax.stop_gradient(hist)),
+        warm=None if warm is None else keep(warm, s.warm),
+    )
+
+
+def finish(prob: EMProblem, s: EMState) -> EMOutput:
+    """E-step statistics and the objective at the final parameters, plus the loop's diagnostics."""
     T, st, E = prob.e_step((s.params, s.Sigma))
     status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
     return EMOutput(params=s.params, aux=prob.aux, Sigma=s.Sigma, T=T, stats=st, objective=E,
                     history=s.history, n_iter=s.it, converged=s.converged, status=status,
-                    sigma2_init=s2)
+                    sigma2_init=prob.sigma2_init)
+
+
+def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
+    """The EM loop (``lax.while_loop`` over :func:`em_step`) on a prepared problem."""
+    theta0 = prob.theta0() if theta0 is None else theta0
+
+    def cond(s: EMState):
+        return (s.it < max_iter) & ~s.converged & ~s.bad
+
+    s = lax.while_loop(cond, lambda s: em_step(prob, s), init_state(prob, theta0, max_iter))
+    return finish(prob, s)
