@@ -58,8 +58,15 @@ def choose_block(M: int, N: int) -> int:
 
 
 def whiten(Z: Float[Array, "K d"], L: Float[Array, "d d"], center: Float[Array, " d"]):
-    """Return L^{-1} (z - center) for every row z (rows of the result are whitened points)."""
-    return jax.scipy.linalg.solve_triangular(L, (Z - center).T, lower=True).T
+    """Return L^{-1} (z - center) for every row z (rows of the result are whitened points).
+
+    The d x d inverse is formed (one tiny triangular solve) and applied as a GEMM: a
+    triangular solve with all K points as right-hand sides would be a LAPACK call whose batched
+    form (under vmap) jaxlib splits over the thread pool -- see ``aniso_cpd_jax.linalg``.
+    """
+    d = L.shape[0]
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(d, dtype=L.dtype), lower=True)
+    return (Z - center) @ Linv.T
 
 
 def _block_stats(A, logc, Xb, Xwb, xb_w):

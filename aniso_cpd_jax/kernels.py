@@ -25,6 +25,8 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float
 
+from .linalg import sym_eigh
+
 __all__ = ["gaussian_kernel", "sqdist", "low_rank_eig", "kernel_matmul", "pivoted_cholesky",
            "factor_eig", "limit_lapack_threads"]
 
@@ -94,7 +96,7 @@ def low_rank_eig(G: Float[Array, "M M"], K: int) -> tuple[Float[Array, "M K"], F
 
     Returns (Q, lam) with G ~= Q diag(lam) Q^T, lam sorted descending and clipped at 0.
     """
-    lam, V = jnp.linalg.eigh(0.5 * (G + G.T))
+    lam, V = sym_eigh(0.5 * (G + G.T))  # one LAPACK call per matrix under vmap
     lam = lam[::-1][:K]
     V = V[:, ::-1][:, :K]
     return V, jnp.maximum(lam, 0.0)
@@ -160,7 +162,7 @@ def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
 def factor_eig(F: Float[Array, "M r"], K: int) -> tuple[Float[Array, "M K"], Float[Array, " K"]]:
     """Top-K eigenpairs of F F^T (F: M x r, r >= K) via a thin QR of F; O(M r^2)."""
     Qf, R = jnp.linalg.qr(F, mode="reduced")
-    lam, V = jnp.linalg.eigh(R @ R.T)
+    lam, V = sym_eigh(R @ R.T)
     lam = lam[::-1][:K]
     V = V[:, ::-1][:, :K]
     return Qf @ V, jnp.maximum(lam, 0.0)

@@ -44,10 +44,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_factor, cho_solve
-
 from ..kernels import (factor_eig, gaussian_kernel, limit_lapack_threads, low_rank_eig,
                        pivoted_cholesky)
+from ..linalg import batch_all, spd_solve
 from .base import TransformModel
 
 __all__ = ["Nonrigid", "NonrigidParams", "NonrigidFitted", "EXACT_RANK_CAP", "EXACT_TOL",
@@ -150,12 +149,11 @@ class Nonrigid(TransformModel):
         rhs = jnp.where(pos[:, None], B / jnp.where(pos, sq, 1.0)[:, None], 0.0)
         eye = jnp.eye(M, dtype=G.dtype)
         if shared:
-            c = cho_factor(K + shifts[0] * eye, lower=True)
-            U = cho_solve(c, rhs)
+            U = spd_solve(K + shifts[0] * eye, rhs)
         else:
-            # a Python loop over the d axes, not vmap: a vmapped (batched) cho_factor runs far
-            # slower on CPU than d separate LAPACK calls (measured 0.4 ms vs 200 ms at 128 x 128)
-            U = jnp.stack([cho_solve(cho_factor(K + shifts[j] * eye, lower=True), rhs[:, j])
+            # a Python loop over the d axes: d independent one-matrix LAPACK calls, which the
+            # runtime overlaps (see aniso_cpd_jax.linalg for why never one batched call)
+            U = jnp.stack([spd_solve(K + shifts[j] * eye, rhs[:, j])
                            for j in range(rhs.shape[1])], axis=1)
         return sq[:, None] * U
 
@@ -168,8 +166,8 @@ class Nonrigid(TransformModel):
         eye = jnp.eye(K, dtype=Q.dtype)
         QtB = Qs.T @ B  # (K, d)
 
-        Z = jnp.stack([cho_solve(cho_factor(C + shifts[j] * eye, lower=True), QtB[:, j])
-                       for j in range(B.shape[1])], axis=1)  # loop, not vmap (see _solve_full)
+        Z = jnp.stack([spd_solve(C + shifts[j] * eye, QtB[:, j])
+                       for j in range(B.shape[1])], axis=1)  # loop over axes (see _solve_full)
         return (B - P1[:, None] * (Qs @ Z)) / shifts[None, :]
 
     # --- new points --------------------------------------------------------------------------
@@ -196,15 +194,17 @@ def _solve_factored(F, P1, B, shifts, shared=False):
     FtB = F.T @ B  # (r, d)
 
     if shared:  # isotropic: one factorisation for all d columns
-        Z = cho_solve(cho_factor(C + shifts[0] * eye, lower=True), FtB)
-    else:  # a loop over the d axes, not vmap (batched cho_factor is slow on CPU)
-        Z = jnp.stack([cho_solve(cho_factor(C + shifts[j] * eye, lower=True), FtB[:, j])
+        Z = spd_solve(C + shifts[0] * eye, FtB)
+    else:  # a loop over the d axes (see _solve_full)
+        Z = jnp.stack([spd_solve(C + shifts[j] * eye, FtB[:, j])
                        for j in range(B.shape[1])], axis=1)
     return (B - P1[:, None] * (F @ Z)) / shifts[None, :]
 
 
 def _solve_exact_primal(G, F, ok, P1, B, shifts, shared):
-    return jax.lax.cond(ok, lambda: _solve_factored(F, P1, B, shifts, shared),
+    # batch_all: under vmap one branch for the whole batch (factored only if every item's factor
+    # resolves its kernel), not a select that would run the O(M^3) fallback for every item
+    return jax.lax.cond(batch_all(ok), lambda: _solve_factored(F, P1, B, shifts, shared),
                         lambda: Nonrigid._solve_full(G, P1, B, shifts, shared))
 
 
