@@ -117,3 +117,81 @@ def test_sharded_equals_unsharded():
     assert out["nshards"] == 4  # the batch really is spread over the 4 devices
     assert out["same_iter"]
     assert out["d_moved"] < 1e-12 and out["d_cov"] < 1e-14, out
+
+
+def _lapack_calls(lowered_text):
+    """(target, operand shape) of every LAPACK custom call in lowered StableHLO text."""
+    import re
+
+    out = []
+    for line in lowered_text.splitlines():
+        m = re.search(r"custom_call @(lapack_\w+)", line)
+        if m:
+            t = re.search(r"\}\s*:\s*\(tensor<([\dx]+)x(?:f|c)", line)
+            assert t, line[-200:]
+            out.append((m.group(1), tuple(int(v) for v in t.group(1).split("x"))))
+    return out
+
+
+def test_vmapped_register_issues_no_batched_large_lapack_call():
+    """Under vmap every LAPACK call on an n x n matrix larger than the GMRES/d x d sizes is a
+    one-matrix call (aniso_cpd_jax.linalg): jaxlib splits a batched call over XLA's thread pool and
+    blocks a pool thread, and concurrent batched calls deadlock the pool (seen: vmapped 3-D batch of
+    2 face50 registrations at M = N = 131).  Checked on the forward pass, low rank and both gradient
+    modes."""
+    rng = np.random.default_rng(0)
+    Xs = jnp.asarray(rng.standard_normal((3, 30, 3)))
+    Ys = jnp.asarray(rng.standard_normal((3, 30, 3)))
+
+    def batched(**kw):
+        return jax.vmap(lambda X, Y: acpd.register(X, Y, max_iter=5, **kw).moved)
+
+    fns = {
+        "nonrigid": batched(),
+        "nonrigid iso": batched(noise="isotropic"),
+        "low rank": batched(low_rank=8),
+        "rigid": batched(transform="rigid"),
+        "grad implicit": jax.grad(lambda A, B: jnp.sum(batched(tol=1e-8)(A, B))),
+        "grad unrolled": jax.grad(lambda A, B: jnp.sum(batched(grad_mode="unrolled")(A, B))),
+    }
+    seen_large = 0
+    for name, f in fns.items():
+        for tgt, shape in _lapack_calls(jax.jit(f).lower(Xs, Ys).as_text()):
+            n, batch = shape[-1], int(np.prod(shape[:-2]))
+            if n > 20:  # larger than d (3) and GMRES's restart (20) Hessenberg
+                seen_large += 1
+                assert batch == 1, (name, tgt, shape)
+    assert seen_large > 0  # the 30 x 30 kernel systems are there, one matrix per call
+
+
+DEADLOCK_SCRIPT = textwrap.dedent(r"""
+    import json, jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    import aniso_cpd_jax as acpd
+    from aniso_cpd_jax import datasets
+    cs = [datasets.synthetic_case(131, seed=i, shape="blob") for i in range(4)]
+    Xs = jnp.stack([jnp.asarray(c.X) for c in cs]); Ys = jnp.stack([jnp.asarray(c.Y) for c in cs])
+    opts = dict(beta=2.0, lam=2.0, max_iter=25, tol=0.0)
+    rb = jax.jit(jax.vmap(lambda X, Y: acpd.register(X, Y, **opts)))(Xs, Ys)
+    jax.block_until_ready(rb.moved)
+    f = jax.jit(lambda X, Y: acpd.register(X, Y, **opts))
+    d = max(float(jnp.max(jnp.abs(rb.moved[i] - f(Xs[i], Ys[i]).moved))) for i in range(4))
+    print(json.dumps(dict(d=d)))
+""")
+
+
+def test_vmapped_3d_batch_does_not_deadlock():
+    """Regression: a vmapped batch of 4 anisotropic 3-D registrations at M = N = 131 (d = 3
+    concurrent 131 x 131 factorisations per EM step) hung forever in jaxlib's batched LAPACK before
+    aniso_cpd_jax.linalg; it must finish (in a subprocess with a time limit) and equal the loop."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        p = subprocess.run([sys.executable, "-c", DEADLOCK_SCRIPT], cwd=root, capture_output=True,
+                           text=True, timeout=240, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    except subprocess.TimeoutExpired as e:
+        raise AssertionError("vmapped 3-D batch did not finish in 240 s (LAPACK deadlock?)") from e
+    assert p.returncode == 0, p.stderr[-3000:]
+    import json
+
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["d"] < 1e-9, out

@@ -38,9 +38,7 @@ def test_procrustes_recovers_similarity():
 def _family_check():
     fam = datasets.shape_family(22, n=80, seed=2, rotate=0.1, stds=(0.15, 0.1, 0.06), noise=0.005)
     train, test = fam.shapes[:18], fam.shapes[18:]
-    # batched=False: see _run_isolated (vmapped batches of 80+ points have stalled here)
-    model, br = sm.build_shape_model(train, fam.template, beta=2.0, lam=2.0, max_iter=100,
-                                     batched=False)
+    model, br = sm.build_shape_model(train, fam.template, beta=2.0, lam=2.0, max_iter=100)
     assert bool(np.all(np.asarray(br.converged)))
     evr = np.asarray(model.explained_variance_ratio)
     # the three known modes carry (almost) all the variation, in the right proportions
@@ -75,10 +73,10 @@ def _face50_check():
     # the registration sees shuffled faces; the truth for template point m is face[m]
     shuffled = [f[sub][rng.permutation(len(sub))] for f in faces]
     train, test = slice(0, 40), slice(40, 50)
-    # batched=False: one registration after the other.  The vmapped batch of these faces stalls in
-    # XLA's CPU runtime on some subsets (see the issue's closing note); the loop does not.
+    # one vmapped batch of 40 registrations (this stalled in jaxlib's batched LAPACK before
+    # aniso_cpd_jax.linalg; see tests/test_batch.py::test_vmapped_3d_batch_does_not_deadlock)
     model, br = sm.build_shape_model(shuffled[train], template[sub], beta=2.0, lam=2.0, max_iter=80,
-                                     tol=1e-6, batched=False)
+                                     tol=1e-6)
     C = np.asarray(br.result.moved)
     corr_err = np.mean([_rms(C[i], faces[i][sub]) for i in range(40)])
     spread = np.mean([_rms(faces[i][sub], template[sub]) for i in range(40)])
@@ -97,10 +95,10 @@ def _face50_check():
     assert errs[-1] < 0.5 * errs[0], errs
 
 
-def _run_isolated(name, timeout=120):
-    """Run a check in a fresh process with a time limit.  Batched registrations of some inputs
-    have stalled inside XLA's CPU runtime on this machine (threads parked on a futex, no CPU
-    used; not reproducible one registration at a time); a stall must not hang the suite."""
+def _run_isolated(name, timeout=240):
+    """Run a check in a fresh process with a time limit: a stall of the batched registrations (as
+    jaxlib's batched LAPACK once caused, see aniso_cpd_jax.linalg) fails the test instead of
+    hanging the suite."""
     code = ("import sys; sys.path.insert(0, 'tests'); import jax; "
             "jax.config.update('jax_enable_x64', True); import test_shape_model as t; t.%s()" % name)
     root = Path(__file__).resolve().parents[1]
@@ -108,7 +106,7 @@ def _run_isolated(name, timeout=120):
         p = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
                            timeout=timeout, env=dict(os.environ))
     except subprocess.TimeoutExpired:
-        pytest.xfail(f"{name}: stalled in the XLA CPU runtime for {timeout} s (known, see module)")
+        pytest.fail(f"{name}: did not finish in {timeout} s (stalled batched registration?)")
     assert p.returncode == 0, p.stderr[-4000:]
 
 
