@@ -67,15 +67,42 @@ def batch_mesh(devices=None):
     return jax.make_mesh((len(devices),), ("batch",), axis_types=(AxisType.Auto,), devices=devices)
 
 
-@partial(jax.jit, static_argnames=("opts", "shared_y", "hyper_axes"))
-def _batched(X, Y, xw, yw, beta, lam, w, tol, *, opts, shared_y, hyper_axes):
+STRATEGIES = ("auto", "vmap", "map")
+
+
+@partial(jax.jit, static_argnames=("opts", "shared_y", "hyper_axes", "strategy", "n_dev"))
+def _batched(X, Y, xw, yw, beta, lam, w, tol, *, opts, shared_y, hyper_axes, strategy="vmap",
+             n_dev=1):
     kw = dict(opts)
     ya = None if shared_y else 0
+    in_axes = (0, ya, 0, ya) + hyper_axes
+    args = (X, Y, xw, yw, beta, lam, w, tol)
 
     def one(X, Y, xw, yw, beta, lam, w, tol):
         return register(X, Y, x_weights=xw, y_weights=yw, beta=beta, lam=lam, w=w, tol=tol, **kw)
 
-    return jax.vmap(one, in_axes=(0, ya, 0, ya) + hyper_axes)(X, Y, xw, yw, beta, lam, w, tol)
+    if strategy == "vmap":
+        return jax.vmap(one, in_axes=in_axes)(*args)
+
+    # "map": items one after the other inside the compiled program (lax.map), each EM loop
+    # stopping at its own convergence; with several devices, vmap over a device axis of the
+    # (n_dev, B / n_dev) reshaped batch and map over the items each device holds
+    def seq(*a):
+        mapped = [x for x, ax in zip(a, in_axes) if ax == 0]
+
+        def body(m):
+            it = iter(m)
+            full = [next(it) if ax == 0 else x for x, ax in zip(a, in_axes)]
+            return one(*full)
+
+        return jax.lax.map(body, mapped)
+
+    if n_dev == 1:
+        return seq(*args)
+    split = [x.reshape((n_dev, x.shape[0] // n_dev) + x.shape[1:]) if ax == 0 else x
+             for x, ax in zip(args, in_axes)]
+    out = jax.vmap(seq, in_axes=in_axes)(*split)
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
 
 
 class BatchResult(eqx.Module):
@@ -168,6 +195,7 @@ def register_batch(
     y_weights: Sequence | None = None,
     shard: bool | None = None,
     devices=None,
+    strategy: str = "auto",
     **options,
 ) -> BatchResult:
     """Register B pairs (X_i, Y_i) at once: pad, vmap and (with several devices) shard.
@@ -181,6 +209,13 @@ def register_batch(
       shard: shard the batch over ``devices`` (default: all devices) along a "batch" mesh axis;
         None (default) shards when more than one device is present.  The batch is padded to a
         multiple of the device count with copies of item 0, which are dropped again.
+      strategy: how the items run inside the one compiled program.  ``"vmap"``: vectorised, one
+        EM loop for the whole batch that runs until the slowest item converges (converged items
+        are frozen), best on accelerators.  ``"map"``: ``lax.map`` over the items, each EM loop
+        stopping at its own convergence, best on CPU (measured, 40 face50 registrations,
+        2-core CPU: "vmap" 2.7x the time of "map"; benchmarks/bench_batch.py).  ``"auto"`` (default): "map" when the devices
+        are CPUs, else "vmap".  Results agree to rounding; with sharding, "map" maps over the
+        items of each device.
       **options: ``register``'s static options (transform, noise, max_iter, normalize, low_rank,
         order, block, grad_mode, ...).
 
@@ -217,6 +252,10 @@ def register_batch(
     haxes = tuple(h[1] for h in hy)
 
     devs = list(jax.devices() if devices is None else devices)
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy: must be one of {STRATEGIES}, got {strategy!r}")
+    if strategy == "auto":
+        strategy = "map" if all(dv.platform == "cpu" for dv in devs) else "vmap"
     if shard is None:
         shard = len(devs) > 1
     n_dev = len(devs) if shard else 1
@@ -232,7 +271,8 @@ def register_batch(
         rep = NamedSharding(mesh, P())
         args = [jax.device_put(a, sh if b else rep) for a, b in zip(args, batched)]
     opts = tuple(sorted(options.items()))
-    res = _batched(*args, opts=opts, shared_y=bool(shared_y), hyper_axes=haxes)
+    res = _batched(*args, opts=opts, shared_y=bool(shared_y), hyper_axes=haxes, strategy=strategy,
+                   n_dev=n_dev)
     if Bp != B:
         res = jax.tree_util.tree_map(lambda a: a[:B], res)
     return BatchResult(result=res, n_x=tuple(int(v) for v in n_x), n_y=tuple(int(v) for v in n_y))

@@ -232,9 +232,10 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
       tangent: with ``scale``, project the aligned shapes onto the tangent plane at the mean.
       transform, noise, **options: passed to :func:`aniso_cpd_jax.register_batch` (beta, lam, w,
         max_iter, low_rank, ...).
-      batched: register all shapes in one vmapped (and sharded) call (default), or one after the
-        other with ``register`` (one compilation when the shapes have equal sizes; the results
-        are stacked into the same BatchResult).
+      batched: register all shapes in one compiled :func:`~aniso_cpd_jax.register_batch` call
+        (default; sharded over several devices; ``strategy=`` picks vectorised or mapped items),
+        or one after the other with ``register`` from Python (one compilation when the shapes
+        have equal sizes; the results are stacked into the same BatchResult).
 
     Returns:
       (model, batch_result): the :class:`ShapeModel` and the :class:`BatchResult` of the
@@ -247,7 +248,7 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
         from .batch import BatchResult, pad_points
 
         Xp, xw, n_x = pad_points(list(shapes))
-        opts = {k: v for k, v in options.items() if k not in ("shard", "devices")}
+        opts = {k: v for k, v in options.items() if k not in ("shard", "devices", "strategy")}
         rs = [register(jnp.asarray(X), template, x_weights=jnp.asarray(w), transform=transform,
                        noise=noise, **opts) for X, w in zip(Xp, xw)]
         stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *rs)
@@ -258,8 +259,8 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
     mean, modes, var, total = pca(aligned, n_modes)
     scores = jnp.einsum("kmd,smd->sk", modes, aligned - mean)
     reg_opts = dict(options, transform=transform, noise=noise, correspondence=correspondence)
-    reg_opts.pop("shard", None)
-    reg_opts.pop("devices", None)
+    for k in ("shard", "devices", "strategy"):
+        reg_opts.pop(k, None)
     model = ShapeModel(mean=mean, modes=modes, variances=var, total_variance=total,
                        template=template, scores=scores, aligned=aligned, scale=scale,
                        tangent=tangent,

@@ -10,6 +10,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
@@ -59,13 +60,15 @@ def test_grad_through_vmap_equals_loop():
         np.testing.assert_allclose(gY[i], rY, rtol=0, atol=1e-7 * scale)
 
 
-def test_padded_equals_unpadded():
-    """Ragged batch: padding with weight-0 points (both X and Y) changes nothing."""
+@pytest.mark.parametrize("strategy", ["vmap", "map"])
+def test_padded_equals_unpadded(strategy):
+    """Ragged batch: padding with weight-0 points (both X and Y) changes nothing, whether the items
+    run vectorised (one EM loop) or mapped (lax.map, each its own loop)."""
     cases = _cases([30, 40])
     # different N and M within the batch: drop some X points of item 0, some Y points of item 1
     Xs = [cases[0][0][:26], cases[1][0]]
     Ys = [cases[0][1], cases[1][1][:33]]
-    br = acpd.register_batch(Xs, Ys, shard=False, **OPTS)
+    br = acpd.register_batch(Xs, Ys, shard=False, strategy=strategy, **OPTS)
     assert br.moved.shape == (2, 33, 2)  # padded to the largest M
     for i in range(2):
         r = acpd.register(Xs[i], Ys[i], **OPTS)
@@ -95,13 +98,16 @@ SHARD_SCRIPT = textwrap.dedent(r"""
         c = datasets.synthetic_case(n, stds=(0.02, 0.05), seed=i, shape="fish", amplitude=0.08)
         Xs.append(c.X); Ys.append(c.Y)
     opts = dict(beta=1.5, lam=1.0, w=0.05, max_iter=60, tol=1e-9)
-    a = acpd.register_batch(Xs, Ys, shard=True, **opts)
-    b = acpd.register_batch(Xs, Ys, shard=False, **opts)
-    nshards = len(a.result.moved.sharding.device_set)
-    d_moved = max(float(jnp.max(jnp.abs(a[i].moved - b[i].moved))) for i in range(5))
-    d_cov = float(jnp.max(jnp.abs(a.cov - b.cov)))
-    same_iter = bool(np.all(np.asarray(a.n_iter) == np.asarray(b.n_iter)))
-    print(json.dumps(dict(nshards=nshards, d_moved=d_moved, d_cov=d_cov, same_iter=same_iter)))
+    b = acpd.register_batch(Xs, Ys, shard=False, strategy="vmap", **opts)
+    out = {}
+    for strategy in ("vmap", "map"):
+        a = acpd.register_batch(Xs, Ys, shard=True, strategy=strategy, **opts)
+        out[strategy] = dict(
+            nshards=len(a.result.moved.sharding.device_set),
+            d_moved=max(float(jnp.max(jnp.abs(a[i].moved - b[i].moved))) for i in range(5)),
+            d_cov=float(jnp.max(jnp.abs(a.cov - b.cov))),
+            same_iter=bool(np.all(np.asarray(a.n_iter) == np.asarray(b.n_iter))))
+    print(json.dumps(out))
 """)
 
 
@@ -113,10 +119,11 @@ def test_sharded_equals_unsharded():
     assert p.returncode == 0, p.stderr[-3000:]
     import json
 
-    out = json.loads(p.stdout.strip().splitlines()[-1])
-    assert out["nshards"] == 4  # the batch really is spread over the 4 devices
-    assert out["same_iter"]
-    assert out["d_moved"] < 1e-12 and out["d_cov"] < 1e-14, out
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    for strategy, out in res.items():
+        assert out["nshards"] == 4, (strategy, out)  # the batch really is spread over 4 devices
+        assert out["same_iter"], (strategy, out)
+        assert out["d_moved"] < 1e-12 and out["d_cov"] < 1e-14, (strategy, out)
 
 
 def _lapack_calls(lowered_text):
