@@ -202,3 +202,17 @@ def test_vmapped_3d_batch_does_not_deadlock():
 
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["d"] < 1e-9, out
+
+
+def test_grad_through_register_batch_strategies_agree():
+    """Reverse mode through register_batch: the mapped (lax.map) and vectorised strategies give
+    the same gradient (the default implicit adjoint, per item)."""
+    cases = _cases([30, 30, 30])
+    Xs = jnp.stack([c[0] for c in cases])
+    Ys = jnp.stack([c[1] for c in cases])
+    opts = dict(OPTS, tol=1e-10)
+    g = {s: jax.grad(lambda X: jnp.sum(acpd.register_batch(X, Ys, strategy=s, shard=False, **opts)
+                                       .result.moved ** 2))(Xs) for s in ("map", "vmap")}
+    scale = float(jnp.abs(g["map"]).max())
+    assert scale > 0 and np.all(np.isfinite(np.asarray(g["map"])))
+    np.testing.assert_allclose(g["map"], g["vmap"], rtol=0, atol=1e-7 * scale)
