@@ -11,8 +11,10 @@ with gdb on a 2-thread pool: both threads parked in ``lapack_dpotrf_ffi`` ->
 ``ParallelBatchMap``; vmapped batch of 2 face50 registrations at M = N = 131).  A call with a
 batch of one matrix runs inline and never waits, so it cannot take part.
 
-The primitives here keep every O(n^3) LAPACK call of the library at one matrix per call: their
-batching rules loop (``lax.map``) over a batched matrix instead of issuing one batched call.
+The primitives here keep every O(n^3) LAPACK call of the library at one matrix per call on CPU:
+under vmap they carry the batch as leading dimensions, and their CPU lowering loops
+(``lax.map``) over it instead of issuing one batched call.  Other platforms lower to the one
+batched call (GPU solvers batch natively and have no such thread-pool wait).
 Independent calls (the d axes, the items of a vmapped batch inside one loop step) still run
 concurrently on the pool; nothing is serialised that the runtime could otherwise overlap except
 the chunks of one batched call.  A batched right-hand side with a shared matrix is folded into
@@ -46,22 +48,47 @@ def _moveaxis0(x, d):
     return x if d == 0 else jnp.moveaxis(x, d, 0)
 
 
-# --- Cholesky factor, one matrix per LAPACK call ----------------------------------------------
+# --- primitives with leading batch dimensions, lowered per platform ----------------------------
+def _per_matrix(fn, n_out, *arrays):
+    """fn applied one matrix at a time over the common leading batch dims (CPU lowering)."""
+    batch = arrays[0].shape[:-2]
+    if not batch:
+        return fn(*arrays)
+    flat = [a.reshape((-1,) + a.shape[-2:]) if a.ndim > 1 else a.reshape(-1, a.shape[-1])
+            for a in arrays]
+    out = lax.map(lambda xs: fn(*xs), tuple(flat))
+    if n_out == 1:
+        return out.reshape(batch + out.shape[1:])
+    return tuple(o.reshape(batch + o.shape[1:]) for o in out)
+
+
+def _register(prim, dense_fn, n_out):
+    """Lowering: CPU loops over the batch (one LAPACK call per matrix); other platforms make the
+    one batched call (GPU solvers batch natively and have no such thread-pool hazard)."""
+    multi = n_out > 1
+
+    def cpu(*a):
+        out = _per_matrix(dense_fn, n_out, *a)
+        return list(out) if multi else out
+
+    def other(*a):
+        out = dense_fn(*a)
+        return list(out) if multi else out
+
+    mlir.register_lowering(prim, mlir.lower_fun(other, multiple_results=multi))
+    mlir.register_lowering(prim, mlir.lower_fun(cpu, multiple_results=multi), platform="cpu")
+    prim.def_impl(jax.jit(prim.bind))
+
+
+# Cholesky factor: A (..., n, n) -> lower L (..., n, n)
 _chol_p = Primitive("acpd_cholesky")
-
-
-def _chol_impl(A):
-    return jnp.linalg.cholesky(A)
-
-
-_chol_p.def_impl(_chol_impl)
 _chol_p.def_abstract_eval(lambda A: jax.core.ShapedArray(A.shape, A.dtype))
-mlir.register_lowering(_chol_p, mlir.lower_fun(_chol_impl, multiple_results=False))
+_register(_chol_p, jnp.linalg.cholesky, 1)
 
 
 def _chol_batch(args, dims):
     (A,), (d,) = args, dims
-    return lax.map(_chol_p.bind, _moveaxis0(A, d)), 0
+    return _chol_p.bind(_moveaxis0(A, d)), 0
 
 
 batching.primitive_batchers[_chol_p] = _chol_batch
@@ -76,36 +103,38 @@ ad.primitive_jvps[_chol_p] = _chol_jvp
 
 
 def cholesky1(A: jax.Array) -> jax.Array:
-    """Lower Cholesky factor of one SPD (n, n) matrix; a loop of single calls under vmap."""
+    """Lower Cholesky factor of one SPD (n, n) matrix; on CPU a loop of single calls under vmap."""
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ValueError(f"cholesky1: expected a square (n, n) matrix, got {A.shape}")
     return _chol_p.bind(A)
 
 
-# --- solve with a Cholesky factor: linear in b -------------------------------------------------
+# solve with a Cholesky factor, linear in b: L (..., n, n), b (..., n, k) -> (..., n, k)
 _cho_solve_p = Primitive("acpd_cho_solve")
+_cho_solve_p.def_abstract_eval(lambda L, b: jax.core.ShapedArray(b.shape, b.dtype))
 
 
-def _cho_solve_impl(L, b):
+def _cho_solve_dense(L, b):
     return jax.scipy.linalg.cho_solve((L, True), b)
 
 
-_cho_solve_p.def_impl(_cho_solve_impl)
-_cho_solve_p.def_abstract_eval(lambda L, b: jax.core.ShapedArray(b.shape, b.dtype))
-mlir.register_lowering(_cho_solve_p, mlir.lower_fun(_cho_solve_impl, multiple_results=False))
+_register(_cho_solve_p, _cho_solve_dense, 1)
 
 
 def _cho_solve_batch(args, dims):
     L, b = args
     dL, db = dims
     if dL is None:  # shared factor: fold the batch into the right-hand side's columns
-        bb = _moveaxis0(b, db)  # (B, n, k)
-        B, n, k = bb.shape
-        x = _cho_solve_p.bind(L, jnp.moveaxis(bb, 0, 1).reshape(n, B * k))
-        return jnp.moveaxis(x.reshape(n, B, k), 1, 0), 0
+        bb = _moveaxis0(b, db)  # (B, ..., n, k)
+        Bsz = bb.shape[0]
+        n, k = bb.shape[-2:]
+        cols = jnp.moveaxis(bb, 0, -2)  # (..., n, B, k)
+        x = _cho_solve_p.bind(L, cols.reshape(cols.shape[:-2] + (Bsz * k,)))
+        return jnp.moveaxis(x.reshape(cols.shape), -2, 0), 0
     Lb = _moveaxis0(L, dL)
-    bb = jnp.broadcast_to(b, (Lb.shape[0],) + b.shape) if db is None else _moveaxis0(b, db)
-    return lax.map(lambda a: _cho_solve_p.bind(*a), (Lb, bb)), 0
+    bb = _moveaxis0(b, db) if db is not None else b
+    bb = jnp.broadcast_to(bb, Lb.shape[:-2] + bb.shape[bb.ndim - 2:])
+    return _cho_solve_p.bind(Lb, bb), 0
 
 
 batching.primitive_batchers[_cho_solve_p] = _cho_solve_batch
@@ -168,26 +197,17 @@ def _spd_solve_jvp(primals, tangents):
     return x, cho_solve1(L, db - dA @ x)
 
 
-# --- symmetric eigendecomposition --------------------------------------------------------------
+# --- symmetric eigendecomposition: A (..., n, n) -> w (..., n), V (..., n, n) --------------------
 _eigh_p = Primitive("acpd_eigh")
 _eigh_p.multiple_results = True
-
-
-def _eigh_impl(A):
-    w, V = jnp.linalg.eigh(A)
-    return [w, V]
-
-
-_eigh_p.def_impl(_eigh_impl)
-_eigh_p.def_abstract_eval(lambda A: [jax.core.ShapedArray(A.shape[:1], A.dtype),
+_eigh_p.def_abstract_eval(lambda A: [jax.core.ShapedArray(A.shape[:-1], A.dtype),
                                      jax.core.ShapedArray(A.shape, A.dtype)])
-mlir.register_lowering(_eigh_p, mlir.lower_fun(_eigh_impl, multiple_results=True))
+_register(_eigh_p, lambda A: tuple(jnp.linalg.eigh(A)), 2)
 
 
 def _eigh_batch(args, dims):
     (A,), (d,) = args, dims
-    w, V = lax.map(lambda a: tuple(_eigh_p.bind(a)), _moveaxis0(A, d))
-    return [w, V], [0, 0]
+    return _eigh_p.bind(_moveaxis0(A, d)), [0, 0]
 
 
 batching.primitive_batchers[_eigh_p] = _eigh_batch
