@@ -9,9 +9,10 @@ need nothing but ``jax.vmap``::
 :func:`register_batch` handles ragged lists: every set is padded to the largest size with weight-0
 points (the E-step masks them in log space, the kernel decouples them, every count and the
 normalisation use the weights), so a padded registration equals the unpadded one (to ~1e-14 in
-float64, tested).  With more than one device the batch is sharded over a 1-D mesh ("batch" axis)
-and run as ``jit(vmap(register))``; XLA partitions the computation, each device registering its
-share of the batch.
+float64, tested).  The items run vectorised (``strategy="vmap"``: one EM loop for the batch, for
+accelerators) or mapped (``"map"``: ``lax.map``, each loop stopping at its own convergence; the
+CPU default).  With more than one device the batch is sharded over a 1-D mesh ("batch" axis); XLA
+partitions the computation, each device registering its share of the batch.
 """
 
 from __future__ import annotations
@@ -198,7 +199,7 @@ def register_batch(
     strategy: str = "auto",
     **options,
 ) -> BatchResult:
-    """Register B pairs (X_i, Y_i) at once: pad, vmap and (with several devices) shard.
+    """Register B pairs (X_i, Y_i) in one compiled call: pad, vmap or map, and shard.
 
     Args:
       Xs: a list of (N_i, d) fixed sets, or a stacked (B, N, d) array.
@@ -212,10 +213,10 @@ def register_batch(
       strategy: how the items run inside the one compiled program.  ``"vmap"``: vectorised, one
         EM loop for the whole batch that runs until the slowest item converges (converged items
         are frozen), best on accelerators.  ``"map"``: ``lax.map`` over the items, each EM loop
-        stopping at its own convergence, best on CPU (measured, 40 face50 registrations,
-        2-core CPU: "vmap" 2.7x the time of "map"; benchmarks/bench_batch.py).  ``"auto"`` (default): "map" when the devices
-        are CPUs, else "vmap".  Results agree to rounding; with sharding, "map" maps over the
-        items of each device.
+        stopping at its own convergence, best on CPU (measured, 40 face50 registrations, 2-core
+        CPU: "vmap" took 2.7x the time of "map"; benchmarks/bench_batch.py).  ``"auto"``
+        (default): "map" when the devices are CPUs, else "vmap".  Results agree to rounding;
+        with sharding, "map" maps over the items of each device.
       **options: ``register``'s static options (transform, noise, max_iter, normalize, low_rank,
         order, block, grad_mode, ...).
 
