@@ -54,8 +54,7 @@ def _per_matrix(fn, n_out, *arrays):
     batch = arrays[0].shape[:-2]
     if not batch:
         return fn(*arrays)
-    flat = [a.reshape((-1,) + a.shape[-2:]) if a.ndim > 1 else a.reshape(-1, a.shape[-1])
-            for a in arrays]
+    flat = [a.reshape((-1,) + a.shape[-2:]) for a in arrays]  # every operand is (..., n, m)
     out = lax.map(lambda xs: fn(*xs), tuple(flat))
     if n_out == 1:
         return out.reshape(batch + out.shape[1:])

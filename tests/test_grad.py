@@ -137,3 +137,14 @@ def test_bad_grad_mode():
     with pytest.raises(ValueError, match="grad_mode"):
         acpd.register(np.zeros((5, 2)) + np.arange(5)[:, None], np.ones((4, 2)) + np.arange(4)[:, None],
                       grad_mode="adjoint")
+
+
+def test_second_order_raises_clearly(problem):
+    """Second-order derivatives are not supported: a clear error, not a NaN or a wrong number
+    (both of which jax.hessian returned before, through custom_root / the unrolled scan)."""
+    X, Y, *_ = problem
+    for mode in ("implicit", "unrolled"):
+        f = lambda b: jnp.sum(acpd.register(X, Y, beta=b, max_iter=5, tol=0.0,  # noqa: E731
+                                            grad_mode=mode).moved ** 2)
+        with pytest.raises(NotImplementedError, match="not differentiable"):
+            jax.hessian(f)(1.5)
