@@ -18,8 +18,8 @@ E-step streamed and never stored).  Memory does not grow with the number of EM i
 the backward pass costs a few tens of EM iterations' worth of (linearised) work, independent of
 how many iterations the forward run took.  Two rules, same numbers:
 
-* ``rule="jvp"`` (default): a ``custom_jvp`` (``lax.custom_root``) whose tangent solve is a
-  transposable GMRES (``lax.custom_linear_solve``).  JAX transposes it for reverse mode, so
+* ``rule="jvp"`` (default): a ``custom_jvp`` whose tangent solve is a transposable GMRES
+  (``lax.custom_linear_solve``), traced only when a derivative is taken.  JAX transposes it for reverse mode, so
   ``jax.jvp``, ``jax.jacfwd``, ``jax.grad``, ``jax.vjp`` and ``jax.jacrev`` all work, under jit
   and vmap.
 * ``rule="vjp"``: a hand-written ``custom_vjp`` whose backward pass is its own loop (GMRES on
@@ -187,27 +187,45 @@ def _loop_info(out: EMOutput):
 
 
 def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
-    """theta* by the while-loop engine, derivative by the implicit function theorem (custom_jvp)."""
+    """theta* by the while-loop engine, derivative by the implicit function theorem (custom_jvp).
+
+    The rule is a ``jax.custom_jvp`` whose tangent is the solution of (I - J) dtheta = dF/dp dp,
+    solved by ``lax.custom_linear_solve`` (linear in its right-hand side and transposable: its
+    transpose is the same solver on (I - J)^T, the adjoint system), so forward and reverse mode
+    both work.  Unlike ``lax.custom_root`` (used before, same numbers), nothing of the derivative
+    is traced unless a derivative is taken: a plain forward ``register`` traces only the loop
+    (measured at M = N = 1000, anisotropic: tracing 2.4 s -> 0.33 s).
+    """
     solver = mode.solver
-
-    def f(theta):
-        return _tsub(prob.fixed_point_map(theta), theta)
-
+    dyn, static = eqx.partition(prob, eqx.is_inexact_array)
     dt = prob.X.dtype
 
-    def solve(_f, guess):
-        out = run_problem(prob, max_iter=max_iter, theta0=guess)
-        # custom_root's aux must be floating (its tangent rule cannot carry float0)
+    def F(theta, dyn_):
+        return eqx.combine(dyn_, static).fixed_point_map(theta)
+
+    @jax.custom_jvp
+    def fp(dyn_, theta0_):
+        out = run_problem(eqx.combine(dyn_, static), max_iter=max_iter, theta0=theta0_)
         n, c, st, h = _loop_info(out)
+        # floating loop information: its tangent is an ordinary zero (no float0 plumbing)
         return (out.params, out.Sigma), (n.astype(dt), c.astype(dt), st.astype(dt), h)
 
-    def tangent_solve(g, y):
-        # g = (J - I) linearised at theta*.  Wrapped in custom_linear_solve so that JAX treats
-        # the solve as linear in y (GMRES's stopping rule is not) and can transpose it: the
-        # transpose is the same solver applied to (J - I)^T -- the adjoint system.
-        return lax.custom_linear_solve(g, y, solve=solver.solve, transpose_solve=solver.solve)
+    @fp.defjvp
+    def fp_jvp(primals, tangents):
+        dyn_, theta0_ = primals
+        ddyn, _ = tangents  # theta* does not depend on the starting point
+        theta, info = fp(dyn_, theta0_)
+        _, rhs = jax.jvp(lambda d: F(theta, d), (dyn_,), (ddyn,))  # dF/dp dp
+        _, J = jax.linearize(lambda th: F(th, dyn_), theta)
 
-    theta, (n, c, st, h) = lax.custom_root(f, theta0, solve, tangent_solve, has_aux=True)
+        def matvec(v):  # (I - J) v
+            return _tsub(v, J(v))
+
+        dtheta = lax.custom_linear_solve(matvec, rhs, solve=solver.solve,
+                                         transpose_solve=solver.solve)
+        return (theta, info), (dtheta, jax.tree_util.tree_map(jnp.zeros_like, info))
+
+    theta, (n, c, st, h) = fp(dyn, theta0)
     sg = lax.stop_gradient
     return theta, (sg(n).astype(jnp.int32), sg(c) > 0, sg(st).astype(jnp.int32), sg(h))
 
