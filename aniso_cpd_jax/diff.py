@@ -135,7 +135,7 @@ class Neumann:
 class Implicit:
     """Implicit differentiation at the EM fixed point (see the module docstring).
 
-    rule: ``"jvp"`` (custom_root: forward and reverse mode) or ``"vjp"`` (custom_vjp with its own
+    rule: ``"jvp"`` (custom_jvp: forward and reverse mode) or ``"vjp"`` (custom_vjp with its own
     backward loop: reverse only, the sharding-robust form).  solver: :class:`GMRES` (default) or
     :class:`Neumann`, or any hashable object with ``solve(A, b)``.
     """
@@ -192,7 +192,7 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
     The rule is a ``jax.custom_jvp`` whose tangent is the solution of (I - J) dtheta = dF/dp dp,
     solved by ``lax.custom_linear_solve`` (linear in its right-hand side and transposable: its
     transpose is the same solver on (I - J)^T, the adjoint system), so forward and reverse mode
-    both work.  Unlike ``lax.custom_root`` (used before, same numbers), nothing of the derivative
+    both work.  Unlike ``lax.custom_root`` (used before; same formula), nothing of the derivative
     is traced unless a derivative is taken: a plain forward ``register`` traces only the loop
     (measured at M = N = 1000, anisotropic: tracing 2.4 s -> 0.33 s).
     """
