@@ -158,3 +158,12 @@ def test_integer_input_is_promoted_to_float(case):
     _finite(res)
     ref = acpd.register(X.astype(np.float64), Y.astype(np.float64), **OPTS)
     np.testing.assert_allclose(np.asarray(res.moved), np.asarray(ref.moved), rtol=0, atol=1e-9)
+
+
+def test_register_batch_options(case):
+    X, Y = case
+    for call, name in ((lambda: acpd.register_batch([X, X], [Y, Y], strategy="parallel"), "strategy"),
+                       (lambda: acpd.register_batch([X, X], [Y], max_iter=5), "Xs and Ys"),
+                       (lambda: acpd.register_batch([X, X], Y, beta=[1.0, 2.0, 3.0]), "beta")):
+        with pytest.raises(ValueError, match=name):
+            call()
