@@ -107,6 +107,15 @@ SHARD_SCRIPT = textwrap.dedent(r"""
             d_moved=max(float(jnp.max(jnp.abs(a[i].moved - b[i].moved))) for i in range(5)),
             d_cov=float(jnp.max(jnp.abs(a.cov - b.cov))),
             same_iter=bool(np.all(np.asarray(a.n_iter) == np.asarray(b.n_iter))))
+    # reverse mode through the sharded batch (default implicit adjoint), stacked 4-item form
+    Xst, Yst = jnp.stack([x[:30] for x in Xs[:4]]), jnp.stack([y[:30] for y in Ys[:4]])
+    gopts = dict(opts, tol=1e-10)
+    def grad(strategy, shard):
+        return jax.grad(lambda X: jnp.sum(acpd.register_batch(
+            X, Yst, strategy=strategy, shard=shard, **gopts).result.moved ** 2))(Xst)
+    g0 = grad("vmap", False)
+    for strategy in ("vmap", "map"):
+        out[strategy]["d_grad"] = float(jnp.max(jnp.abs(grad(strategy, True) - g0)) / jnp.max(jnp.abs(g0)))
     print(json.dumps(out))
 """)
 
@@ -124,6 +133,7 @@ def test_sharded_equals_unsharded():
         assert out["nshards"] == 4, (strategy, out)  # the batch really is spread over 4 devices
         assert out["same_iter"], (strategy, out)
         assert out["d_moved"] < 1e-12 and out["d_cov"] < 1e-14, (strategy, out)
+        assert out["d_grad"] < 1e-8, (strategy, out)
 
 
 def _lapack_calls(lowered_text):
