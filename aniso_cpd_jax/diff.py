@@ -197,7 +197,9 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
     (measured at M = N = 1000, anisotropic: tracing 2.4 s -> 0.33 s).
     """
     solver = mode.solver
-    dyn, static = eqx.partition(prob, eqx.is_inexact_array)
+    # every array leaf is an explicit argument (bool ones too, e.g. the kernel factor's "F_ok"): a
+    # traced array closed over by the custom rule would leak under vmap(grad)
+    dyn, static = eqx.partition(prob, eqx.is_array)
     dt = prob.X.dtype
 
     def F(theta, dyn_):
@@ -232,7 +234,9 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
 
 def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
     """theta* by the while-loop engine, reverse-mode derivative by a hand-written custom_vjp."""
-    dyn, static = eqx.partition(prob, eqx.is_inexact_array)
+    # every array leaf is an explicit argument (bool ones too, e.g. the kernel factor's "F_ok"): a
+    # traced array closed over by the custom rule would leak under vmap(grad)
+    dyn, static = eqx.partition(prob, eqx.is_array)
     solver = mode.solver
 
     def F(theta, dyn_):

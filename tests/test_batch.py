@@ -226,3 +226,38 @@ def test_grad_through_register_batch_strategies_agree():
     scale = float(jnp.abs(g["map"]).max())
     assert scale > 0 and np.all(np.isfinite(np.asarray(g["map"])))
     np.testing.assert_allclose(g["map"], g["vmap"], rtol=0, atol=1e-7 * scale)
+
+
+def test_vmap_of_grad_with_factored_solve(monkeypatch):
+    """Per-item gradients (vmap of grad) through the factored exact M-W solve, the path of
+    M >= FACTORED_MIN_M (lowered to 32 here so that 44 points take it): its bool "factor
+    resolves the kernel" flag must reach the implicit rule as an argument (a closed-over traced
+    bool leaked out of vmap(grad) as a constant before), and under vmap the factored/fallback
+    choice is one for the batch."""
+    from aniso_cpd_jax.transforms import nonrigid as nr
+
+    monkeypatch.setattr(nr, "FACTORED_MIN_M", 32)
+    monkeypatch.setattr(nr, "_exact_rank", lambda M: M)  # full rank: the factor resolves G
+    jax.clear_caches()
+    cases = [datasets.synthetic_case(44, seed=i, amplitude=0.08) for i in range(2)]
+    Xs = jnp.stack([jnp.asarray(c.X) for c in cases])
+    Ys = jnp.stack([jnp.asarray(c.Y) for c in cases])
+
+    def f(X, Y):
+        return jnp.sum(acpd.register(X, Y, beta=2.0, lam=2.0, max_iter=300, tol=1e-10).moved ** 2)
+
+    for Y in Ys:  # the factored branch is the one taken (not the Cholesky fallback)
+        aux = nr.Nonrigid().prepare(Y, jnp.ones(44), {"beta": jnp.asarray(2.0)})
+        assert bool(aux["F_ok"])
+    assert all(bool(acpd.register(X, Y, beta=2.0, lam=2.0, max_iter=300, tol=1e-10).converged)
+               for X, Y in zip(Xs, Ys))
+    gv = jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1))))(Xs, Ys)
+    g1 = jax.jit(jax.grad(f, argnums=(0, 1)))
+    for i in range(2):
+        for a, b in zip(gv, g1(Xs[i], Ys[i])):
+            scale = float(jnp.abs(b).max())
+            assert scale > 0
+            # GMRES (relative tol 1e-8) runs until every item of the batch has converged, so the
+            # batched adjoint is solved a little further than the single one: 1e-6, not 1e-12
+            np.testing.assert_allclose(a[i], b, rtol=0, atol=1e-6 * scale)
+    jax.clear_caches()
