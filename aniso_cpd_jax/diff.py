@@ -186,6 +186,23 @@ def _loop_info(out: EMOutput):
     return (out.n_iter, out.converged, out.status, sg(out.history))
 
 
+def _split(prob: EMProblem, max_iter: int):
+    """(dyn, F, run) for the implicit rules: the problem's arrays as one explicit argument, the
+    fixed-point map F(theta, dyn) and the engine's loop run(dyn, theta0) -> EMOutput.
+
+    Every array leaf goes into ``dyn``, bool ones too (e.g. the kernel factor's "F_ok"): a traced
+    array closed over by a custom rule leaks out of vmap(grad) as a constant."""
+    dyn, static = eqx.partition(prob, eqx.is_array)
+
+    def F(theta, dyn_):
+        return eqx.combine(dyn_, static).fixed_point_map(theta)
+
+    def run(dyn_, theta0_):
+        return run_problem(eqx.combine(dyn_, static), max_iter=max_iter, theta0=theta0_)
+
+    return dyn, F, run
+
+
 def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
     """theta* by the while-loop engine, derivative by the implicit function theorem (custom_jvp).
 
@@ -197,17 +214,12 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
     (measured at M = N = 1000, anisotropic: tracing 2.4 s -> 0.33 s).
     """
     solver = mode.solver
-    # every array leaf is an explicit argument (bool ones too, e.g. the kernel factor's "F_ok"): a
-    # traced array closed over by the custom rule would leak under vmap(grad)
-    dyn, static = eqx.partition(prob, eqx.is_array)
+    dyn, F, run = _split(prob, max_iter)
     dt = prob.X.dtype
-
-    def F(theta, dyn_):
-        return eqx.combine(dyn_, static).fixed_point_map(theta)
 
     @jax.custom_jvp
     def fp(dyn_, theta0_):
-        out = run_problem(eqx.combine(dyn_, static), max_iter=max_iter, theta0=theta0_)
+        out = run(dyn_, theta0_)
         n, c, st, h = _loop_info(out)
         # floating loop information: its tangent is an ordinary zero (no float0 plumbing)
         return (out.params, out.Sigma), (n.astype(dt), c.astype(dt), st.astype(dt), h)
@@ -234,17 +246,12 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
 
 def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
     """theta* by the while-loop engine, reverse-mode derivative by a hand-written custom_vjp."""
-    # every array leaf is an explicit argument (bool ones too, e.g. the kernel factor's "F_ok"): a
-    # traced array closed over by the custom rule would leak under vmap(grad)
-    dyn, static = eqx.partition(prob, eqx.is_array)
     solver = mode.solver
-
-    def F(theta, dyn_):
-        return eqx.combine(dyn_, static).fixed_point_map(theta)
+    dyn, F, run = _split(prob, max_iter)
 
     @jax.custom_vjp
     def fp(dyn_, theta0_):
-        out = run_problem(eqx.combine(dyn_, static), max_iter=max_iter, theta0=theta0_)
+        out = run(dyn_, theta0_)
         return (out.params, out.Sigma), _loop_info(out)
 
     def fp_fwd(dyn_, theta0_):

@@ -34,7 +34,7 @@ from .estep import EStats, estep
 from .noise import NoiseModel, initial_sigma2, relative_floor
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
-           "STATUS_NONFINITE", "warm_phase", "initial_warm"]
+           "STATUS_NONFINITE", "warm_phase"]
 
 STATUS_OK = 0  # converged
 STATUS_MAX_ITER = 1  # stopped at max_iter
@@ -52,11 +52,6 @@ class EMState(NamedTuple):
     warm: Any = None  # bool: the last M-step was a warm-up step (None: no warm-up)
 
 
-def initial_warm(prob, zero):
-    """The ``warm`` carry of the first iteration, built from the data (``zero`` = 0 * data)."""
-    return zero < 1.0 if getattr(prob.nmodel, "warm_iters", 0) > 0 else zero > 1.0
-
-
 def warm_phase(prob, s: EMState, E):
     """(warm, conv) of an iteration with objective E at state s; every EM loop uses this.
 
@@ -67,7 +62,7 @@ def warm_phase(prob, s: EMState, E):
     small = jnp.abs(E - s.E_prev) <= prob.hyper["tol"] * jnp.abs(E)
     if s.warm is None:
         return None, small
-    warm = s.warm & ~small & (s.it < getattr(prob.nmodel, "warm_iters", 0))
+    warm = s.warm & ~small & (s.it < prob.nmodel.warm_iters)
     return warm, small & ~s.warm
 
 
@@ -194,7 +189,8 @@ def init_state(prob: EMProblem, theta0, max_iter: int) -> EMState:
         converged=zero > 1.0,
         bad=zero > 1.0,
         history=jnp.zeros((max_iter,), zero.dtype) + zero + jnp.nan,
-        warm=initial_warm(prob, zero) if getattr(prob.nmodel, "warm_iters", 0) > 0 else None,
+        # a warm-up starts in its warm phase (a data-built True); no warm-up: no carry at all
+        warm=(zero < 1.0) if prob.nmodel.warm_iters > 0 else None,
     )
 
 

@@ -220,7 +220,7 @@ def correspondences(res, how: str = "moved"):
 def build_shape_model(shapes, template, *, n_modes: int | None = None, correspondence: str = "moved",
                       scale: bool = True, tangent: bool = True, procrustes_iters: int = 20,
                       transform: str = "nonrigid",
-                      noise: str = "anisotropic", batched: bool = True, **options):
+                      noise: str = "anisotropic", **options):
     """Build a :class:`ShapeModel` from raw point sets by registering ``template`` to each.
 
     Args:
@@ -230,30 +230,16 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
       correspondence: ``"moved"`` (T(y_m), default) or ``"posterior"`` ((PX)_m / P1_m).
       scale: similarity (True) or rigid (False) generalised Procrustes alignment.
       tangent: with ``scale``, project the aligned shapes onto the tangent plane at the mean.
-      transform, noise, **options: passed to :func:`aniso_cpd_jax.register_batch` (beta, lam, w,
-        max_iter, low_rank, ...).
-      batched: register all shapes in one compiled :func:`~aniso_cpd_jax.register_batch` call
-        (default; sharded over several devices; ``strategy=`` picks vectorised or mapped items),
-        or one after the other with ``register`` from Python (one compilation when the shapes
-        have equal sizes; the results are stacked into the same BatchResult).
+      transform, noise, **options: passed to :func:`aniso_cpd_jax.register_batch`, which
+        registers all shapes in one compiled call (beta, lam, w, max_iter, low_rank, ...;
+        ``strategy=`` picks vectorised or mapped items, ``shard``/``devices`` the devices).
 
     Returns:
       (model, batch_result): the :class:`ShapeModel` and the :class:`BatchResult` of the
       registrations (check ``batch_result.converged``).
     """
     template = jnp.asarray(template)
-    if batched:
-        br = register_batch(shapes, template, transform=transform, noise=noise, **options)
-    else:
-        from .batch import BatchResult, pad_points
-
-        Xp, xw, n_x = pad_points(list(shapes))
-        opts = {k: v for k, v in options.items() if k not in ("shard", "devices", "strategy")}
-        rs = [register(jnp.asarray(X), template, x_weights=jnp.asarray(w), transform=transform,
-                       noise=noise, **opts) for X, w in zip(Xp, xw)]
-        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *rs)
-        br = BatchResult(result=stacked, n_x=tuple(int(v) for v in n_x),
-                         n_y=(template.shape[0],) * len(rs))
+    br = register_batch(shapes, template, transform=transform, noise=noise, **options)
     C = jax.vmap(lambda r: correspondences(r, correspondence))(br.result)
     aligned, _, _ = generalized_procrustes(C, scale=scale, iters=procrustes_iters, tangent=tangent)
     mean, modes, var, total = pca(aligned, n_modes)
