@@ -62,16 +62,20 @@ def main(M=100):
         "unrolled (remat)": diff.Unrolled(remat=True),
         "unrolled (no remat)": diff.Unrolled(remat=False),
     }
-    ref = None
+    ref = []
     rows = []
-    for name, mode in modes.items():
-        g = jax.jit(jax.value_and_grad(lambda X, Y, b, l, mode=mode: loss_reg(X, Y, b, l, mode),
-                                       argnums=(0, 1, 2, 3)))
+
+    def measure(name, loss):
+        """Time jit(value_and_grad(loss)) and compare its gradient to the first one measured."""
+        g = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)))
         t, tc = timeit(g, X, Y, 2.0, 2.0)
-        val = g(X, Y, 2.0, 2.0)[1]
-        flat = jnp.concatenate([jnp.ravel(v) for v in val])
-        ref = flat if ref is None else ref
-        rows.append((name, t, tc, float(jnp.linalg.norm(flat - ref) / jnp.linalg.norm(ref))))
+        flat = jnp.concatenate([jnp.ravel(v) for v in g(X, Y, 2.0, 2.0)[1]])
+        if not ref:
+            ref.append(flat)
+        rows.append((name, t, tc, float(jnp.linalg.norm(flat - ref[0]) / jnp.linalg.norm(ref[0]))))
+
+    for name, mode in modes.items():
+        measure(name, lambda X, Y, b, l, mode=mode: loss_reg(X, Y, b, l, mode))
 
     # library adjoints on the same fixed-point map (normalised frame done by hand)
     def prep(X, Y, beta, lam):
@@ -94,17 +98,12 @@ def main(M=100):
 
         def loss_optx(X, Y, beta, lam):
             prob, X, Y = prep(X, Y, beta, lam)
-            dyn, static = jax.tree_util.tree_map(lambda x: x, prob), None  # noqa: F841
             sol = optx.fixed_point(lambda th, p: p.fixed_point_map(th), optx.FixedPointIteration(
                 rtol=1e-10, atol=1e-12), prob.theta0(), args=prob, max_steps=n_iter + 50, throw=False,
                 adjoint=optx.ImplicitAdjoint(linear_solver=lx.GMRES(rtol=1e-8, atol=1e-12)))
             return loss_theta(prob, X, Y, sol.value)
 
-        g = jax.jit(jax.value_and_grad(loss_optx, argnums=(0, 1, 2, 3)))
-        t, tc = timeit(g, X, Y, 2.0, 2.0)
-        flat = jnp.concatenate([jnp.ravel(v) for v in g(X, Y, 2.0, 2.0)[1]])
-        rows.append(("optimistix fixed_point + ImplicitAdjoint(GMRES)", t, tc,
-                     float(jnp.linalg.norm(flat - ref) / jnp.linalg.norm(ref))))
+        measure("optimistix fixed_point + ImplicitAdjoint(GMRES)", loss_optx)
     except Exception as e:  # pragma: no cover - report only
         rows.append((f"optimistix: failed ({type(e).__name__}: {str(e)[:80]})", np.nan, np.nan, np.nan))
 
@@ -124,11 +123,7 @@ def main(M=100):
 
             return loss_theta(prob, X, Y, solver(prob.theta0(), dyn))
 
-        g = jax.jit(jax.value_and_grad(loss_jaxopt, argnums=(0, 1, 2, 3)))
-        t, tc = timeit(g, X, Y, 2.0, 2.0)
-        flat = jnp.concatenate([jnp.ravel(v) for v in g(X, Y, 2.0, 2.0)[1]])
-        rows.append(("jaxopt custom_fixed_point(GMRES)", t, tc,
-                     float(jnp.linalg.norm(flat - ref) / jnp.linalg.norm(ref))))
+        measure("jaxopt custom_fixed_point(GMRES)", loss_jaxopt)
     except Exception as e:  # pragma: no cover - report only
         rows.append((f"jaxopt: failed ({type(e).__name__}: {str(e)[:80]})", np.nan, np.nan, np.nan))
 
