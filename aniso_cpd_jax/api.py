@@ -17,11 +17,16 @@ from .em import run_em
 from .noise import NOISE_MODELS, WarmUp
 from .transforms import make_transform
 
-__all__ = ["register", "RegistrationResult", "TRANSFORMS", "NOISES", "ORDERS"]
+__all__ = ["register", "RegistrationResult", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
+           "STARTS_STRATEGIES"]
 
 TRANSFORMS = ("nonrigid", "rigid", "affine")
 NOISES = tuple(NOISE_MODELS)
 ORDERS = ("cpd", "paper")
+#: start names of ``register(starts=...)``: "cold" = the noise model from the first iteration;
+#: "isotropic" = CPD's isotropic noise update until that phase converges, then the noise model
+STARTS = ("cold", "isotropic")
+STARTS_STRATEGIES = ("auto", "map", "vmap")
 
 
 class Frame(eqx.Module):
@@ -45,6 +50,11 @@ class RegistrationResult(eqx.Module):
         parameters, in the normalised frame where ``normalize=True``.
       history: (max_iter,) E at the start of each iteration (NaN past ``n_iter``); non-increasing.
       status: 0 converged, 1 reached ``max_iter``, 2 stopped because an iteration went non-finite.
+      start: index (into ``starts``) of the start whose result this is: the one with the lowest
+        final objective.  ``start_name`` gives its name.
+      start_objectives: (S,) final objective of every start (same frame as ``objective``).
+      start_iters: (S,) EM iterations every start ran (``n_iter`` is the chosen one's).
+      starts: the start names that ran (static), e.g. ``("cold", "isotropic")``.
       P1: (M,) posterior mass of each model point at the returned parameters.
       Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
       params: the transform's own parameters (normalised frame), e.g. ``params.W`` for nonrigid.
@@ -65,7 +75,16 @@ class RegistrationResult(eqx.Module):
     params: Any
     fitted: Any
     frame: Frame
+    start: Array
+    start_objectives: Float[Array, " S"]
+    start_iters: Array
     tmodel: Any = eqx.field(static=True)
+    starts: tuple = eqx.field(static=True, default=("cold",))
+
+    @property
+    def start_name(self) -> str:
+        """Name of the chosen start (needs a concrete ``start``, i.e. outside jit)."""
+        return self.starts[int(self.start)]
 
     @property
     def noise_axes(self):
@@ -187,18 +206,70 @@ def _check_options(transform, noise, max_iter, low_rank, order, block, M):
         raise ValueError(f"block: must be None or a positive integer, got {block!r}")
 
 
-def _rigid_options(transform, noise, scale, iso_iters, max_iter):
-    """Validate ``scale`` / ``iso_iters``; resolve the default warm-up length (static ints)."""
+def default_starts(transform: str, noise: str) -> tuple:
+    """The starts ``register`` runs when ``starts=None``.
+
+    Isotropic noise: one start (every schedule is the same run).  Rigid with a non-isotropic
+    model: the isotropic warm-up alone (anisotropy from the first iteration shrinks the rigid
+    basin of convergence, and the cold start never won where the warm-up lost in our
+    measurements).  Non-rigid and affine: both starts, the lower final objective wins (the cold
+    start falls into a far worse optimum on some real shapes, the warm-up on others).
+    """
+    if noise == "isotropic":
+        return ("cold",)
+    if transform == "rigid":
+        return ("isotropic",)
+    return ("cold", "isotropic")
+
+
+def _scale_option(transform, scale):
     if not isinstance(scale, (bool, np.bool_)):
         raise ValueError(f"scale: must be True or False, got {scale!r}")
     if not scale and transform != "rigid":
         raise ValueError("scale: scale=False only applies to transform='rigid'")
-    if iso_iters is None:
-        # anisotropy from iteration 0 shrinks the rigid basin (DESIGN §6): start isotropic
-        iso_iters = max_iter // 2 if (transform == "rigid" and noise != "isotropic") else 0
-    if isinstance(iso_iters, bool) or not isinstance(iso_iters, numbers.Integral) or iso_iters < 0:
+    return bool(scale)
+
+
+def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strategy):
+    """Validate ``starts`` / ``iso_iters`` / ``starts_strategy``.
+
+    Returns (start names, warm-up limit of each start, static warm-up cap, strategy), all static.
+    """
+    if iso_iters is not None and (isinstance(iso_iters, bool)
+                                  or not isinstance(iso_iters, numbers.Integral) or iso_iters < 0):
         raise ValueError(f"iso_iters: must be None or a non-negative integer, got {iso_iters!r}")
-    return bool(scale), (0 if noise == "isotropic" else int(iso_iters))
+    if starts is None:
+        names = default_starts(transform, noise)
+        if iso_iters == 0:  # warm-up switched off: the cold start alone
+            names = ("cold",)
+    else:
+        if isinstance(starts, str):
+            starts = (starts,)
+        try:
+            names = tuple(starts)
+        except TypeError:
+            raise ValueError(f"starts: expected a tuple of start names from {STARTS}, "
+                             f"got {starts!r}") from None
+        if not names:
+            raise ValueError("starts: needs at least one start")
+        bad = [n for n in names if n not in STARTS]
+        if bad:
+            raise ValueError(f"starts: unknown start {bad[0]!r}; choose from {STARTS}")
+        if len(set(names)) != len(names):
+            raise ValueError(f"starts: duplicate start names in {names!r}")
+        if "isotropic" in names and iso_iters == 0:
+            raise ValueError("iso_iters: 0 leaves the 'isotropic' start no warm-up; "
+                             "drop it from starts or give iso_iters > 0")
+    if noise == "isotropic":
+        names = names[:1]  # every schedule is the same run under isotropic noise
+    cap = max(1, max_iter // 2) if iso_iters in (None, 0) else int(iso_iters)
+    limits = tuple(0 if (n == "cold" or noise == "isotropic") else cap for n in names)
+    if starts_strategy not in STARTS_STRATEGIES:
+        raise ValueError(f"starts_strategy: must be one of {STARTS_STRATEGIES}, "
+                         f"got {starts_strategy!r}")
+    if starts_strategy == "auto":
+        starts_strategy = "map" if jax.default_backend() == "cpu" else "vmap"
+    return names, limits, (cap if any(limits) else 0), starts_strategy
 
 
 # --------------------------------------------------------------------------------------------
@@ -227,10 +298,11 @@ def _normalize_frame(X, Y, x_weights, y_weights, normalize: bool) -> Frame:
 
 
 @partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
-                                   "order", "block", "grad_mode", "scale", "iso_iters"))
+                                   "order", "block", "grad_mode", "scale", "iso_iters", "starts",
+                                   "limits", "starts_strategy"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
-                   iso_iters=0):
+                   iso_iters=0, starts=("cold",), limits=(0,), starts_strategy="map"):
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
@@ -240,8 +312,9 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
         nmodel = WarmUp(main=nmodel, warm_iters=iso_iters)
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
              "scale_ratio": frame.y_scale / frame.x_scale}  # s of a scale-free rigid motion
-    out = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper, max_iter=max_iter,
-                      order=order, block=block, grad_mode=grad_mode)
+    out, sinfo = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper,
+                             max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
+                             limits=limits, strategy=starts_strategy)
     fitted = tmodel.export(out.params, out.aux, Yn, hyper)
     return RegistrationResult(
         moved=out.T * frame.x_scale + frame.x_mean,
@@ -257,7 +330,11 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
         params=out.params,
         fitted=fitted,
         frame=frame,
+        start=sinfo.index,
+        start_objectives=sinfo.objectives,
+        start_iters=sinfo.n_iters,
         tmodel=tmodel,
+        starts=starts,
     )
 
 
@@ -287,7 +364,9 @@ def register(
     y_weights: Float[Array, " M"] | None = None,
     grad_mode="implicit",
     scale: bool = True,
+    starts: tuple | None = None,
     iso_iters: int | None = None,
+    starts_strategy: str = "auto",
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -315,10 +394,21 @@ def register(
         GMRES adjoint) or ``"unrolled"`` (``lax.scan`` over ``max_iter`` iterations: the gradient
         of exactly the iterations run).  See :mod:`aniso_cpd_jax.diff`.
       scale: rigid only: estimate the scale s (default, as CPD) or keep s = 1.
-      iso_iters: isotropic warm-up (static): Sigma is updated isotropically until that phase has
-        converged (the same ``tol`` test) or ``iso_iters`` iterations have run, then with
-        ``noise``'s model.  None: ``max_iter // 2`` for ``transform="rigid"`` with a
-        non-isotropic noise model (anisotropy from iteration 0 shrinks the rigid basin), else 0.
+      starts: tuple of start names (static), each a full EM run from the same initial state;
+        the result is the run with the lowest final objective E (``res.start``,
+        ``res.start_objectives`` say which won and by how much).  ``"cold"``: ``noise``'s model
+        from the first iteration (the paper's algorithm).  ``"isotropic"``: Sigma is updated
+        isotropically (CPD) until that phase has converged (the same ``tol`` test) or
+        ``iso_iters`` iterations have run, then with ``noise``'s model.  None (default):
+        ``("cold", "isotropic")`` for non-rigid and affine with a non-isotropic noise model,
+        ``("isotropic",)`` for rigid, ``("cold",)`` for isotropic noise (all starts are the same
+        run there).  ``("cold",)`` is the single-start run of earlier versions.
+      iso_iters: cap on the isotropic start's warm-up phase (static); None: ``max_iter // 2``.
+        ``iso_iters=0`` with ``starts=None`` runs the cold start alone.
+      starts_strategy: how several starts run inside the compiled program: ``"map"`` (one after
+        the other, each stopping at its own convergence), ``"vmap"`` (one vectorised loop that
+        runs until the slowest start converges) or ``"auto"`` (default: "map" on CPU, "vmap"
+        elsewhere).  Results are identical.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -330,7 +420,9 @@ def register(
     if X.shape[1] != Y.shape[1]:
         raise ValueError(f"X and Y: dimension mismatch, X has d={X.shape[1]} and Y has d={Y.shape[1]}")
     _check_options(transform, noise, max_iter, low_rank, order, block, Y.shape[0])
-    scale, iso_iters = _rigid_options(transform, noise, scale, iso_iters, max_iter)
+    scale = _scale_option(transform, scale)
+    starts, limits, iso_iters, starts_strategy = _starts_options(
+        transform, noise, starts, iso_iters, max_iter, starts_strategy)
     _check_scalar("beta", beta, lo=0.0)
     _check_scalar("lam", lam, lo=0.0)
     _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)
@@ -345,7 +437,8 @@ def register(
                           transform=transform, noise=noise, max_iter=int(max_iter),
                           normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
                           order=order, block=None if block is None else int(block),
-                          grad_mode=as_grad_mode(grad_mode), scale=scale, iso_iters=iso_iters)
+                          grad_mode=as_grad_mode(grad_mode), scale=scale, iso_iters=iso_iters,
+                          starts=starts, limits=limits, starts_strategy=starts_strategy)
 
 
 def _check_weights(name, wts, n, dt):

@@ -62,8 +62,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .em import (STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK, EMOutput, EMProblem, em_step,
-                 init_state, make_problem, run_problem)
+from .em import (STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK, EMOutput, EMProblem, StartsInfo,
+                 em_step, init_state, make_problem, map_starts, run_starts, select_start,
+                 take_start)
 
 __all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
            "solve_problem"]
@@ -181,14 +182,18 @@ def _tsub(a, b):
     return jax.tree_util.tree_map(jnp.subtract, a, b)
 
 
-def _loop_info(out: EMOutput):
+def _loop_info(out: EMOutput, starts: StartsInfo):
+    """The loop's non-differentiable outputs: (n_iter, converged, status, history, objectives of
+    every start, iterations of every start, chosen start)."""
     sg = lax.stop_gradient
-    return (out.n_iter, out.converged, out.status, sg(out.history))
+    return (out.n_iter, out.converged, out.status, sg(out.history), sg(starts.objectives),
+            starts.n_iters, starts.index)
 
 
-def _split(prob: EMProblem, max_iter: int):
+def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str):
     """(dyn, F, run) for the implicit rules: the problem's arrays as one explicit argument, the
-    fixed-point map F(theta, dyn) and the engine's loop run(dyn, theta0) -> EMOutput.
+    fixed-point map F(theta, dyn) and the engine's multi-start loop
+    run(dyn, theta0) -> (EMOutput of the chosen start, StartsInfo).
 
     Every array leaf goes into ``dyn``, bool ones too (e.g. the kernel factor's "F_ok"): a traced
     array closed over by a custom rule leaks out of vmap(grad) as a constant."""
@@ -198,12 +203,13 @@ def _split(prob: EMProblem, max_iter: int):
         return eqx.combine(dyn_, static).fixed_point_map(theta)
 
     def run(dyn_, theta0_):
-        return run_problem(eqx.combine(dyn_, static), max_iter=max_iter, theta0=theta0_)
+        return run_starts(eqx.combine(dyn_, static), max_iter=max_iter, limits=limits,
+                          theta0=theta0_, strategy=strategy)
 
     return dyn, F, run
 
 
-def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
+def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy):
     """theta* by the while-loop engine, derivative by the implicit function theorem (custom_jvp).
 
     The rule is a ``jax.custom_jvp`` whose tangent is the solution of (I - J) dtheta = dF/dp dp,
@@ -214,15 +220,15 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
     (measured at M = N = 1000, anisotropic: tracing 2.4 s -> 0.33 s).
     """
     solver = mode.solver
-    dyn, F, run = _split(prob, max_iter)
+    dyn, F, run = _split(prob, max_iter, limits, strategy)
     dt = prob.X.dtype
 
     @jax.custom_jvp
     def fp(dyn_, theta0_):
-        out = run(dyn_, theta0_)
-        n, c, st, h = _loop_info(out)
+        out, starts = run(dyn_, theta0_)
         # floating loop information: its tangent is an ordinary zero (no float0 plumbing)
-        return (out.params, out.Sigma), (n.astype(dt), c.astype(dt), st.astype(dt), h)
+        info = tuple(a.astype(dt) for a in _loop_info(out, starts))
+        return (out.params, out.Sigma), info
 
     @fp.defjvp
     def fp_jvp(primals, tangents):
@@ -239,20 +245,21 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
                                          transpose_solve=solver.solve)
         return (theta, info), (dtheta, jax.tree_util.tree_map(jnp.zeros_like, info))
 
-    theta, (n, c, st, h) = fp(dyn, theta0)
+    theta, (n, c, st, h, objs, iters, k) = fp(dyn, theta0)
     sg = lax.stop_gradient
-    return theta, (sg(n).astype(jnp.int32), sg(c) > 0, sg(st).astype(jnp.int32), sg(h))
+    i32 = lambda a: sg(a).astype(jnp.int32)  # noqa: E731
+    return theta, (i32(n), sg(c) > 0, i32(st), sg(h), sg(objs), i32(iters), i32(k))
 
 
-def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
+def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy):
     """theta* by the while-loop engine, reverse-mode derivative by a hand-written custom_vjp."""
     solver = mode.solver
-    dyn, F, run = _split(prob, max_iter)
+    dyn, F, run = _split(prob, max_iter, limits, strategy)
 
     @jax.custom_vjp
     def fp(dyn_, theta0_):
-        out = run(dyn_, theta0_)
-        return (out.params, out.Sigma), _loop_info(out)
+        out, starts = run(dyn_, theta0_)
+        return (out.params, out.Sigma), _loop_info(out, starts)
 
     def fp_fwd(dyn_, theta0_):
         theta, info = fp(dyn_, theta0_)
@@ -275,21 +282,44 @@ def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit):
     return fp(dyn, theta0)
 
 
-def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled):
+def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, strategy):
     """The engine's loop as a ``lax.scan`` of ``max_iter`` :func:`~aniso_cpd_jax.em.em_step`
-    steps (each a no-op once converged/bad), so its derivative is that of the iterations run."""
-    step = lambda s, _: (em_step(prob, s), None)  # noqa: E731
-    if mode.remat:
-        step = jax.checkpoint(step)
-    s, _ = lax.scan(step, init_state(prob, theta0, max_iter), None, length=max_iter)
+    steps (each a no-op once converged/bad), so its derivative is that of the iterations run.
+
+    Several starts: one scan per start, then the start with the lowest final objective is taken
+    (a gather, so the gradient is that of the chosen start's iterations; the selection itself is
+    piecewise constant).  Reverse mode then pays for every start's backward pass."""
+
+    def one(limit):
+        step = lambda s, _: (em_step(prob, s), None)  # noqa: E731
+        if mode.remat:
+            step = jax.checkpoint(step)
+        s, _ = lax.scan(step, init_state(prob, theta0, max_iter, limit), None, length=max_iter)
+        E = prob.e_step((s.params, s.Sigma))[2]
+        return s, E
+
+    if len(limits) == 1:
+        s, E = one(limits[0])
+        objs, iters, k = E[None], s.it[None], jnp.zeros((), jnp.int32)
+    else:
+        ss, Es = map_starts(one, limits, strategy)
+        k = select_start(Es)
+        objs, iters = Es, ss.it
+        s = take_start(ss, k)
     status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
-    return (s.params, s.Sigma), (s.it, s.converged, status, lax.stop_gradient(s.history))
+    sg = lax.stop_gradient
+    return (s.params, s.Sigma), (s.it, s.converged, status, sg(s.history), sg(objs), iters, k)
 
 
-def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta0=None) -> EMOutput:
-    """Run EM on a prepared problem with the chosen differentiation rule; returns an EMOutput.
+def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta0=None,
+                  limits: tuple = (0,), strategy: str = "map") -> tuple[EMOutput, StartsInfo]:
+    """Run EM on a prepared problem with the chosen differentiation rule.
 
-    The forward values are those of :func:`aniso_cpd_jax.em.run_problem` in every mode; only the
+    ``limits`` / ``strategy``: the starts (see :func:`aniso_cpd_jax.em.run_starts`); the output
+    is the start with the lowest final objective, and the derivative is the one at its fixed
+    point (implicit) or through its iterations (unrolled).  Returns (EMOutput, StartsInfo).
+
+    The forward values are those of :func:`aniso_cpd_jax.em.run_starts` in every mode; only the
     derivative differs.  The statistics and the objective are recomputed at theta* by ordinary
     autodiff, so d(objective) includes the explicit dependence on the data.
     """
@@ -297,22 +327,25 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
     if theta0 is None:
         theta0 = prob.theta0()
     if isinstance(mode, Unrolled):
-        theta, info = _unrolled(prob, theta0, max_iter, mode)
+        theta, info = _unrolled(prob, theta0, max_iter, mode, limits, strategy)
     elif mode.rule == "jvp":
-        theta, info = _fixed_point_root(prob, theta0, max_iter, mode)
+        theta, info = _fixed_point_root(prob, theta0, max_iter, mode, limits, strategy)
     else:
-        theta, info = _fixed_point_vjp(prob, theta0, max_iter, mode)
-    n_iter, converged, status, history = info
+        theta, info = _fixed_point_vjp(prob, theta0, max_iter, mode, limits, strategy)
+    n_iter, converged, status, history, objs, iters, k = info
     params, Sigma = theta
     T, st, E = prob.e_step(theta)
-    return EMOutput(params=params, aux=prob.aux, Sigma=Sigma, T=T, stats=st, objective=E,
-                    history=history, n_iter=n_iter, converged=converged, status=status,
-                    sigma2_init=prob.sigma2_init)
+    out = EMOutput(params=params, aux=prob.aux, Sigma=Sigma, T=T, stats=st, objective=E,
+                   history=history, n_iter=n_iter, converged=converged, status=status,
+                   sigma2_init=prob.sigma2_init)
+    return out, StartsInfo(objectives=objs, n_iters=iters, index=k)
 
 
 def run_em_diff(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, *, max_iter: int,
-                order: str = "cpd", block: int | None = None, grad_mode="implicit") -> EMOutput:
-    """:func:`aniso_cpd_jax.em.run_em` with a differentiation rule (``grad_mode``)."""
+                order: str = "cpd", block: int | None = None, grad_mode="implicit",
+                limits: tuple = (0,), strategy: str = "map") -> tuple[EMOutput, StartsInfo]:
+    """:func:`aniso_cpd_jax.em.run_em` with starts and a differentiation rule (``grad_mode``)."""
     prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
                         block=block)
-    return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode)
+    return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode, limits=limits,
+                         strategy=strategy)

@@ -33,7 +33,8 @@ from jax import lax
 from .estep import EStats, estep
 from .noise import NoiseModel, initial_sigma2, relative_floor
 
-__all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
+__all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
+           "run_starts", "StartsInfo", "select_start", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
            "STATUS_NONFINITE", "warm_phase"]
 
 STATUS_OK = 0  # converged
@@ -50,19 +51,20 @@ class EMState(NamedTuple):
     bad: jax.Array
     history: jax.Array
     warm: Any = None  # bool: the last M-step was a warm-up step (None: no warm-up)
+    warm_limit: Any = None  # int: this run's cap on warm-up iterations (None: no warm-up)
 
 
 def warm_phase(prob, s: EMState, E):
     """(warm, conv) of an iteration with objective E at state s; every EM loop uses this.
 
     ``warm``: this iteration's M-step is a warm-up step -- the previous one was, the relative change
-    of E still exceeds tol (the warm-up phase has not converged) and fewer than ``warm_iters``
-    iterations have run.  ``conv``: the change is below tol after an M-step of the final model.
+    of E still exceeds tol (the warm-up phase has not converged) and fewer than the run's
+    ``warm_limit`` iterations have run.  ``conv``: the change is below tol after an M-step of the final model.
     """
     small = jnp.abs(E - s.E_prev) <= prob.hyper["tol"] * jnp.abs(E)
     if s.warm is None:
         return None, small
-    warm = s.warm & ~small & (s.it < prob.nmodel.warm_iters)
+    warm = s.warm & ~small & (s.it < s.warm_limit)
     return warm, small & ~s.warm
 
 
@@ -176,11 +178,19 @@ def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max
     return run_problem(prob, max_iter=max_iter)
 
 
-def init_state(prob: EMProblem, theta0, max_iter: int) -> EMState:
+def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None) -> EMState:
     """The loop's initial state.  Every carry is built from the data (no bare constants): safe
-    under vmap and sharding."""
+    under vmap and sharding.
+
+    ``warm_limit`` (int, may be traced): cap on the warm-up phase of a noise model with
+    ``warm_iters > 0``; None takes ``warm_iters``; 0 means no warm-up at all (a cold start).
+    """
     params0, Sigma0 = theta0
     zero = jnp.zeros((), prob.X.dtype) * lax.stop_gradient(prob.sigma2_init)
+    has_warm = prob.nmodel.warm_iters > 0
+    if has_warm:
+        limit = prob.nmodel.warm_iters if warm_limit is None else warm_limit
+        limit = jnp.zeros((), jnp.int32) + jnp.asarray(limit, jnp.int32)
     return EMState(
         params=params0,
         Sigma=Sigma0,
@@ -189,8 +199,10 @@ def init_state(prob: EMProblem, theta0, max_iter: int) -> EMState:
         converged=zero > 1.0,
         bad=zero > 1.0,
         history=jnp.zeros((max_iter,), zero.dtype) + zero + jnp.nan,
-        # a warm-up starts in its warm phase (a data-built True); no warm-up: no carry at all
-        warm=(zero < 1.0) if prob.nmodel.warm_iters > 0 else None,
+        # a warm-up starts in its warm phase (a data-built True) unless its limit is 0;
+        # no warm-up: no carry at all
+        warm=((zero < 1.0) & (limit > 0)) if has_warm else None,
+        warm_limit=limit if has_warm else None,
     )
 
 
@@ -218,6 +230,7 @@ def em_step(prob: EMProblem, s: EMState) -> EMState:
         bad=s.bad | (active & ~ok),
         history=s.history.at[s.it].set(lax.stop_gradient(hist)),
         warm=None if warm is None else keep(warm, s.warm),
+        warm_limit=s.warm_limit,
     )
 
 
@@ -230,12 +243,64 @@ def finish(prob: EMProblem, s: EMState) -> EMOutput:
                     sigma2_init=prob.sigma2_init)
 
 
-def run_problem(prob: EMProblem, *, max_iter: int, theta0=None) -> EMOutput:
+def run_problem(prob: EMProblem, *, max_iter: int, theta0=None, warm_limit=None) -> EMOutput:
     """The EM loop (``lax.while_loop`` over :func:`em_step`) on a prepared problem."""
     theta0 = prob.theta0() if theta0 is None else theta0
 
     def cond(s: EMState):
         return (s.it < max_iter) & ~s.converged & ~s.bad
 
-    s = lax.while_loop(cond, lambda s: em_step(prob, s), init_state(prob, theta0, max_iter))
+    s = lax.while_loop(cond, lambda s: em_step(prob, s),
+                       init_state(prob, theta0, max_iter, warm_limit))
     return finish(prob, s)
+
+
+class StartsInfo(NamedTuple):
+    """What a multi-start run reports besides the chosen start's output."""
+
+    objectives: jax.Array  # (S,) final objective E of every start (inf where a start failed)
+    n_iters: jax.Array  # (S,) iterations each start ran
+    index: jax.Array  # int: the chosen start (lowest objective; ties: the first)
+
+
+def select_start(objectives):
+    """Index of the lowest finite objective (the first on ties); 0 when none is finite."""
+    obj = lax.stop_gradient(objectives)
+    return jnp.argmin(jnp.where(jnp.isfinite(obj), obj, jnp.inf)).astype(jnp.int32)
+
+
+def map_starts(fn, limits, strategy: str):
+    """``fn(limit)`` for every start's warm-up limit, stacked: ``lax.map`` (one start after the
+    other, each loop stopping at its own convergence) or ``vmap`` (one loop for all starts)."""
+    limits = jnp.asarray(limits, jnp.int32)
+    if strategy == "vmap":
+        return jax.vmap(fn)(limits)
+    return lax.map(fn, limits)
+
+
+def take_start(stacked, index):
+    """Start ``index`` of a stacked pytree (a gather: its gradient reaches that start only)."""
+    return jax.tree_util.tree_map(lambda a: a[index], stacked)
+
+
+def run_starts(prob: EMProblem, *, max_iter: int, limits: tuple, theta0=None,
+               strategy: str = "map") -> tuple[EMOutput, StartsInfo]:
+    """Run EM once per start and return the run with the lowest final objective.
+
+    ``limits``: one warm-up limit per start (static ints; 0 = cold start: the noise model from
+    the first iteration, k > 0 = the isotropic warm-up phase of at most k iterations, see
+    :func:`warm_phase`).  Every start begins at the same theta0 and shares the prepared problem
+    (kernel factorisation included); only the schedule of the noise update differs, and all
+    starts optimise the same objective E, so their final E values are comparable.
+    """
+    theta0 = prob.theta0() if theta0 is None else theta0
+    if len(limits) == 1:
+        out = run_problem(prob, max_iter=max_iter, theta0=theta0, warm_limit=limits[0])
+        zero = jnp.zeros((1,), jnp.int32)
+        return out, StartsInfo(objectives=out.objective[None], n_iters=out.n_iter[None],
+                               index=zero[0])
+    outs = map_starts(lambda L: run_problem(prob, max_iter=max_iter, theta0=theta0,
+                                            warm_limit=L), limits, strategy)
+    k = select_start(outs.objective)
+    info = StartsInfo(objectives=lax.stop_gradient(outs.objective), n_iters=outs.n_iter, index=k)
+    return take_start(outs, k), info

@@ -1,0 +1,192 @@
+"""Several starts chosen by the objective (``register(starts=...)``)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import aniso_cpd_jax as acpd
+from aniso_cpd_jax import datasets
+
+
+def rmse(A, B):
+    return float(np.sqrt(np.mean(np.sum((np.asarray(A) - np.asarray(B)) ** 2, axis=1))))
+
+
+@pytest.fixture(scope="module")
+def trap():
+    """A generated 2-D case where the cold start falls into a far worse optimum (measured:
+    RMSE 0.032 against 0.002 for the isotropic start and for CPD)."""
+    return datasets.synthetic_case(90, stds=(0.005, 0.005), seed=0, shape="fish", amplitude=0.15)
+
+
+@pytest.fixture(scope="module")
+def small():
+    return datasets.synthetic_case(60, stds=(0.01, 0.01, 0.05), seed=3)
+
+
+def test_cold_trap_is_rescued(trap):
+    cold = acpd.register(trap.X, trap.Y, starts=("cold",))
+    res = acpd.register(trap.X, trap.Y)  # default starts
+    cpd = acpd.register(trap.X, trap.Y, noise="isotropic")
+    assert res.starts == ("cold", "isotropic")
+    assert res.start_name == "isotropic"
+    e_cold, e_def, e_cpd = (rmse(r.moved, trap.X_clean) for r in (cold, res, cpd))
+    assert e_cold > 5 * e_cpd  # the trap is real
+    assert e_def <= 1.05 * e_cpd
+    # the chosen start has the lowest objective, and the result is that start's
+    objs = np.asarray(res.start_objectives)
+    assert float(res.objective) <= objs.min() + 1e-9 * abs(objs.min())
+    assert float(res.objective) == pytest.approx(objs[int(res.start)], rel=1e-12)
+    assert objs[0] == pytest.approx(float(cold.objective), rel=1e-12)
+    assert int(res.start_iters[0]) == int(cold.n_iter)
+
+
+def test_single_cold_start_is_the_plain_engine(small):
+    """starts=("cold",) is the single-start run: the plain EM loop with no warm-up machinery,
+    the same as iso_iters=0, and the cold entry of a multi-start run."""
+    from aniso_cpd_jax import em, noise
+    from aniso_cpd_jax.api import _normalize_frame
+    from aniso_cpd_jax.transforms import make_transform
+
+    X, Y = jnp.asarray(small.X), jnp.asarray(small.Y)
+    r1 = acpd.register(X, Y, starts=("cold",))
+    r0 = acpd.register(X, Y, iso_iters=0)
+    both = acpd.register(X, Y, starts=("cold", "isotropic"))
+    assert r1.starts == ("cold",) and r0.starts == ("cold",)
+    np.testing.assert_array_equal(np.asarray(r1.moved), np.asarray(r0.moved))
+    assert float(both.start_objectives[0]) == float(r1.objective)
+    # the engine directly, in the normalised frame
+    ones_x, ones_y = jnp.ones(X.shape[0]), jnp.ones(Y.shape[0])
+    f = _normalize_frame(X, Y, ones_x, ones_y, True)
+    Xn, Yn = (X - f.x_mean) / f.x_scale, (Y - f.y_mean) / f.y_scale
+    hyper = {"beta": 2.0, "lam": 2.0, "w": 0.0, "tol": 1e-5, "scale_ratio": f.y_scale / f.x_scale}
+    out = em.run_em(Xn, Yn, ones_x, ones_y, make_transform("nonrigid"), noise.Anisotropic(), hyper,
+                    max_iter=150)
+    np.testing.assert_allclose(np.asarray(r1.moved), np.asarray(out.T * f.x_scale + f.x_mean),
+                               rtol=0, atol=1e-12)
+    assert int(r1.n_iter) == int(out.n_iter)
+
+
+def test_defaults_per_model(small):
+    from aniso_cpd_jax.api import _starts_options
+
+    def resolve(transform, noise, starts=None, iso_iters=None, max_iter=40):
+        return _starts_options(transform, noise, starts, iso_iters, max_iter, "map")[:3]
+
+    assert resolve("nonrigid", "anisotropic") == (("cold", "isotropic"), (0, 20), 20)
+    assert resolve("nonrigid", "diagonal", iso_iters=7) == (("cold", "isotropic"), (0, 7), 7)
+    assert resolve("affine", "anisotropic") == (("cold", "isotropic"), (0, 20), 20)
+    assert resolve("rigid", "anisotropic") == (("isotropic",), (20,), 20)
+    assert resolve("rigid", "anisotropic", iso_iters=0) == (("cold",), (0,), 0)
+    assert resolve("nonrigid", "isotropic") == (("cold",), (0,), 0)
+    r = acpd.register(small.X, small.Y, noise="isotropic", starts=("isotropic", "cold"),
+                      max_iter=20)
+    # isotropic noise: every schedule is the same run, so only one runs
+    assert r.starts == ("isotropic",) and r.start_objectives.shape == (1,)
+
+
+def test_map_and_vmap_of_starts_agree(trap):
+    a = acpd.register(trap.X, trap.Y, starts_strategy="map")
+    b = acpd.register(trap.X, trap.Y, starts_strategy="vmap")
+    np.testing.assert_allclose(np.asarray(a.moved), np.asarray(b.moved), atol=1e-11)
+    np.testing.assert_array_equal(np.asarray(a.start_iters), np.asarray(b.start_iters))
+    assert int(a.start) == int(b.start)
+
+
+def test_history_is_the_chosen_starts(trap):
+    res = acpd.register(trap.X, trap.Y)
+    h = np.asarray(res.history)
+    n = int(res.n_iter)
+    assert np.all(np.isfinite(h[:n])) and np.all(np.isnan(h[n:]))
+    assert np.all(np.diff(h[:n]) <= 1e-9 * np.abs(h[1:n]))  # monotone, also across the switch
+    assert float(res.objective) <= h[n - 1] + 1e-9 * abs(h[n - 1])
+
+
+def test_vmap_equals_loop_and_register_batch(trap, small):
+    """Batches of multi-start registrations: vmap, and register_batch's two strategies, equal a
+    loop over register (the trap item picks the isotropic start, the others the cold one)."""
+    cases = [datasets.synthetic_case(90, stds=(0.005, 0.005), seed=s, shape="fish", amplitude=0.15)
+             for s in (0, 5, 1)]
+    Xs = jnp.stack([jnp.asarray(c.X) for c in cases])
+    Ys = jnp.stack([jnp.asarray(c.Y) for c in cases])
+    loop = [acpd.register(c.X, c.Y) for c in cases]
+    vm = jax.vmap(lambda X, Y: acpd.register(X, Y))(Xs, Ys)
+    names = {loop[i].start_name for i in range(3)}
+    assert names == {"cold", "isotropic"}  # both branches are exercised
+    for strategy in ("vmap", "map"):
+        br = acpd.register_batch([c.X for c in cases], [c.Y for c in cases], strategy=strategy)
+        for i in range(3):
+            np.testing.assert_allclose(np.asarray(br[i].moved), np.asarray(loop[i].moved),
+                                       atol=1e-10)
+            assert int(br[i].start) == int(loop[i].start)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(vm.moved[i]), np.asarray(loop[i].moved), atol=1e-10)
+        np.testing.assert_allclose(np.asarray(vm.start_objectives[i]),
+                                   np.asarray(loop[i].start_objectives), rtol=1e-11)
+        assert int(vm.start[i]) == int(loop[i].start)
+
+
+def test_compiles_once_for_both_starts(small):
+    f = jax.jit(lambda X, Y, beta: acpd.register(X, Y, beta=beta).moved)
+    X, Y = jnp.asarray(small.X), jnp.asarray(small.Y)
+    f(X, Y, 2.0)
+    f(X + 0.01, Y, 1.5)
+    assert f._cache_size() == 1
+
+
+@pytest.mark.parametrize("grad_mode", ["implicit", "unrolled"])
+def test_gradient_through_the_chosen_start_matches_fd(trap, grad_mode):
+    """The gradient is the chosen start's (the selection is piecewise constant): central finite
+    differences of the default two-start registration along a random direction.  tol = 0: the
+    implicit gradient needs the fixed point to machine precision (300 iterations), the unrolled
+    one is the gradient of exactly max_iter iterations."""
+    X, Y = jnp.asarray(trap.X), jnp.asarray(trap.Y)
+    c = jax.random.normal(jax.random.PRNGKey(1), Y.shape)
+    kw = dict(tol=0.0, max_iter=300 if grad_mode == "implicit" else 40, w=0.05,
+              grad_mode=grad_mode)
+
+    def loss(Yv):
+        return jnp.sum(acpd.register(X, Yv, **kw).moved * c)
+
+    r = acpd.register(X, Y, **kw)
+    assert r.start_name == "isotropic"
+    g = jax.grad(loss)(Y)
+    v = jax.random.normal(jax.random.PRNGKey(0), Y.shape)
+    v = v / jnp.linalg.norm(v)
+    h = 1e-5
+    fd = (loss(Y + h * v) - loss(Y - h * v)) / (2 * h)
+    assert float(jnp.vdot(g, v)) == pytest.approx(float(fd), rel=1e-5)
+
+
+def test_float32_and_weights(trap):
+    X32, Y32 = np.asarray(trap.X, np.float32), np.asarray(trap.Y, np.float32)
+    r = acpd.register(X32, Y32)
+    assert r.moved.dtype == jnp.float32 and r.start_objectives.dtype == jnp.float32
+    assert r.start_name == "isotropic" and np.all(np.isfinite(np.asarray(r.moved)))
+    # weight-0 padding rows change nothing, also the choice of start
+    Xp = np.vstack([trap.X, trap.X[:7] + 0.3])
+    wx = np.r_[np.ones(len(trap.X)), np.zeros(7)]
+    a = acpd.register(trap.X, trap.Y)
+    b = acpd.register(Xp, trap.Y, x_weights=wx)
+    assert int(a.start) == int(b.start)
+    np.testing.assert_allclose(np.asarray(a.moved), np.asarray(b.moved), atol=1e-11)
+
+
+def test_low_rank_with_starts(trap):
+    r = acpd.register(trap.X, trap.Y, low_rank=30)
+    objs = np.asarray(r.start_objectives)
+    assert r.start_objectives.shape == (2,) and float(r.objective) == pytest.approx(objs.min(), rel=1e-12)
+
+
+def test_starts_validation(small):
+    X, Y = small.X, small.Y
+    for bad, msg in [(("warm",), "unknown start"), ((), "at least one"),
+                     (("cold", "cold"), "duplicate"), (3, "tuple of start names")]:
+        with pytest.raises(ValueError, match=msg):
+            acpd.register(X, Y, starts=bad)
+    with pytest.raises(ValueError, match="iso_iters"):
+        acpd.register(X, Y, starts=("isotropic",), iso_iters=0)
+    with pytest.raises(ValueError, match="starts_strategy"):
+        acpd.register(X, Y, starts_strategy="pmap")
+    assert acpd.register(X, Y, starts="cold", max_iter=5).starts == ("cold",)
