@@ -209,15 +209,17 @@ def _check_options(transform, noise, max_iter, low_rank, order, block, M):
 def default_starts(transform: str, noise: str) -> tuple:
     """The starts ``register`` runs when ``starts=None``.
 
-    Isotropic noise: one start (every schedule is the same run).  Rigid with a non-isotropic
-    model: the isotropic warm-up alone (anisotropy from the first iteration shrinks the rigid
-    basin of convergence, and the cold start never won where the warm-up lost in our
-    measurements).  Non-rigid and affine: both starts, the lower final objective wins (the cold
-    start falls into a far worse optimum on some real shapes, the warm-up on others).
+    Isotropic noise: one start (every schedule is the same run).  Non-rigid with a
+    non-isotropic model: both starts, the lower final objective wins (on real faces the cold
+    start falls into a far worse optimum on some shapes, the isotropic warm-up on others).  Rigid
+    and affine: the isotropic warm-up alone -- anisotropy from the first iteration shrinks their
+    basin of convergence, and adding the cold start changed no result in our measurements
+    (rigid: 21/24 rotations found either way; affine: mean RMSE 0.1894 vs 0.1898) at twice the
+    cost.
     """
     if noise == "isotropic":
         return ("cold",)
-    if transform == "rigid":
+    if transform in ("rigid", "affine"):
         return ("isotropic",)
     return ("cold", "isotropic")
 
@@ -400,8 +402,8 @@ def register(
         from the first iteration (the paper's algorithm).  ``"isotropic"``: Sigma is updated
         isotropically (CPD) until that phase has converged (the same ``tol`` test) or
         ``iso_iters`` iterations have run, then with ``noise``'s model.  None (default):
-        ``("cold", "isotropic")`` for non-rigid and affine with a non-isotropic noise model,
-        ``("isotropic",)`` for rigid, ``("cold",)`` for isotropic noise (all starts are the same
+        ``("cold", "isotropic")`` for non-rigid with a non-isotropic noise model,
+        ``("isotropic",)`` for rigid and affine, ``("cold",)`` for isotropic noise (all starts are the same
         run there).  ``("cold",)`` is the single-start run of earlier versions.
       iso_iters: cap on the isotropic start's warm-up phase (static); None: ``max_iter // 2``.
         ``iso_iters=0`` with ``starts=None`` runs the cold start alone.

@@ -303,7 +303,7 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, st
         objs, iters, k = E[None], s.it[None], jnp.zeros((), jnp.int32)
     else:
         ss, Es = map_starts(one, limits, strategy)
-        k = select_start(Es)
+        k = select_start(Es, prob.hyper["tol"])
         objs, iters = Es, ss.it
         s = take_start(ss, k)
     status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))

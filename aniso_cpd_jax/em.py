@@ -40,6 +40,8 @@ __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_pr
 STATUS_OK = 0  # converged
 STATUS_MAX_ITER = 1  # stopped at max_iter
 STATUS_NONFINITE = 2  # an iteration produced non-finite values and was rejected
+#: the warm-up phase ends once the relative change of E is <= max(tol, WARM_TOL)
+WARM_TOL = 1e-5
 
 
 class EMState(NamedTuple):
@@ -58,13 +60,17 @@ def warm_phase(prob, s: EMState, E):
     """(warm, conv) of an iteration with objective E at state s; every EM loop uses this.
 
     ``warm``: this iteration's M-step is a warm-up step -- the previous one was, the relative change
-    of E still exceeds tol (the warm-up phase has not converged) and fewer than the run's
-    ``warm_limit`` iterations have run.  ``conv``: the change is below tol after an M-step of the final model.
+    of E still exceeds max(tol, WARM_TOL) (the warm-up phase has not converged) and fewer than the
+    run's ``warm_limit`` iterations have run.  ``conv``: the change is below tol after an M-step of the final model.
     """
-    small = jnp.abs(E - s.E_prev) <= prob.hyper["tol"] * jnp.abs(E)
+    change = jnp.abs(E - s.E_prev)
+    small = change <= prob.hyper["tol"] * jnp.abs(E)
     if s.warm is None:
         return None, small
-    warm = s.warm & ~small & (s.it < s.warm_limit)
+    # the warm-up only has to find the basin: it ends at WARM_TOL even when tol is tighter
+    # (with tol = 0 it would otherwise always last its full limit)
+    warm_done = change <= jnp.maximum(prob.hyper["tol"], WARM_TOL) * jnp.abs(E)
+    warm = s.warm & ~warm_done & (s.it < s.warm_limit)
     return warm, small & ~s.warm
 
 
@@ -263,10 +269,23 @@ class StartsInfo(NamedTuple):
     index: jax.Array  # int: the chosen start (lowest objective; ties: the first)
 
 
-def select_start(objectives):
-    """Index of the lowest finite objective (the first on ties); 0 when none is finite."""
+def select_start(objectives, tol):
+    """Index of the chosen start: the first whose objective is within the tie margin of the
+    lowest finite one; 0 when none is finite.
+
+    Margin: max(tol, 1000 eps) |E_min|.  Objective differences below the stopping tolerance
+    carry no information (two starts that reach the same optimum differ there by rounding and
+    by where each loop stopped), so the earlier start wins such ties, which keeps the choice
+    stable under rounding changes (blocking, batching, devices).
+    """
     obj = lax.stop_gradient(objectives)
-    return jnp.argmin(jnp.where(jnp.isfinite(obj), obj, jnp.inf)).astype(jnp.int32)
+    ok = jnp.isfinite(obj)
+    obj = jnp.where(ok, obj, jnp.inf)
+    best = jnp.min(obj)
+    eps = jnp.finfo(obj.dtype).eps
+    margin = jnp.maximum(lax.stop_gradient(tol), 1000 * eps) * jnp.abs(best)
+    win = ok & (obj <= best + margin)
+    return jnp.where(jnp.any(win), jnp.argmax(win), 0).astype(jnp.int32)
 
 
 def map_starts(fn, limits, strategy: str):
@@ -301,6 +320,6 @@ def run_starts(prob: EMProblem, *, max_iter: int, limits: tuple, theta0=None,
                                index=zero[0])
     outs = map_starts(lambda L: run_problem(prob, max_iter=max_iter, theta0=theta0,
                                             warm_limit=L), limits, strategy)
-    k = select_start(outs.objective)
+    k = select_start(outs.objective, prob.hyper["tol"])
     info = StartsInfo(objectives=lax.stop_gradient(outs.objective), n_iters=outs.n_iter, index=k)
     return take_start(outs, k), info

@@ -39,6 +39,7 @@ def test_vmap_equals_loop():
         assert int(rb.n_iter[i]) == int(r.n_iter)
 
 
+@pytest.mark.slow
 def test_grad_through_vmap_equals_loop():
     """jax.grad of a loss summed over a vmapped batch equals the per-item gradients (reverse mode
     through vmap: used when a batch of registrations sits inside a training step)."""
@@ -120,6 +121,7 @@ SHARD_SCRIPT = textwrap.dedent(r"""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_equals_unsharded():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     root = Path(__file__).resolve().parents[1]
@@ -150,6 +152,7 @@ def _lapack_calls(lowered_text):
     return out
 
 
+@pytest.mark.slow
 def test_vmapped_register_issues_no_batched_large_lapack_call():
     """Under vmap every LAPACK call on an n x n matrix larger than the GMRES/d x d sizes is a
     one-matrix call (aniso_cpd_jax.linalg): jaxlib splits a batched call over XLA's thread pool and
@@ -214,6 +217,7 @@ def test_vmapped_3d_batch_does_not_deadlock():
     assert out["d"] < 1e-9, out
 
 
+@pytest.mark.slow
 def test_grad_through_register_batch_strategies_agree():
     """Reverse mode through register_batch: the mapped (lax.map) and vectorised strategies give
     the same gradient (the default implicit adjoint, per item)."""
@@ -228,6 +232,7 @@ def test_grad_through_register_batch_strategies_agree():
     np.testing.assert_allclose(g["map"], g["vmap"], rtol=0, atol=1e-7 * scale)
 
 
+@pytest.mark.slow
 def test_vmap_of_grad_with_factored_solve(monkeypatch):
     """Per-item gradients (vmap of grad) through the factored exact M-W solve, the path of
     M >= FACTORED_MIN_M (lowered to 32 here so that 44 points take it): its bool "factor

@@ -1,7 +1,9 @@
 """Gradients through register: implicit (default) and unrolled, against central finite differences.
 
-Float64, small 2-D problem; finite differences along random directions (DESIGN §9).  Every check
-of one mode reuses one jitted value-and-grad (compilation dominates the runtime).
+Float64, small 2-D problem; finite differences along random directions.  Every check of one mode
+reuses one jitted value-and-grad (compilation dominates the runtime).  The single cold start is
+pinned here (the gradient machinery is the subject); tests/test_starts.py differentiates through
+the default multi-start registration.
 """
 
 import jax
@@ -32,7 +34,7 @@ TRACES = {"n": 0}
 def make_loss(V, C, **opts):
     def loss(X, Y, beta, lam):
         TRACES["n"] += 1
-        r = acpd.register(X, Y, beta=beta, lam=lam, w=0.1, **opts)
+        r = acpd.register(X, Y, beta=beta, lam=lam, w=0.1, starts=("cold",), **opts)
         return jnp.sum(r.moved * V) + 10.0 * jnp.sum(r.cov * C) + 1e-3 * r.objective
 
     return loss
@@ -94,6 +96,7 @@ def test_forward_mode_equals_reverse(problem, implicit):
     assert rel(float(tan), float(want)) < 2e-6  # two GMRES solves (tangent, adjoint) at tol 1e-8
 
 
+@pytest.mark.slow
 def test_vjp_rule_equals_default(problem, implicit):
     X, Y, V, C, dirs = problem
     _, vg = implicit
@@ -113,7 +116,8 @@ def test_unrolled_K_steps_and_agreement(problem, implicit):
     g_imp = vg_imp(X, Y, 1.5, 1.0)[1]
 
     def loss(X, Y, beta, lam, tol):
-        r = acpd.register(X, Y, beta=beta, lam=lam, w=0.1, tol=tol, max_iter=120, grad_mode="unrolled")
+        r = acpd.register(X, Y, beta=beta, lam=lam, w=0.1, tol=tol, max_iter=120, grad_mode="unrolled",
+                          starts=("cold",))
         return jnp.sum(r.moved * V) + 10.0 * jnp.sum(r.cov * C) + 1e-3 * r.objective, r.n_iter
 
     vg_t = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3), has_aux=True))

@@ -93,6 +93,7 @@ def test_factored_solve_equals_dense_solve(shared):
                                atol=1e-9 * float(jnp.abs(Wc).max()))
 
 
+@pytest.mark.slow
 def test_exact_solve_fallback_and_derivative():
     """F not resolving G (ok=False) falls back to Cholesky; the JVP is that of the exact system."""
     rng = np.random.default_rng(4)

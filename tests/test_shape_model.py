@@ -114,6 +114,7 @@ def test_generated_family_modes_and_reconstruction():
     _run_isolated("_family_check")
 
 
+@pytest.mark.slow
 def test_face50_shape_model():
     shared_file("cpd/face50/X.txt")
     _run_isolated("_face50_check")

@@ -76,7 +76,7 @@ def test_defaults_per_model(small):
 
     assert resolve("nonrigid", "anisotropic") == (("cold", "isotropic"), (0, 20), 20)
     assert resolve("nonrigid", "diagonal", iso_iters=7) == (("cold", "isotropic"), (0, 7), 7)
-    assert resolve("affine", "anisotropic") == (("cold", "isotropic"), (0, 20), 20)
+    assert resolve("affine", "anisotropic") == (("isotropic",), (20,), 20)
     assert resolve("rigid", "anisotropic") == (("isotropic",), (20,), 20)
     assert resolve("rigid", "anisotropic", iso_iters=0) == (("cold",), (0,), 0)
     assert resolve("nonrigid", "isotropic") == (("cold",), (0,), 0)
@@ -190,3 +190,17 @@ def test_starts_validation(small):
     with pytest.raises(ValueError, match="starts_strategy"):
         acpd.register(X, Y, starts_strategy="pmap")
     assert acpd.register(X, Y, starts="cold", max_iter=5).starts == ("cold",)
+
+
+def test_select_start_rule():
+    """Lowest objective wins; ties within max(tol, 1000 eps)|E| go to the earlier start;
+    non-finite objectives never win."""
+    from aniso_cpd_jax.em import select_start
+
+    sel = lambda objs, tol=0.0: int(select_start(jnp.asarray(objs, jnp.float64), tol))  # noqa: E731
+    assert sel([-10.0, -12.0]) == 1
+    assert sel([-12.0, -10.0]) == 0
+    assert sel([-12.0, -12.0 * (1 + 1e-14)]) == 0  # a rounding-level tie: the first
+    assert sel([-12.0, -12.0 * (1 + 1e-9)]) == 1
+    assert sel([-12.0, -12.0 * (1 + 1e-9)], tol=1e-5) == 0  # below the stopping tolerance
+    assert sel([np.nan, -1.0]) == 1 and sel([np.inf, np.nan]) == 0
