@@ -204,3 +204,28 @@ def test_select_start_rule():
     assert sel([-12.0, -12.0 * (1 + 1e-9)]) == 1
     assert sel([-12.0, -12.0 * (1 + 1e-9)], tol=1e-5) == 0  # below the stopping tolerance
     assert sel([np.nan, -1.0]) == 1 and sel([np.inf, np.nan]) == 0
+
+
+def test_warm_up_ends_at_its_own_tolerance_when_tol_is_zero(small):
+    """With tol = 0 the isotropic phase still ends once its relative change of E is <= 1e-5
+    (WARM_TOL), long before its cap; the loop then runs the anisotropic model."""
+    from aniso_cpd_jax import em, noise
+    from aniso_cpd_jax.transforms import make_transform
+
+    X, Y = jnp.asarray(small.X), jnp.asarray(small.Y)
+    one_x, one_y = jnp.ones(X.shape[0]), jnp.ones(Y.shape[0])
+    hyper = {"beta": 2.0, "lam": 2.0, "w": 0.0, "tol": 0.0, "scale_ratio": 1.0}
+    nm = noise.WarmUp(main=noise.Anisotropic(), warm_iters=200)
+    prob = em.make_problem(X, Y, one_x, one_y, make_transform("nonrigid"), nm, hyper)
+    step = jax.jit(lambda s: em.em_step(prob, s))
+    s = em.init_state(prob, prob.theta0(), 300, warm_limit=200)
+    assert bool(s.warm)
+    while bool(s.warm) and int(s.it) < 200:
+        s = step(s)
+    k = int(s.it)
+    assert 3 < k < 100, k
+    h = np.asarray(s.history)
+    assert abs(h[k - 1] - h[k - 2]) <= 1e-5 * abs(h[k - 1])  # the warm phase's own test
+    assert abs(h[k - 2] - h[k - 3]) > 1e-5 * abs(h[k - 2])
+    ev = np.linalg.eigvalsh(np.asarray(s.Sigma))
+    assert ev[-1] / ev[0] > 1.5  # the switching iteration's M-step was anisotropic
