@@ -18,7 +18,7 @@ from .noise import NOISE_MODELS, WarmUp
 from .transforms import make_transform
 
 __all__ = ["register", "RegistrationResult", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
-           "STARTS_STRATEGIES"]
+           "STARTS_STRATEGIES", "SELECTIONS"]
 
 TRANSFORMS = ("nonrigid", "rigid", "affine")
 NOISES = tuple(NOISE_MODELS)
@@ -27,6 +27,8 @@ ORDERS = ("cpd", "paper")
 #: "isotropic" = CPD's isotropic noise update until that phase converges, then the noise model
 STARTS = ("cold", "isotropic")
 STARTS_STRATEGIES = ("auto", "map", "vmap")
+#: how ``register`` chooses among the candidates of its starts (see ``register(select=...)``)
+SELECTIONS = ("bic", "objective")
 
 
 class Frame(eqx.Module):
@@ -46,7 +48,7 @@ class RegistrationResult(eqx.Module):
       cov: (d, d) the estimated noise covariance Sigma, in X's frame.
       n_iter: number of EM iterations run.
       converged: whether the relative change of the objective fell below ``tol``.
-      objective: the objective E (negative log-likelihood plus penalty, DESIGN §2) at the returned
+      objective: the objective E (negative log-likelihood plus penalty) at the returned
         parameters, in the normalised frame where ``normalize=True``.
       history: (max_iter,) E at the start of each iteration (NaN past ``n_iter``); non-increasing.
       status: 0 converged, 1 reached ``max_iter``, 2 stopped because an iteration went non-finite.
@@ -54,6 +56,11 @@ class RegistrationResult(eqx.Module):
         final objective.  ``start_name`` gives its name.
       start_objectives: (S,) final objective of every start (same frame as ``objective``).
       start_iters: (S,) EM iterations every start ran (``n_iter`` is the chosen one's).
+      isotropic_fallback: True when the result is the isotropic (CPD) fit at the end of the
+        ``"isotropic"`` start's warm-up, chosen by ``select="bic"`` because the anisotropic fits
+        did not improve the objective by more than the price of their extra parameters;
+        ``cov`` is then sigma^2 I.
+      fallback_objective: E of that isotropic fit (inf when no warm-up converged).
       starts: the start names that ran (static), e.g. ``("cold", "isotropic")``.
       P1: (M,) posterior mass of each model point at the returned parameters.
       Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
@@ -78,6 +85,8 @@ class RegistrationResult(eqx.Module):
     start: Array
     start_objectives: Float[Array, " S"]
     start_iters: Array
+    isotropic_fallback: Array
+    fallback_objective: Array
     tmodel: Any = eqx.field(static=True)
     starts: tuple = eqx.field(static=True, default=("cold",))
 
@@ -232,7 +241,7 @@ def _scale_option(transform, scale):
     return bool(scale)
 
 
-def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strategy):
+def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strategy, select="bic"):
     """Validate ``starts`` / ``iso_iters`` / ``starts_strategy``.
 
     Returns (start names, warm-up limit of each start, static warm-up cap, strategy), all static.
@@ -271,6 +280,8 @@ def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strate
                          f"got {starts_strategy!r}")
     if starts_strategy == "auto":
         starts_strategy = "map" if jax.default_backend() == "cpu" else "vmap"
+    if select not in SELECTIONS:
+        raise ValueError(f"select: must be one of {SELECTIONS}, got {select!r}")
     return names, limits, (cap if any(limits) else 0), starts_strategy
 
 
@@ -301,10 +312,11 @@ def _normalize_frame(X, Y, x_weights, y_weights, normalize: bool) -> Frame:
 
 @partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
                                    "order", "block", "grad_mode", "scale", "iso_iters", "starts",
-                                   "limits", "starts_strategy"))
+                                   "limits", "starts_strategy", "select"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
-                   iso_iters=0, starts=("cold",), limits=(0,), starts_strategy="map"):
+                   iso_iters=0, starts=("cold",), limits=(0,), starts_strategy="map",
+                   select="bic"):
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
@@ -316,7 +328,7 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
              "scale_ratio": frame.y_scale / frame.x_scale}  # s of a scale-free rigid motion
     out, sinfo = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper,
                              max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
-                             limits=limits, strategy=starts_strategy)
+                             limits=limits, strategy=starts_strategy, select=select)
     fitted = tmodel.export(out.params, out.aux, Yn, hyper)
     return RegistrationResult(
         moved=out.T * frame.x_scale + frame.x_mean,
@@ -335,6 +347,8 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
         start=sinfo.index,
         start_objectives=sinfo.objectives,
         start_iters=sinfo.n_iters,
+        isotropic_fallback=sinfo.fallback,
+        fallback_objective=sinfo.fallback_objective,
         tmodel=tmodel,
         starts=starts,
     )
@@ -369,6 +383,7 @@ def register(
     starts: tuple | None = None,
     iso_iters: int | None = None,
     starts_strategy: str = "auto",
+    select: str = "bic",
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -411,6 +426,15 @@ def register(
         the other, each stopping at its own convergence), ``"vmap"`` (one vectorised loop that
         runs until the slowest start converges) or ``"auto"`` (default: "map" on CPU, "vmap"
         elsewhere).  Results are identical.
+      select: how the result is chosen (static).  Candidates: every start's final state and the
+        isotropic (CPD) fit where the ``"isotropic"`` start's warm-up converged.
+        ``"objective"``: the lowest final objective E among the starts' final states.
+        ``"bic"`` (default): the same, but the isotropic fit is returned (with
+        ``res.isotropic_fallback`` True) when no anisotropic fit lowers E by more than
+        (k/2) log N, the Bayesian information criterion's price of the k extra covariance
+        parameters (k = d(d+1)/2 - 1 for ``"anisotropic"``, d - 1 for ``"diagonal"``).  Under
+        isotropic noise the full Sigma only fits noise; this keeps such runs at CPD's accuracy.
+        No effect with ``starts=("cold",)``.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -424,7 +448,7 @@ def register(
     _check_options(transform, noise, max_iter, low_rank, order, block, Y.shape[0])
     scale = _scale_option(transform, scale)
     starts, limits, iso_iters, starts_strategy = _starts_options(
-        transform, noise, starts, iso_iters, max_iter, starts_strategy)
+        transform, noise, starts, iso_iters, max_iter, starts_strategy, select)
     _check_scalar("beta", beta, lo=0.0)
     _check_scalar("lam", lam, lo=0.0)
     _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)
@@ -440,7 +464,8 @@ def register(
                           normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
                           order=order, block=None if block is None else int(block),
                           grad_mode=as_grad_mode(grad_mode), scale=scale, iso_iters=iso_iters,
-                          starts=starts, limits=limits, starts_strategy=starts_strategy)
+                          starts=starts, limits=limits, starts_strategy=starts_strategy,
+                          select=select)
 
 
 def _check_weights(name, wts, n, dt):

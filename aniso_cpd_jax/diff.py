@@ -23,7 +23,7 @@ how many iterations the forward run took.  Two rules, same numbers:
   ``jax.jvp``, ``jax.jacfwd``, ``jax.grad``, ``jax.vjp`` and ``jax.jacrev`` all work, under jit
   and vmap.
 * ``rule="vjp"``: a hand-written ``custom_vjp`` whose backward pass is its own loop (GMRES on
-  (I - J^T) u = v).  Reverse mode only (``jax.jvp`` raises).  DESIGN §9 measured that this form is
+  (I - J^T) u = v).  Reverse mode only (``jax.jvp`` raises).  Measured: this form is
   the one that survives every sharding combination (shard_map, Explicit mesh axes); use it there.
 
 ``"unrolled"`` -- :class:`Unrolled`.  The EM loop is a ``lax.scan`` over ``max_iter`` iterations
@@ -63,8 +63,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from .em import (STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK, EMOutput, EMProblem, StartsInfo,
-                 em_step, init_state, make_problem, map_starts, run_starts, select_start,
-                 take_start)
+                 candidates, em_step, init_state, make_problem, map_starts, run_starts,
+                 take_start, truncate_history)
 
 __all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
            "solve_problem"]
@@ -184,32 +184,41 @@ def _tsub(a, b):
 
 def _loop_info(out: EMOutput, starts: StartsInfo):
     """The loop's non-differentiable outputs: (n_iter, converged, status, history, objectives of
-    every start, iterations of every start, chosen start)."""
+    every start, iterations of every start, chosen start, fallback flag, fallback objective)."""
     sg = lax.stop_gradient
     return (out.n_iter, out.converged, out.status, sg(out.history), sg(starts.objectives),
-            starts.n_iters, starts.index)
+            starts.n_iters, starts.index, starts.fallback, sg(starts.fallback_objective))
 
 
-def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str):
+def _warm_flag(prob: EMProblem, fallback):
+    """The ``warm`` argument of the fixed-point map at the chosen candidate: True (traced) when
+    it is a converged warm-up state (a fixed point of the isotropic EM map); None when the
+    problem has no warm-up."""
+    return None if prob.nmodel.warm_iters == 0 else fallback
+
+
+def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str, select: str):
     """(dyn, F, run) for the implicit rules: the problem's arrays as one explicit argument, the
-    fixed-point map F(theta, dyn) and the engine's multi-start loop
-    run(dyn, theta0) -> (EMOutput of the chosen start, StartsInfo).
+    fixed-point map F(theta, dyn, fallback) and the engine's multi-start loop
+    run(dyn, theta0) -> (EMOutput of the chosen candidate, StartsInfo).
 
     Every array leaf goes into ``dyn``, bool ones too (e.g. the kernel factor's "F_ok"): a traced
     array closed over by a custom rule leaks out of vmap(grad) as a constant."""
     dyn, static = eqx.partition(prob, eqx.is_array)
 
-    def F(theta, dyn_):
-        return eqx.combine(dyn_, static).fixed_point_map(theta)
+    def F(theta, dyn_, fallback):
+        p = eqx.combine(dyn_, static)
+        return p.fixed_point_map(theta, warm=_warm_flag(p, fallback))
 
     def run(dyn_, theta0_):
         return run_starts(eqx.combine(dyn_, static), max_iter=max_iter, limits=limits,
-                          theta0=theta0_, strategy=strategy)
+                          theta0=theta0_, strategy=strategy, select=select)
 
     return dyn, F, run
 
 
-def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy):
+def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy,
+                      select):
     """theta* by the while-loop engine, derivative by the implicit function theorem (custom_jvp).
 
     The rule is a ``jax.custom_jvp`` whose tangent is the solution of (I - J) dtheta = dF/dp dp,
@@ -220,7 +229,7 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
     (measured at M = N = 1000, anisotropic: tracing 2.4 s -> 0.33 s).
     """
     solver = mode.solver
-    dyn, F, run = _split(prob, max_iter, limits, strategy)
+    dyn, F, run = _split(prob, max_iter, limits, strategy, select)
     dt = prob.X.dtype
 
     @jax.custom_jvp
@@ -235,8 +244,9 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
         dyn_, theta0_ = primals
         ddyn, _ = tangents  # theta* does not depend on the starting point
         theta, info = fp(dyn_, theta0_)
-        _, rhs = jax.jvp(lambda d: F(theta, d), (dyn_,), (ddyn,))  # dF/dp dp
-        _, J = jax.linearize(lambda th: F(th, dyn_), theta)
+        fb = info[7] > 0  # the chosen candidate is a converged warm-up state
+        _, rhs = jax.jvp(lambda d: F(theta, d, fb), (dyn_,), (ddyn,))  # dF/dp dp
+        _, J = jax.linearize(lambda th: F(th, dyn_, fb), theta)
 
         def matvec(v):  # (I - J) v
             return _tsub(v, J(v))
@@ -245,16 +255,18 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
                                          transpose_solve=solver.solve)
         return (theta, info), (dtheta, jax.tree_util.tree_map(jnp.zeros_like, info))
 
-    theta, (n, c, st, h, objs, iters, k) = fp(dyn, theta0)
+    theta, (n, c, st, h, objs, iters, k, fb, fbo) = fp(dyn, theta0)
     sg = lax.stop_gradient
     i32 = lambda a: sg(a).astype(jnp.int32)  # noqa: E731
-    return theta, (i32(n), sg(c) > 0, i32(st), sg(h), sg(objs), i32(iters), i32(k))
+    return theta, (i32(n), sg(c) > 0, i32(st), sg(h), sg(objs), i32(iters), i32(k), sg(fb) > 0,
+                   sg(fbo))
 
 
-def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy):
+def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy,
+                     select):
     """theta* by the while-loop engine, reverse-mode derivative by a hand-written custom_vjp."""
     solver = mode.solver
-    dyn, F, run = _split(prob, max_iter, limits, strategy)
+    dyn, F, run = _split(prob, max_iter, limits, strategy, select)
 
     @jax.custom_vjp
     def fp(dyn_, theta0_):
@@ -263,18 +275,18 @@ def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit, lim
 
     def fp_fwd(dyn_, theta0_):
         theta, info = fp(dyn_, theta0_)
-        return (theta, info), (dyn_, theta, theta0_)
+        return (theta, info), (dyn_, theta, theta0_, info[7])
 
     def fp_bwd(res, cts):
-        dyn_, theta, theta0_ = res
+        dyn_, theta, theta0_, fb = res
         ct_theta, _ = cts
-        _, vjp_theta = jax.vjp(lambda th: F(th, dyn_), theta)
+        _, vjp_theta = jax.vjp(lambda th: F(th, dyn_, fb), theta)
 
         def A(u):  # (I - J^T) u
             return _tsub(u, vjp_theta(u)[0])
 
         u = solver.solve(A, ct_theta)
-        _, vjp_dyn = jax.vjp(lambda d: F(theta, d), dyn_)
+        _, vjp_dyn = jax.vjp(lambda d: F(theta, d, fb), dyn_)
         g_dyn = vjp_dyn(u)[0]
         return g_dyn, jax.tree_util.tree_map(jnp.zeros_like, theta0_)
 
@@ -282,12 +294,13 @@ def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit, lim
     return fp(dyn, theta0)
 
 
-def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, strategy):
+def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, strategy, select):
     """The engine's loop as a ``lax.scan`` of ``max_iter`` :func:`~aniso_cpd_jax.em.em_step`
     steps (each a no-op once converged/bad), so its derivative is that of the iterations run.
 
-    Several starts: one scan per start, then the start with the lowest final objective is taken
-    (a gather, so the gradient is that of the chosen start's iterations; the selection itself is
+    Several starts: one scan per start, then the best candidate is taken as in
+    :func:`~aniso_cpd_jax.em.run_starts` (a gather, so the gradient is that of the chosen
+    start's iterations, up to its warm-up's end for a warm-up candidate; the selection itself is
     piecewise constant).  Reverse mode then pays for every start's backward pass."""
 
     def one(limit):
@@ -298,26 +311,41 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, st
         E = prob.e_step((s.params, s.Sigma))[2]
         return s, E
 
-    if len(limits) == 1:
-        s, E = one(limits[0])
-        objs, iters, k = E[None], s.it[None], jnp.zeros((), jnp.int32)
+    S = len(limits)
+    if S == 1:
+        ss, Es = jax.tree_util.tree_map(lambda a: a[None], one(limits[0]))
     else:
         ss, Es = map_starts(one, limits, strategy)
-        k = select_start(Es, prob.hyper["tol"])
-        objs, iters = Es, ss.it
-        s = take_start(ss, k)
-    status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
+    k = candidates(prob, Es, ss.snap, select)
+    j = (k % S).astype(jnp.int32)
+    s = take_start(ss, j)
+    fb = k >= S
+    params, Sigma, it, hist, conv = s.params, s.Sigma, s.it, s.history, s.converged
+    if ss.snap is not None:
+        sn = s.snap
+        params = jax.tree_util.tree_map(lambda a, b: jnp.where(fb, a, b), sn.params, params)
+        Sigma = jnp.where(fb, sn.Sigma, Sigma)
+        hist = jnp.where(fb, truncate_history(hist, sn.it), hist)
+        it = jnp.where(fb, sn.it, it)
+        conv = fb | conv
+        fbo = jnp.min(jnp.where(ss.snap.ok, ss.snap.E, jnp.inf))
+    else:
+        fbo = jnp.zeros((), Es.dtype) + jnp.inf
+    status = jnp.where(fb, STATUS_OK, jnp.where(s.bad, STATUS_NONFINITE,
+                                                jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER)))
     sg = lax.stop_gradient
-    return (s.params, s.Sigma), (s.it, s.converged, status, sg(s.history), sg(objs), iters, k)
+    return (params, Sigma), (it, conv, status, sg(hist), sg(Es), ss.it, j, fb, sg(fbo))
 
 
 def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta0=None,
-                  limits: tuple = (0,), strategy: str = "map") -> tuple[EMOutput, StartsInfo]:
+                  limits: tuple = (0,), strategy: str = "map",
+                  select: str = "bic") -> tuple[EMOutput, StartsInfo]:
     """Run EM on a prepared problem with the chosen differentiation rule.
 
-    ``limits`` / ``strategy``: the starts (see :func:`aniso_cpd_jax.em.run_starts`); the output
-    is the start with the lowest final objective, and the derivative is the one at its fixed
-    point (implicit) or through its iterations (unrolled).  Returns (EMOutput, StartsInfo).
+    ``limits`` / ``strategy`` / ``select``: the starts and how the result is chosen (see
+    :func:`aniso_cpd_jax.em.run_starts`); the derivative is the one at the chosen fixed point
+    (implicit; the isotropic EM map's for a warm-up candidate) or through the chosen run's
+    iterations (unrolled).  Returns (EMOutput, StartsInfo).
 
     The forward values are those of :func:`aniso_cpd_jax.em.run_starts` in every mode; only the
     derivative differs.  The statistics and the objective are recomputed at theta* by ordinary
@@ -326,26 +354,29 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
     mode = as_grad_mode(grad_mode)
     if theta0 is None:
         theta0 = prob.theta0()
+    args = (prob, theta0, max_iter, mode, limits, strategy, select)
     if isinstance(mode, Unrolled):
-        theta, info = _unrolled(prob, theta0, max_iter, mode, limits, strategy)
+        theta, info = _unrolled(*args)
     elif mode.rule == "jvp":
-        theta, info = _fixed_point_root(prob, theta0, max_iter, mode, limits, strategy)
+        theta, info = _fixed_point_root(*args)
     else:
-        theta, info = _fixed_point_vjp(prob, theta0, max_iter, mode, limits, strategy)
-    n_iter, converged, status, history, objs, iters, k = info
+        theta, info = _fixed_point_vjp(*args)
+    n_iter, converged, status, history, objs, iters, k, fb, fbo = info
     params, Sigma = theta
     T, st, E = prob.e_step(theta)
     out = EMOutput(params=params, aux=prob.aux, Sigma=Sigma, T=T, stats=st, objective=E,
                    history=history, n_iter=n_iter, converged=converged, status=status,
                    sigma2_init=prob.sigma2_init)
-    return out, StartsInfo(objectives=objs, n_iters=iters, index=k)
+    return out, StartsInfo(objectives=objs, n_iters=iters, index=k, fallback=fb,
+                           fallback_objective=fbo)
 
 
 def run_em_diff(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, *, max_iter: int,
                 order: str = "cpd", block: int | None = None, grad_mode="implicit",
-                limits: tuple = (0,), strategy: str = "map") -> tuple[EMOutput, StartsInfo]:
+                limits: tuple = (0,), strategy: str = "map",
+                select: str = "bic") -> tuple[EMOutput, StartsInfo]:
     """:func:`aniso_cpd_jax.em.run_em` with starts and a differentiation rule (``grad_mode``)."""
     prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
                         block=block)
     return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode, limits=limits,
-                         strategy=strategy)
+                         strategy=strategy, select=select)

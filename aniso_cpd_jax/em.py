@@ -3,7 +3,7 @@
 A registration is (noise model) x (transform model) run by this engine.  One iteration:
 
 1. E-step at the current parameters -> statistics (P1, Pt1, PX, Np) and the exact objective
-   E = -sum_n log p(x_n) + penalty (DESIGN §2), recorded in the history;
+   E = -sum_n log p(x_n) + penalty, recorded in the history;
 2. M-steps that consume only those statistics.  ``order="cpd"`` (default, as CPD and pycpd):
    transform with the old Sigma, then Sigma from the new T.  ``order="paper"`` (Min et al.):
    Sigma from the old T, then the transform with the new Sigma.  Both are exact ECM sweeps, so E
@@ -12,9 +12,14 @@ A registration is (noise model) x (transform model) run by this engine.  One ite
 
 Warm-up (generic hook, :func:`warm_phase`): a noise model with ``warm_iters > 0`` (e.g.
 :class:`~aniso_cpd_jax.noise.WarmUp`) gets ``warm=True`` in ``update_at`` while the warm-up lasts:
-from the start until the warm-up phase itself has converged (the same tol test) or ``warm_iters``
-iterations have run; then ``warm=False`` for good.  Convergence is declared only after an M-step
-of the final model.  ``fixed_point_map`` (``warm=None``) always uses the final model.
+from the start until the warm-up phase itself has converged (relative change of E <=
+max(tol, WARM_TOL)) or the run's ``warm_limit`` iterations have run; then ``warm=False`` for
+good.  A limit of 0 is a cold start.  Convergence is declared only after an M-step of the final
+model.  ``fixed_point_map`` (``warm=None``) always uses the final model.
+
+Several starts (:func:`run_starts`): the same problem run once per warm-up limit (``lax.map`` or
+``vmap`` over the limits), sharing the prepared transform (kernel factorisation included); the
+run with the lowest final objective is returned (:func:`select_start`).
 
 Numerics inside jit: Sigma's eigenvalues are floored at a fixed fraction of sigma_0^2, the E-step
 is log-sum-exp, and an iteration whose result is not finite is rejected (the loop stops with
@@ -34,7 +39,8 @@ from .estep import EStats, estep
 from .noise import NoiseModel, initial_sigma2, relative_floor
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
-           "run_starts", "StartsInfo", "select_start", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
+           "run_starts", "StartsInfo", "Snapshot", "select_start", "candidates", "bic_penalty",
+           "SELECTIONS", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
            "STATUS_NONFINITE", "warm_phase"]
 
 STATUS_OK = 0  # converged
@@ -54,6 +60,18 @@ class EMState(NamedTuple):
     history: jax.Array
     warm: Any = None  # bool: the last M-step was a warm-up step (None: no warm-up)
     warm_limit: Any = None  # int: this run's cap on warm-up iterations (None: no warm-up)
+    snap: Any = None  # Snapshot of the converged warm-up phase (None: no warm-up)
+
+
+class Snapshot(NamedTuple):
+    """The state at which a warm-up phase converged: a fixed point of EM under the warm-up's
+    (isotropic) noise model, kept as a candidate result (see :func:`run_starts`)."""
+
+    params: Any
+    Sigma: jax.Array
+    E: jax.Array  # objective at (params, Sigma)
+    it: jax.Array  # iterations completed when it was taken
+    ok: jax.Array  # bool: the warm-up converged by its own test (not by its cap)
 
 
 def warm_phase(prob, s: EMState, E):
@@ -86,6 +104,7 @@ class EMOutput(NamedTuple):
     converged: jax.Array
     status: jax.Array
     sigma2_init: jax.Array
+    snap: Any = None  # the run's Snapshot (None: no warm-up)
 
 
 def scatter(X, T, stats: EStats):
@@ -158,9 +177,10 @@ class EMProblem(NamedTuple):
             params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
         return params, Sigma
 
-    def fixed_point_map(self, theta):
+    def fixed_point_map(self, theta, warm=None):
+        """One EM iteration of the final model, or (``warm`` True, traced) of the warm-up's."""
         T, st, _ = self.e_step(theta)
-        return self.m_step(theta, T, st)
+        return self.m_step(theta, T, st, warm=warm)
 
 
 def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *,
@@ -209,6 +229,8 @@ def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None) -> EMSta
         # no warm-up: no carry at all
         warm=((zero < 1.0) & (limit > 0)) if has_warm else None,
         warm_limit=limit if has_warm else None,
+        snap=Snapshot(params=params0, Sigma=Sigma0, E=zero + jnp.inf, it=jnp.zeros((), jnp.int32),
+                      ok=zero > 1.0) if has_warm else None,
     )
 
 
@@ -227,6 +249,15 @@ def em_step(prob: EMProblem, s: EMState) -> EMState:
     upd = active & ok
     keep = lambda new, old: jnp.where(upd, new, old)  # noqa: E731
     hist = jnp.where(active, jnp.where(ok, E, jnp.nan), s.history[s.it])
+    snap = s.snap
+    if warm is not None:
+        # the warm-up phase converged at this iteration (it ended before its cap): the state
+        # entering it is the warm model's fixed point, E its objective
+        take = upd & s.warm & ~warm & (s.it < s.warm_limit)
+        pick = lambda new, old: jnp.where(take, new, old)  # noqa: E731
+        snap = Snapshot(params=jax.tree_util.tree_map(pick, s.params, snap.params),
+                        Sigma=pick(s.Sigma, snap.Sigma), E=pick(E, snap.E),
+                        it=pick(s.it, snap.it), ok=snap.ok | take)
     return EMState(
         params=jax.tree_util.tree_map(keep, params, s.params),
         Sigma=keep(Sigma, s.Sigma),
@@ -237,6 +268,7 @@ def em_step(prob: EMProblem, s: EMState) -> EMState:
         history=s.history.at[s.it].set(lax.stop_gradient(hist)),
         warm=None if warm is None else keep(warm, s.warm),
         warm_limit=s.warm_limit,
+        snap=snap,
     )
 
 
@@ -246,7 +278,7 @@ def finish(prob: EMProblem, s: EMState) -> EMOutput:
     status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
     return EMOutput(params=s.params, aux=prob.aux, Sigma=s.Sigma, T=T, stats=st, objective=E,
                     history=s.history, n_iter=s.it, converged=s.converged, status=status,
-                    sigma2_init=prob.sigma2_init)
+                    sigma2_init=prob.sigma2_init, snap=s.snap)
 
 
 def run_problem(prob: EMProblem, *, max_iter: int, theta0=None, warm_limit=None) -> EMOutput:
@@ -266,16 +298,21 @@ class StartsInfo(NamedTuple):
 
     objectives: jax.Array  # (S,) final objective E of every start (inf where a start failed)
     n_iters: jax.Array  # (S,) iterations each start ran
-    index: jax.Array  # int: the chosen start (lowest objective; ties: the first)
+    index: jax.Array  # int: the start whose run gave the result
+    fallback: jax.Array  # bool: the result is that start's converged warm-up (isotropic) state
+    fallback_objective: jax.Array  # E of the best converged warm-up state (inf: none)
+
+
+SELECTIONS = ("bic", "objective")
 
 
 def select_start(objectives, tol):
-    """Index of the chosen start: the first whose objective is within the tie margin of the
+    """Index of the chosen candidate: the first whose score is within the tie margin of the
     lowest finite one; 0 when none is finite.
 
     Margin: max(tol, 1000 eps) |E_min|.  Objective differences below the stopping tolerance
     carry no information (two starts that reach the same optimum differ there by rounding and
-    by where each loop stopped), so the earlier start wins such ties, which keeps the choice
+    by where each loop stopped), so the earlier candidate wins such ties, which keeps the choice
     stable under rounding changes (blocking, batching, devices).
     """
     obj = lax.stop_gradient(objectives)
@@ -286,6 +323,28 @@ def select_start(objectives, tol):
     margin = jnp.maximum(lax.stop_gradient(tol), 1000 * eps) * jnp.abs(best)
     win = ok & (obj <= best + margin)
     return jnp.where(jnp.any(win), jnp.argmax(win), 0).astype(jnp.int32)
+
+
+def bic_penalty(prob: EMProblem):
+    """(k / 2) log N: the Bayesian information criterion's price of the final noise model's
+    k extra covariance parameters over the isotropic sigma^2 I (k = d(d+1)/2 - 1 for a full
+    Sigma, d - 1 for a diagonal one), N the (weighted) number of observed points."""
+    d = prob.X.shape[1]
+    k = prob.nmodel.n_params(d) - 1
+    n = lax.stop_gradient(jnp.sum(prob.x_weights))
+    return 0.5 * k * jnp.log(jnp.maximum(n, 1.0))
+
+
+def candidates(prob: EMProblem, objectives, snaps, select: str):
+    """Scores of the 2S candidates (every start's final state, then every start's converged
+    warm-up state) and the chosen index.  ``"objective"``: the lowest E among the final states.
+    ``"bic"``: the final states pay ``bic_penalty`` against the warm-up (isotropic) states, so
+    an isotropic fit wins when the anisotropic one does not improve E by more than that."""
+    if snaps is None or select == "objective":
+        return select_start(objectives, prob.hyper["tol"])
+    snap_E = jnp.where(snaps.ok, snaps.E, jnp.inf)
+    scores = jnp.concatenate([objectives + bic_penalty(prob), snap_E])
+    return select_start(scores, prob.hyper["tol"])
 
 
 def map_starts(fn, limits, strategy: str):
@@ -302,24 +361,51 @@ def take_start(stacked, index):
     return jax.tree_util.tree_map(lambda a: a[index], stacked)
 
 
+def truncate_history(history, n):
+    return jnp.where(jnp.arange(history.shape[0]) < n, history, jnp.nan)
+
+
 def run_starts(prob: EMProblem, *, max_iter: int, limits: tuple, theta0=None,
-               strategy: str = "map") -> tuple[EMOutput, StartsInfo]:
-    """Run EM once per start and return the run with the lowest final objective.
+               strategy: str = "map", select: str = "bic") -> tuple[EMOutput, StartsInfo]:
+    """Run EM once per start and return the best candidate.
 
     ``limits``: one warm-up limit per start (static ints; 0 = cold start: the noise model from
     the first iteration, k > 0 = the isotropic warm-up phase of at most k iterations, see
     :func:`warm_phase`).  Every start begins at the same theta0 and shares the prepared problem
     (kernel factorisation included); only the schedule of the noise update differs, and all
     starts optimise the same objective E, so their final E values are comparable.
+
+    Candidates: every start's final state and, for a start whose warm-up converged, the state
+    where it did (a fixed point of EM with isotropic noise, i.e. CPD's solution).  ``select``:
+    see :func:`candidates`.  The chosen candidate's output carries its own iteration count and
+    history (a warm-up state: the iterations up to it).
     """
     theta0 = prob.theta0() if theta0 is None else theta0
-    if len(limits) == 1:
-        out = run_problem(prob, max_iter=max_iter, theta0=theta0, warm_limit=limits[0])
-        zero = jnp.zeros((1,), jnp.int32)
-        return out, StartsInfo(objectives=out.objective[None], n_iters=out.n_iter[None],
-                               index=zero[0])
-    outs = map_starts(lambda L: run_problem(prob, max_iter=max_iter, theta0=theta0,
-                                            warm_limit=L), limits, strategy)
-    k = select_start(outs.objective, prob.hyper["tol"])
-    info = StartsInfo(objectives=lax.stop_gradient(outs.objective), n_iters=outs.n_iter, index=k)
-    return take_start(outs, k), info
+    S = len(limits)
+    if S == 1:
+        one = run_problem(prob, max_iter=max_iter, theta0=theta0, warm_limit=limits[0])
+        outs = jax.tree_util.tree_map(lambda a: a[None], one)
+    else:
+        outs = map_starts(lambda L: run_problem(prob, max_iter=max_iter, theta0=theta0,
+                                                warm_limit=L), limits, strategy)
+    k = candidates(prob, outs.objective, outs.snap, select)
+    j = k % S
+    best = take_start(outs, j)
+    fb = k >= S
+    if outs.snap is not None:
+        sn = take_start(outs.snap, j)
+        params = jax.tree_util.tree_map(lambda a, b: jnp.where(fb, a, b), sn.params, best.params)
+        Sigma = jnp.where(fb, sn.Sigma, best.Sigma)
+        T, st, E = prob.e_step((params, Sigma))
+        best = best._replace(
+            params=params, Sigma=Sigma, T=T, stats=st, objective=E,
+            history=jnp.where(fb, truncate_history(best.history, sn.it), best.history),
+            n_iter=jnp.where(fb, sn.it, best.n_iter),
+            converged=fb | best.converged,
+            status=jnp.where(fb, STATUS_OK, best.status))
+        fb_obj = jnp.min(jnp.where(outs.snap.ok, outs.snap.E, jnp.inf))
+    else:
+        fb_obj = jnp.zeros((), outs.objective.dtype) + jnp.inf
+    info = StartsInfo(objectives=lax.stop_gradient(outs.objective), n_iters=outs.n_iter,
+                      index=j.astype(jnp.int32), fallback=fb, fallback_objective=lax.stop_gradient(fb_obj))
+    return best, info

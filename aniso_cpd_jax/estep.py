@@ -1,7 +1,7 @@
 """E-step: whitened Mahalanobis distances -> posterior statistics P1, Pt1, PX and the objective.
 
 The E-step is the only place that touches all M x N pairs.  It produces the sufficient
-statistics (DESIGN §2) that every M-step consumes:
+statistics that every M-step consumes:
 
 * ``P1``  (M,)   row sums of the posterior matrix P,
 * ``Pt1`` (N,)   column sums of P,
@@ -45,7 +45,7 @@ def choose_block(M: int, N: int) -> int:
     """Block size (number of X points per block) for the streamed E-step.
 
     Measured on a 2-core Xeon (2 MiB L2 per core), float64, d = 3, M = N (median of interleaved
-    runs, see benchmarks/bench_estep.py): the block loop's fixed cost per step is ~10-20 us, and
+    runs): the block loop's fixed cost per step is ~10-20 us, and
     the M x B tiles are streamed through ~4 passes (GEMM, column max, exp + column sum, GEMM), so
     the best block keeps the tile M * B near 2^18-2^19 entries (2-4 MiB, L2 to L3 resident) and
     at least 32 columns.  One dense block is used while M * N <= 2^18 (the scan would only add

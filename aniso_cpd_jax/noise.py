@@ -1,8 +1,8 @@
 """Noise models: isotropic (sigma^2 I), diagonal and full (anisotropic) covariance Sigma.
 
-Each model supplies an initial Sigma, the closed-form M-Cov update (DESIGN §4) with an
-eigenvalue floor (DESIGN §6) and the eigen-decomposition the non-rigid M-W step uses to decouple
-its Sylvester equation (DESIGN §5).  Sigma is always stored as a full (d, d) matrix so that every
+Each model supplies an initial Sigma, the closed-form M-Cov update with an
+eigenvalue floor and the eigen-decomposition the non-rigid M-W step uses to decouple
+its Sylvester equation.  Sigma is always stored as a full (d, d) matrix so that every
 model has the same pytree shape; the models differ only in their update rule.
 
 A model is a frozen (hashable) dataclass: it is a static option of the jitted engine.
@@ -64,12 +64,16 @@ class NoiseModel:
     warm_iters: int = 0
 
     def init(self, X, Y, x_weights, y_weights) -> tuple[Float[Array, "d d"], Float[Array, ""]]:
-        """Initial Sigma_0 = sigma_0^2 I (DESIGN §6: the isotropic start is the better default)."""
+        """Initial Sigma_0 = sigma_0^2 I (the isotropic start is the better default)."""
         s2 = initial_sigma2(X, Y, x_weights, y_weights)
         d = X.shape[1]
         return s2 * jnp.eye(d, dtype=X.dtype), s2
 
     def update(self, S: Float[Array, "d d"], Np: Float[Array, ""], floor) -> Float[Array, "d d"]:
+        raise NotImplementedError
+
+    def n_params(self, d: int) -> int:
+        """Number of free parameters of Sigma (for model selection)."""
         raise NotImplementedError
 
     def eig(self, Sigma: Float[Array, "d d"]) -> tuple[Float[Array, " d"], Float[Array, "d d"]]:
@@ -88,6 +92,9 @@ class Isotropic(NoiseModel):
     name: str = "isotropic"
     shared_shift: bool = True
 
+    def n_params(self, d):
+        return 1
+
     def update(self, S, Np, floor):
         d = S.shape[0]
         s2 = jnp.maximum(jnp.trace(S) / (d * Np), floor)
@@ -103,6 +110,9 @@ class Diagonal(NoiseModel):
     """Axis-aligned anisotropic noise: Sigma = diag(S) / N_P."""
 
     name: str = "diagonal"
+
+    def n_params(self, d):
+        return d
 
     def update(self, S, Np, floor):
         return jnp.diag(jnp.maximum(jnp.diag(S) / Np, floor))
@@ -121,6 +131,9 @@ class Anisotropic(NoiseModel):
     """
 
     name: str = "anisotropic"
+
+    def n_params(self, d):
+        return d * (d + 1) // 2
 
     def update(self, S, Np, floor):
         C = S / Np
@@ -167,15 +180,16 @@ class WarmUp(NoiseModel):
     """``warm`` (default isotropic) during a warm-up phase, then ``main`` for good.
 
     The engine decides the phase (:func:`aniso_cpd_jax.em.warm_phase`): the warm-up lasts until
-    EM under the warm model has converged (the registration's tol test) or ``warm_iters``
-    iterations have run, whichever comes first.
+    EM under the warm model has converged (relative change of E <= max(tol, 1e-5)) or the run's
+    limit of iterations has run (``warm_iters`` unless the run gives its own, as each start of
+    ``register(starts=...)`` does; a limit of 0 is a cold start), whichever comes first.
 
     The objective is the same function of (transform, Sigma) in both phases (a constrained Sigma
     is a feasible full one) and each phase's update is an exact constrained M-Cov step, so EM
     stays monotone across the switch.  Everything but ``update_at`` is ``main``'s: the transform
     M-step sees ``main`` (its anisotropic solvers handle an isotropic Sigma exactly), and the
-    fixed point (``update``, ``eig``) is the main model's.  Used by ``register(iso_iters=...)``:
-    anisotropy from iteration 0 shrinks the rigid basin of convergence (DESIGN §6).
+    fixed point (``update``, ``eig``) is the main model's.  Used by the ``"isotropic"`` start of
+    ``register(starts=...)``: anisotropy from iteration 0 shrinks the basin of convergence.
     """
 
     main: NoiseModel = None
@@ -192,6 +206,9 @@ class WarmUp(NoiseModel):
 
     def update(self, S, Np, floor):
         return self.main.update(S, Np, floor)
+
+    def n_params(self, d):
+        return self.main.n_params(d)
 
     def eig(self, Sigma):
         return self.main.eig(Sigma)

@@ -54,6 +54,7 @@ which the library removes exactly), so every method compiles once per dataset.
 from __future__ import annotations
 
 import argparse
+import json
 import zlib
 import time
 from pathlib import Path
@@ -240,10 +241,12 @@ def run_pycpd(X, xw, Y, truth, dense):
                 start="")
 
 
-def cells():
+def cells(factors=None):
     """The one-factor-at-a-time design: (factor, level, cell dict); the base cell once."""
     out = [("base", "", dict(BASE))]
     for f, levels in FACTORS.items():
+        if factors is not None and f not in factors:
+            continue
         for v in levels:
             if v == BASE[f]:
                 continue
@@ -253,7 +256,7 @@ def cells():
     return out
 
 
-def study(src: Source, seeds: int, with_pycpd: bool, log):
+def study(src: Source, seeds: int, with_pycpd: bool, log, factors=None):
     rows = []
     have_pycpd = with_pycpd
     if with_pycpd:
@@ -262,7 +265,7 @@ def study(src: Source, seeds: int, with_pycpd: bool, log):
         except ImportError:
             have_pycpd = False
             log(f"[{src.name}] pycpd not installed: no sanity row")
-    for factor, level, cell in cells():
+    for factor, level, cell in cells(factors):
         if factor == "sampling" and not src.split:
             continue
         for seed in range(seeds):
@@ -420,6 +423,8 @@ def main():
     ap.add_argument("--datasets", default="generated,face50,fish")
     ap.add_argument("--no-pycpd", action="store_true", help="skip the pycpd sanity row")
     ap.add_argument("--docs", action="store_true", help="also write docs/accuracy.png")
+    ap.add_argument("--factors", default=None,
+                    help=f"comma-separated subset of {','.join(FACTORS)} (default: all)")
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args()
     seeds = a.seeds or (4 if a.quick else 20)
@@ -434,7 +439,8 @@ def main():
         if src is None:
             log(f"[{name}] data not found under {SHARED}: skipped")
             continue
-        rows += study(src, seeds, not a.no_pycpd, log)
+        rows += study(src, seeds, not a.no_pycpd, log,
+                      None if a.factors is None else a.factors.split(","))
         datas.append(name)
     md = ["# Accuracy study (benchmarks/accuracy.py)", "",
           f"{seeds} seeds a cell; jax {jax.__version__}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
@@ -444,6 +450,7 @@ def main():
         md += tables(rows, data) + [""]
         plot(rows, data, out / f"accuracy_{data}.png")
     (out / "accuracy.md").write_text("\n".join(md) + "\n")
+    (out / "accuracy_rows.json").write_text(json.dumps(rows, default=float))
     if a.docs and datas:
         (ROOT / "docs").mkdir(exist_ok=True)
         plot(rows, datas[0] if "face50" not in datas else "face50", ROOT / "docs" / "accuracy.png")

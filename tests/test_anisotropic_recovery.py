@@ -1,5 +1,5 @@
 """Statistical test: under rotated anisotropic noise the anisotropic model recovers the noise axes
-and registers more accurately than isotropic CPD (DESIGN §6, "what to expect")."""
+and registers more accurately than isotropic CPD."""
 
 import numpy as np
 import pytest

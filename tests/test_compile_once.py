@@ -1,5 +1,5 @@
 """Compile once: repeated ``register`` calls with the same shapes and options but different values
-(X, Y, beta, lam, w, tol) trigger no new XLA compilation and no re-trace (DESIGN §7)."""
+(X, Y, beta, lam, w, tol) trigger no new XLA compilation and no re-trace."""
 
 import contextlib
 

@@ -19,12 +19,12 @@ from aniso_cpd_jax.estep import estep
 # ----------------------------------------------------------------------------------------------
 
 def assert_nonincreasing(res, rtol=None):
-    """The objective E never increases over an EM run (DESIGN §6), to rounding.
+    """The objective E never increases over an EM run, to rounding.
 
     Checks the recorded history E_0..E_{n-1} and then the final objective E_n; the history must
     be finite up to ``n_iter`` and NaN after it.  ``rtol`` is relative to max |E| (default 1e-9
     in float64; 1e-3 in float32, where the GEMM-form squared distances on whitened coordinates
-    carry an error of ~eps * |x~|^2 per pair, DESIGN §9: measured jitter of E near convergence
+    carry an error of ~eps * |x~|^2 per pair: measured jitter of E near convergence
     ~2e-4 relative on a 60-point 3-D case).
     """
     n = int(res.n_iter)

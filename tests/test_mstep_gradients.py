@@ -1,4 +1,4 @@
-"""The closed-form M-steps are the exact minimisers of the EM surrogate Q (DESIGN §2, §4, §5).
+"""The closed-form M-steps are the exact minimisers of the EM surrogate Q.
 
 Q(W, Sigma) = 1/2 tr(Sigma^-1 S(W)) + 1/2 N_P log|Sigma| + lam/2 tr(W^T G W), with S from
 ``aniso_cpd_jax.em.scatter`` and G (or its rank-K truncation) built independently here in NumPy.

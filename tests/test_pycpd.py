@@ -1,7 +1,7 @@
 """Isotropic non-rigid registration is CPD itself: it equals pycpd's DeformableRegistration.
 
 Same model (alpha = lam, beta, w), normalize=False, tol=0 and the same iteration count: the moved
-points and sigma^2 agree to 1e-8 relative (DESIGN §8).
+points and sigma^2 agree to 1e-8 relative.
 """
 
 import numpy as np

@@ -15,9 +15,9 @@ def rmse(A, B):
 
 @pytest.fixture(scope="module")
 def trap():
-    """A generated 2-D case where the cold start falls into a far worse optimum (measured:
-    RMSE 0.032 against 0.002 for the isotropic start and for CPD)."""
-    return datasets.synthetic_case(90, stds=(0.005, 0.005), seed=0, shape="fish", amplitude=0.15)
+    """A generated 2-D case under anisotropic noise where the cold start falls into a far worse
+    optimum (measured: RMSE 0.040 against 0.014 for the isotropic start and 0.026 for CPD)."""
+    return datasets.synthetic_case(90, stds=(0.003, 0.04), seed=2, shape="fish", amplitude=0.15)
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +32,9 @@ def test_cold_trap_is_rescued(trap):
     assert res.starts == ("cold", "isotropic")
     assert res.start_name == "isotropic"
     e_cold, e_def, e_cpd = (rmse(r.moved, trap.X_clean) for r in (cold, res, cpd))
-    assert e_cold > 5 * e_cpd  # the trap is real
-    assert e_def <= 1.05 * e_cpd
+    assert e_cold > 2.5 * e_def and e_cold > 1.3 * e_cpd  # the trap is real
+    assert e_def <= 0.7 * e_cpd
+    assert not bool(res.isotropic_fallback)
     # the chosen start has the lowest objective, and the result is that start's
     objs = np.asarray(res.start_objectives)
     assert float(res.objective) <= objs.min() + 1e-9 * abs(objs.min())
@@ -106,8 +107,8 @@ def test_history_is_the_chosen_starts(trap):
 def test_vmap_equals_loop_and_register_batch(trap, small):
     """Batches of multi-start registrations: vmap, and register_batch's two strategies, equal a
     loop over register (the trap item picks the isotropic start, the others the cold one)."""
-    cases = [datasets.synthetic_case(90, stds=(0.005, 0.005), seed=s, shape="fish", amplitude=0.15)
-             for s in (0, 5, 1)]
+    cases = [datasets.synthetic_case(90, stds=(0.003, 0.04), seed=s, shape="fish", amplitude=0.15)
+             for s in (2, 0, 1)]
     Xs = jnp.stack([jnp.asarray(c.X) for c in cases])
     Ys = jnp.stack([jnp.asarray(c.Y) for c in cases])
     loop = [acpd.register(c.X, c.Y) for c in cases]
@@ -135,7 +136,7 @@ def test_compiles_once_for_both_starts(small):
     assert f._cache_size() == 1
 
 
-@pytest.mark.parametrize("grad_mode", ["implicit", "unrolled"])
+@pytest.mark.parametrize("grad_mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
 def test_gradient_through_the_chosen_start_matches_fd(trap, grad_mode):
     """The gradient is the chosen start's (the selection is piecewise constant): central finite
     differences of the default two-start registration along a random direction.  tol = 0: the
@@ -229,3 +230,56 @@ def test_warm_up_ends_at_its_own_tolerance_when_tol_is_zero(small):
     assert abs(h[k - 2] - h[k - 3]) > 1e-5 * abs(h[k - 2])
     ev = np.linalg.eigvalsh(np.asarray(s.Sigma))
     assert ev[-1] / ev[0] > 1.5  # the switching iteration's M-step was anisotropic
+
+
+@pytest.fixture(scope="module")
+def iso_case():
+    """Isotropic noise: the full Sigma has nothing real to fit."""
+    return datasets.synthetic_case(120, stds=(0.03, 0.03, 0.03), seed=4)
+
+
+def test_bic_falls_back_to_cpd_under_isotropic_noise(iso_case, small):
+    X, Y = iso_case.X, iso_case.Y
+    res = acpd.register(X, Y)
+    cpd = acpd.register(X, Y, noise="isotropic")
+    assert bool(res.isotropic_fallback) and res.start_name == "isotropic"
+    # the fit is CPD's (its warm-up converged at relative change 1e-5) and Sigma is isotropic
+    assert rmse(res.moved, cpd.moved) < 1e-3 * rmse(cpd.moved, iso_case.X_clean) + 1e-6
+    ev = np.linalg.eigvalsh(np.asarray(res.cov))
+    assert ev[-1] / ev[0] == pytest.approx(1.0, abs=1e-12)
+    assert float(res.objective) == pytest.approx(float(res.fallback_objective), rel=1e-12)
+    # why: the anisotropic starts lower E by less than the BIC price of 5 parameters
+    n = X.shape[0]
+    gain = float(res.fallback_objective) - float(np.min(np.asarray(res.start_objectives)))
+    assert 0 <= gain < 2.5 * np.log(n)
+    h = np.asarray(res.history)
+    assert np.all(np.isnan(h[int(res.n_iter):])) and np.all(np.isfinite(h[:int(res.n_iter)]))
+    # select="objective" keeps the anisotropic fit; anisotropic noise never falls back
+    obj = acpd.register(X, Y, select="objective")
+    assert not bool(obj.isotropic_fallback)
+    assert float(obj.objective) == pytest.approx(float(np.min(np.asarray(res.start_objectives))),
+                                                 rel=1e-12)
+    assert not bool(acpd.register(small.X, small.Y).isotropic_fallback)
+    with pytest.raises(ValueError, match="select"):
+        acpd.register(X, Y, select="aic")
+
+
+@pytest.mark.parametrize("grad_mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
+def test_gradient_through_the_isotropic_fallback_matches_fd(iso_case, grad_mode):
+    """At the fallback the implicit derivative is that of the isotropic EM map's fixed point."""
+    X, Y = jnp.asarray(iso_case.X), jnp.asarray(iso_case.Y)
+    c = jax.random.normal(jax.random.PRNGKey(2), Y.shape)
+    kw = dict(w=0.05, grad_mode=grad_mode,
+              **(dict(tol=1e-12, max_iter=400, iso_iters=300) if grad_mode == "implicit"
+                 else dict(tol=1e-5, max_iter=60)))
+
+    def loss(Xv):
+        return jnp.sum(acpd.register(Xv, Y, **kw).moved * c)
+
+    assert bool(acpd.register(X, Y, **kw).isotropic_fallback)
+    g = jax.grad(loss)(X)
+    v = jax.random.normal(jax.random.PRNGKey(3), X.shape)
+    v = v / jnp.linalg.norm(v)
+    h = 1e-5
+    fd = (loss(X + h * v) - loss(X - h * v)) / (2 * h)
+    assert float(jnp.vdot(g, v)) == pytest.approx(float(fd), rel=2e-4)

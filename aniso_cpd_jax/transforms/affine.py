@@ -1,4 +1,4 @@
-"""Affine transform: T = B Y + t (row m of T is B y_m + t), DESIGN §6.
+"""Affine transform: T = B Y + t (row m of T is B y_m + t).
 
 M-step at fixed posteriors: with mu_x, mu_y, A = sum_mn p_mn (x_n - mu_x)(y_m - mu_y)^T and
 Syy = sum_m P1_m (y_m - mu_y)(y_m - mu_y)^T (centred, see ``rigid_moments``),

@@ -1,4 +1,4 @@
-"""Non-rigid (Gaussian-kernel displacement field) transform: T = Y + G W (DESIGN §5).
+"""Non-rigid (Gaussian-kernel displacement field) transform: T = Y + G W.
 
 The M-W step solves the Sylvester equation diag(P1) G W + lam W Sigma = PX - diag(P1) Y by
 rotating into Sigma's eigenbasis (Sigma = U Lam U^T): column j of W' = W U solves the CPD-like
@@ -12,7 +12,7 @@ solve, which is then the Woodbury identity in a symmetric, well-conditioned form
 w_j = (1/s_j) [b_j - D Q L^1/2 (s_j I + L^1/2 Q^T D Q L^1/2)^-1 L^1/2 Q^T b_j]  (O(M K^2 + d K^3)).
 
 Exact M-W solve: which method (measured, M = N = 2000, 3-D, float64, 2-core Xeon; see
-benchmarks/bench_mw.py and the README's speed section).  The d shifted systems cost, per EM
+the README's speed section).  The d shifted systems cost, per EM
 iteration:
 
 * d dense Cholesky factorisations (the textbook method): 3 x one factorisation -- the anisotropic

@@ -1,4 +1,4 @@
-"""Rigid (similarity) transform: T = s R Y + t, R in SO(d), s > 0 (DESIGN §6).
+"""Rigid (similarity) transform: T = s R Y + t, R in SO(d), s > 0.
 
 Row convention: row m of T is s R y_m + t.  (pycpd writes TY = s Y R_p + t with R_p = R^T.)
 
