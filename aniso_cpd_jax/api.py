@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numbers
+import os
 from functools import partial
 from typing import Any
 
@@ -233,6 +234,46 @@ def default_starts(transform: str, noise: str) -> tuple:
     return ("cold", "isotropic")
 
 
+def memory_budget() -> int:
+    """Bytes one registration may plan for: 3/4 of the default device's memory (its reported
+    limit on accelerators, the machine's physical memory on CPU); the environment variable
+    ``ACPD_MEMORY_BUDGET_GB`` overrides it."""
+    env = os.environ.get("ACPD_MEMORY_BUDGET_GB")
+    if env:
+        return int(float(env) * 2**30)
+    total = None
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+        total = stats.get("bytes_limit")
+    except Exception:  # noqa: BLE001 - not every backend reports memory statistics
+        total = None
+    if not total:
+        try:
+            total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (ValueError, OSError, AttributeError):
+            total = 16 * 2**30
+    return int(total) * 3 // 4
+
+
+def exact_kernel_bytes(M: int, itemsize: int) -> int:
+    """Memory of the exact kernel: the M x M matrix G, plus 10 % (measured: 7 GiB at M = 30 000
+    in float64, G alone being 6.7 GiB)."""
+    return int(1.1 * M * M * itemsize)
+
+
+def _check_memory(transform, low_rank, M, dtype):
+    if transform != "nonrigid" or low_rank is not None:
+        return
+    need = exact_kernel_bytes(M, jnp.dtype(dtype).itemsize)
+    budget = memory_budget()
+    if need > budget:
+        raise ValueError(
+            f"low_rank: the exact kernel (low_rank=None) for M = {M} model points needs about "
+            f"{need / 2**30:.1f} GiB, more than the {budget / 2**30:.1f} GiB budget (3/4 of "
+            f"this device's memory; ACPD_MEMORY_BUDGET_GB overrides it); pass low_rank=K "
+            f"(K = 100-300 keeps O(M K) memory) or register a subsample of the points")
+
+
 def _scale_option(transform, scale):
     if not isinstance(scale, (bool, np.bool_)):
         raise ValueError(f"scale: must be True or False, got {scale!r}")
@@ -454,6 +495,7 @@ def register(
     _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)
     _check_scalar("tol", tol, lo=0.0, lo_open=False)
     dt = _float_dtype(X, Y)
+    _check_memory(transform, low_rank, Y.shape[0], dt)
     X = jnp.asarray(X, dt)
     Y = jnp.asarray(Y, dt)
     x_weights = _check_weights("x_weights", x_weights, X.shape[0], dt)

@@ -13,7 +13,8 @@ A registration is (noise model) x (transform model) run by this engine.  One ite
 Warm-up (generic hook, :func:`warm_phase`): a noise model with ``warm_iters > 0`` (e.g.
 :class:`~aniso_cpd_jax.noise.WarmUp`) gets ``warm=True`` in ``update_at`` while the warm-up lasts:
 from the start until the warm-up phase itself has converged (relative change of E <=
-max(tol, WARM_TOL)) or the run's ``warm_limit`` iterations have run; then ``warm=False`` for
+tol, or WARM_TOL when tol = 0) or the run's ``warm_limit`` iterations have run; then
+``warm=False`` for
 good.  A limit of 0 is a cold start.  Convergence is declared only after an M-step of the final
 model.  ``fixed_point_map`` (``warm=None``) always uses the final model.
 
@@ -46,7 +47,8 @@ __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_pr
 STATUS_OK = 0  # converged
 STATUS_MAX_ITER = 1  # stopped at max_iter
 STATUS_NONFINITE = 2  # an iteration produced non-finite values and was rejected
-#: the warm-up phase ends once the relative change of E is <= max(tol, WARM_TOL)
+#: with tol = 0 (a fixed number of iterations) the warm-up phase ends once the relative change
+#: of E is <= WARM_TOL instead of tol (it would otherwise always last its full limit)
 WARM_TOL = 1e-5
 
 
@@ -78,16 +80,18 @@ def warm_phase(prob, s: EMState, E):
     """(warm, conv) of an iteration with objective E at state s; every EM loop uses this.
 
     ``warm``: this iteration's M-step is a warm-up step -- the previous one was, the relative change
-    of E still exceeds max(tol, WARM_TOL) (the warm-up phase has not converged) and fewer than the
+    of E still exceeds tol (WARM_TOL when tol = 0; the warm-up phase has not converged) and fewer than the
     run's ``warm_limit`` iterations have run.  ``conv``: the change is below tol after an M-step of the final model.
     """
     change = jnp.abs(E - s.E_prev)
     small = change <= prob.hyper["tol"] * jnp.abs(E)
     if s.warm is None:
         return None, small
-    # the warm-up only has to find the basin: it ends at WARM_TOL even when tol is tighter
-    # (with tol = 0 it would otherwise always last its full limit)
-    warm_done = change <= jnp.maximum(prob.hyper["tol"], WARM_TOL) * jnp.abs(E)
+    # tol = 0 runs a fixed number of iterations: the warm-up still ends, at WARM_TOL.  With
+    # tol > 0 it ends at tol itself, so its end state (a candidate result, see run_starts) is
+    # converged as tightly as the final one
+    tol = prob.hyper["tol"]
+    warm_done = change <= jnp.where(tol > 0, tol, WARM_TOL) * jnp.abs(E)
     warm = s.warm & ~warm_done & (s.it < s.warm_limit)
     return warm, small & ~s.warm
 

@@ -15,7 +15,8 @@ Three ways to get a factor of the M x M kernel G (G_ij = exp(-|y_i - y_j|^2 / (2
   Cholesky factor of rank r > K this is the matrix-free low-rank eigen-solver (a Nystrom
   approximation on greedily chosen landmarks, refined to the exact eigenpairs of F F^T).
 
-``kernel_matmul`` computes G(A, B) @ V in row blocks (memory O(block * L)), never the full kernel.
+``kernel_matmul`` computes G(A, B) @ V in tiles (memory O(tile), whatever the sizes), never the full
+kernel.
 """
 
 from __future__ import annotations
@@ -103,19 +104,41 @@ def low_rank_eig(G: Float[Array, "M M"], K: int) -> tuple[Float[Array, "M K"], F
 
 
 def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float[Array, "L p"],
-                  block: int = 512) -> Float[Array, "K p"]:
-    """G(A, B) @ V computed in blocks of ``block`` rows of A (never the K x L kernel)."""
+                  block: int = 512, block_b: int = 2048) -> Float[Array, "K p"]:
+    """G(A, B) @ V streamed in tiles of ``block`` rows of A by ``block_b`` rows of B.
+
+    Never forms the K x L kernel: memory O((K + L)(d + p) + block * block_b * d), whatever K
+    and L are (a ``lax.map`` over A's blocks of a ``lax.scan`` over B's, each tile
+    rematerialised in reverse mode).  Differentiable in A, B, beta and V.  Padding rows of B
+    carry V = 0 and so contribute nothing.
+    """
     K, d = A.shape
+    L, p = V.shape
     block = int(max(1, min(block, K)))
-    nblk = -(-K // block)
-    pad = nblk * block - K
-    Ap = jnp.concatenate([A, jnp.broadcast_to(A[:1], (pad, d))], axis=0) if pad else A
+    block_b = int(max(1, min(block_b, L)))
+    nblk, nb = -(-K // block), -(-L // block_b)
+    pad_a, pad_b = nblk * block - K, nb * block_b - L
+    Ap = jnp.concatenate([A, jnp.broadcast_to(A[:1], (pad_a, d))], axis=0) if pad_a else A
+    Bp = jnp.concatenate([B, jnp.broadcast_to(B[:1], (pad_b, d))], axis=0) if pad_b else B
+    Vp = jnp.concatenate([V, jnp.zeros((pad_b, p), V.dtype)], axis=0) if pad_b else V
+    Bs = Bp.reshape(nb, block_b, d)
+    Vs = Vp.reshape(nb, block_b, p)
+
+    def tile(acc, bv):
+        Ab, Bb, Vb = bv
+        return acc + gaussian_kernel(Ab, Bb, beta) @ Vb
+
+    tile = jax.checkpoint(tile)
 
     def one(Ab):
-        return gaussian_kernel(Ab, B, beta) @ V
+        acc0 = jnp.zeros((block, p), jnp.result_type(A.dtype, V.dtype))
+        if nb == 1:
+            return tile(acc0, (Ab, Bs[0], Vs[0]))
+        acc, _ = lax.scan(lambda acc, bv: (tile(acc, (Ab,) + bv), None), acc0, (Bs, Vs))
+        return acc
 
-    out = lax.map(jax.checkpoint(one), Ap.reshape(nblk, block, d))
-    return out.reshape(nblk * block, -1)[:K]
+    out = lax.map(one, Ap.reshape(nblk, block, d))
+    return out.reshape(nblk * block, p)[:K]
 
 
 def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):

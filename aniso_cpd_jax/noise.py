@@ -180,7 +180,7 @@ class WarmUp(NoiseModel):
     """``warm`` (default isotropic) during a warm-up phase, then ``main`` for good.
 
     The engine decides the phase (:func:`aniso_cpd_jax.em.warm_phase`): the warm-up lasts until
-    EM under the warm model has converged (relative change of E <= max(tol, 1e-5)) or the run's
+    EM under the warm model has converged (relative change of E <= tol, or 1e-5 when tol = 0) or the run's
     limit of iterations has run (``warm_iters`` unless the run gives its own, as each start of
     ``register(starts=...)`` does; a limit of 0 is a cold start), whichever comes first.
 

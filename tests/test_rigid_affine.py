@@ -353,7 +353,7 @@ def test_isotropic_warm_up():
         150, (0.01, 0.01, 0.08), datasets.random_rotation(3, rng), seed=2)
     kw = dict(transform="rigid", noise="anisotropic", max_iter=150)
     # the engine hook: within 6 iterations the warm-up phase does not reach its convergence
-    # test (relative change <= max(tol, 1e-5)), so it lasts warm_iters
+    # test (relative change <= 1e-5 when tol = 0), so it lasts warm_iters
     Xj, Yj, one = jnp.asarray(X), jnp.asarray(Y), jnp.ones((150,))
     hyper = {"beta": 1.0, "lam": 1.0, "w": 0.0, "tol": 0.0}
     for warm_iters, iso in ((6, True), (3, False)):

@@ -167,3 +167,20 @@ def test_register_batch_options(case):
                        (lambda: acpd.register_batch([X, X], Y, beta=[1.0, 2.0, 3.0]), "beta")):
         with pytest.raises(ValueError, match=name):
             call()
+
+
+def test_exact_kernel_that_does_not_fit_is_refused(monkeypatch):
+    """M = 200 000 with the exact kernel would allocate ~350 GB: a clear error naming low_rank,
+    raised before anything is allocated; the budget is configurable."""
+    import aniso_cpd_jax.api as api
+
+    monkeypatch.delenv("ACPD_MEMORY_BUDGET_GB", raising=False)
+    Y = np.zeros((200_000, 3)) + np.arange(200_000)[:, None] * 1e-5
+    X = Y[:10] + 0.1
+    with pytest.raises(ValueError, match="low_rank"):
+        acpd.register(X, Y)
+    assert api.exact_kernel_bytes(200_000, 8) > 300e9
+    monkeypatch.setenv("ACPD_MEMORY_BUDGET_GB", "0.001")  # 1 MiB: even M = 400 is refused
+    with pytest.raises(ValueError, match="ACPD_MEMORY_BUDGET_GB"):
+        acpd.register(X[:5], Y[:400])
+    acpd.register(X[:5], Y[:400], low_rank=10, max_iter=2)  # low rank is not limited by it

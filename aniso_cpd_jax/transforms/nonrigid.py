@@ -44,8 +44,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from ..kernels import (factor_eig, gaussian_kernel, limit_lapack_threads, low_rank_eig,
-                       pivoted_cholesky)
+from ..kernels import (factor_eig, gaussian_kernel, kernel_matmul, limit_lapack_threads,
+                       low_rank_eig, pivoted_cholesky)
 from ..linalg import batch_all, spd_solve
 from .base import TransformModel
 
@@ -175,10 +175,12 @@ class Nonrigid(TransformModel):
         return NonrigidFitted(Y=Y, W=params.W, beta=hyper["beta"], Q=aux.get("Q"))
 
     def apply_new(self, fitted, Z):
-        Gz = gaussian_kernel(Z, fitted.Y, fitted.beta)
-        if fitted.Q is None:
-            return Z + Gz @ fitted.W
-        return Z + (Gz @ fitted.Q) @ (fitted.Q.T @ fitted.W)
+        """T(Z) = Z + G(Z, Y) V, streamed (``kernels.kernel_matmul``: never the |Z| x M kernel).
+
+        V = W for the exact kernel; with a rank-K kernel V = Q (Q^T W) (M x d, formed once), so
+        the product costs |Z| M d, not |Z| M K."""
+        V = fitted.W if fitted.Q is None else fitted.Q @ (fitted.Q.T @ fitted.W)
+        return Z + kernel_matmul(Z, fitted.Y, fitted.beta, V)
 
 
 def _solve_factored(F, P1, B, shifts, shared=False):

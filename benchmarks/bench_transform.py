@@ -1,0 +1,87 @@
+"""``RegistrationResult.transform(Z)`` on many new points: the streamed kernel product.
+
+    python benchmarks/bench_transform.py                         # 100 000 points, fit on 5000
+    python benchmarks/bench_transform.py --n-full 20000 --dense  # also the dense formula
+
+Registers a random subsample (``--n-fit`` points of each set, anisotropic, ``low_rank=100``)
+of a generated 3-D blob with a smooth deformation and rotated anisotropic noise, then maps all
+``--n-full`` model points through the fitted field with ``res.transform``.  Reports the warm
+seconds of the fit and of the transform, the transform's first (compiling) call, the RMSE of
+the mapped full set to its noise-free truth and the peak RSS of the process.  ``--dense`` also
+times the dense formula Z + G(Z, Y) V (the |Z| x M kernel materialised, as before the streamed
+product), only sensible for |Z| M up to a few 10^8.  float64 (``--float32`` for float32).
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import jax
+import numpy as np
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n-full", type=int, default=100_000)
+    ap.add_argument("--n-fit", type=int, default=5000)
+    ap.add_argument("--low-rank", type=int, default=100)
+    ap.add_argument("--dense", action="store_true")
+    ap.add_argument("--float32", action="store_true")
+    a = ap.parse_args()
+    if not a.float32:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import aniso_cpd_jax as acpd
+    from aniso_cpd_jax import datasets
+    from aniso_cpd_jax.kernels import gaussian_kernel
+
+    dt = np.float32 if a.float32 else np.float64
+    case = datasets.synthetic_case(a.n_full, stds=(0.005, 0.005, 0.03), seed=0)
+    rng = np.random.default_rng(1)
+    iy = rng.choice(a.n_full, a.n_fit, replace=False)
+    ix = rng.choice(a.n_full, a.n_fit, replace=False)
+    X, Y = case.X[ix].astype(dt), case.Y[iy].astype(dt)
+    kw = dict(low_rank=a.low_rank)
+    res = acpd.register(X, Y, **kw)
+    res.moved.block_until_ready()
+    t0 = time.perf_counter()
+    res = acpd.register(X, Y, **kw)
+    res.moved.block_until_ready()
+    t_fit = time.perf_counter() - t0
+    Z = jnp.asarray(case.Y.astype(dt))
+    tr = jax.jit(lambda r, Z: r.transform(Z))
+    t0 = time.perf_counter()
+    out = tr(res, Z).block_until_ready()
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = tr(res, Z).block_until_ready()
+    t_tr = time.perf_counter() - t0
+    rmse = float(np.sqrt(np.mean(np.sum((np.asarray(out, float) - case.X_clean) ** 2, 1))))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(f"jax {jax.__version__}, {'float32' if a.float32 else 'float64'}; fit on {a.n_fit} of "
+          f"{a.n_full} points (rank {a.low_rank}); transform of {a.n_full} points")
+    print(f"fit {t_fit:.2f} s warm; transform {t_tr:.2f} s warm ({t_first:.2f} s first call); "
+          f"RMSE of the mapped full set to the truth {rmse:.4f}; peak RSS {rss:.2f} GiB")
+    if a.dense:
+        f = res.frame
+        W = res.fitted.W if res.fitted.Q is None else res.fitted.Q @ (res.fitted.Q.T @ res.fitted.W)
+
+        @jax.jit
+        def dense(Z):
+            Zn = (Z - f.y_mean) / f.y_scale
+            return (Zn + gaussian_kernel(Zn, res.fitted.Y, res.fitted.beta) @ W) * f.x_scale + f.x_mean
+
+        dense(Z).block_until_ready()
+        t0 = time.perf_counter()
+        ref = dense(Z).block_until_ready()
+        t_d = time.perf_counter() - t0
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+        print(f"dense formula {t_d:.2f} s warm (streamed / dense time {t_tr / t_d:.2f}); max "
+              f"difference {float(jnp.max(jnp.abs(ref - out))):.1e}; peak RSS now {rss:.2f} GiB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,66 @@
+"""``transform(Z)`` streams the kernel product: equal to the dense formula, differentiable, and
+its compiled memory does not grow with |Z| x M."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import aniso_cpd_jax as acpd
+from aniso_cpd_jax import datasets
+from aniso_cpd_jax.kernels import gaussian_kernel, kernel_matmul
+from aniso_cpd_jax.transforms.nonrigid import Nonrigid, NonrigidFitted
+
+
+@pytest.mark.parametrize("block,block_b", [(7, 11), (64, 1000), (1000, 5)])
+def test_kernel_matmul_tiles_equal_dense_and_grad(block, block_b):
+    rng = np.random.default_rng(0)
+    A, B = jnp.asarray(rng.standard_normal((53, 3))), jnp.asarray(rng.standard_normal((41, 3)))
+    V = jnp.asarray(rng.standard_normal((41, 2)))
+    got = kernel_matmul(A, B, 1.3, V, block=block, block_b=block_b)
+    ref = gaussian_kernel(A, B, 1.3) @ V
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-12, atol=1e-13)
+    C = jnp.asarray(rng.standard_normal((53, 2)))
+    f = lambda fn: jax.grad(lambda A, B, b, V: jnp.sum(fn(A, B, b, V) * C), argnums=(0, 1, 2, 3))  # noqa: E731
+    g1 = f(lambda A, B, b, V: kernel_matmul(A, B, b, V, block=block, block_b=block_b))(A, B, 1.3, V)
+    g2 = f(lambda A, B, b, V: gaussian_kernel(A, B, b) @ V)(A, B, 1.3, V)
+    for a, b in zip(g1, g2):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-11, atol=1e-12)
+
+
+@pytest.mark.parametrize("low_rank", [None, 20])
+def test_transform_equals_dense_formula(low_rank):
+    case = datasets.synthetic_case(80, seed=1)
+    res = acpd.register(case.X, case.Y, low_rank=low_rank, max_iter=30, starts=("cold",))
+    Z = np.random.default_rng(2).standard_normal((37, 3))
+    f = res.frame
+    Zn = (Z - np.asarray(f.y_mean)) / float(f.y_scale)
+    Yn = (np.asarray(case.Y) - np.asarray(f.y_mean)) / float(f.y_scale)
+    G = np.asarray(gaussian_kernel(jnp.asarray(Zn), jnp.asarray(Yn), 2.0))
+    W = np.asarray(res.params.W)
+    if low_rank is not None:
+        Q = np.asarray(res.fitted.Q)
+        W = Q @ (Q.T @ W)
+    ref = (Zn + G @ W) * float(f.x_scale) + np.asarray(f.x_mean)
+    np.testing.assert_allclose(np.asarray(res.transform(Z)), ref, rtol=1e-11, atol=1e-12)
+    # the model points themselves are moved exactly as `moved`
+    np.testing.assert_allclose(np.asarray(res.transform(case.Y)), np.asarray(res.moved),
+                               atol=1e-10)
+    # jit and grad through transform
+    tr = jax.jit(lambda r, Z: r.transform(Z))
+    g = jax.grad(lambda Z: jnp.sum(tr(res, Z) ** 2))(jnp.asarray(Z))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_transform_memory_does_not_grow_with_Z_times_M():
+    """Compiled for |Z| = 100 000 new points and M = 20 000 model points (nothing allocated):
+    the dense kernel would be 16 GB; the streamed product's temporaries stay below 64 MiB."""
+    M, K = 20_000, 100_000
+    sds = jax.ShapeDtypeStruct
+    fitted = NonrigidFitted(Y=sds((M, 3), jnp.float64), W=sds((M, 3), jnp.float64),
+                            beta=sds((), jnp.float64), Q=None)
+    compiled = jax.jit(Nonrigid().apply_new).lower(fitted, sds((K, 3), jnp.float64)).compile()
+    stats = compiled.memory_analysis()
+    if stats is None:
+        pytest.skip("this backend reports no memory analysis")
+    assert stats.temp_size_in_bytes < 64 * 2**20, stats
