@@ -62,6 +62,9 @@ class RegistrationResult(eqx.Module):
         did not improve the objective by more than the price of their extra parameters;
         ``cov`` is then sigma^2 I.
       fallback_objective: E of that isotropic fit (inf when no warm-up converged).
+      y_index, x_index: with ``downsample``, the indices of the kept model / observed points
+        (None otherwise).  ``P1``, ``PX`` and ``params`` then refer to the kept model points,
+        ``Pt1`` to the kept observed points; ``moved`` is every model point mapped by the field.
       starts: the start names that ran (static), e.g. ``("cold", "isotropic")``.
       P1: (M,) posterior mass of each model point at the returned parameters.
       Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
@@ -88,7 +91,9 @@ class RegistrationResult(eqx.Module):
     start_iters: Array
     isotropic_fallback: Array
     fallback_objective: Array
-    tmodel: Any = eqx.field(static=True)
+    y_index: Any = None
+    x_index: Any = None
+    tmodel: Any = eqx.field(static=True, default=None)
     starts: tuple = eqx.field(static=True, default=("cold",))
 
     @property
@@ -351,16 +356,40 @@ def _normalize_frame(X, Y, x_weights, y_weights, normalize: bool) -> Frame:
     return Frame(x_mean=xm, x_scale=xs, y_mean=ym, y_scale=ys)
 
 
+def subsample_indices(key, weights, K: int):
+    """K distinct indices drawn uniformly among the points of positive weight (Gumbel top-K:
+    O(n log K), static shape, jittable and vmappable).  Points of weight 0 come last, so with
+    fewer than K real points the padding is picked and keeps its weight 0."""
+    g = jax.random.gumbel(key, weights.shape, weights.dtype)
+    score = jnp.where(weights > 0, g, -jnp.inf)
+    _, idx = jax.lax.top_k(lax_stop(score), K)
+    return jnp.sort(idx)
+
+
+def lax_stop(x):
+    return jax.lax.stop_gradient(x)
+
+
 @partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
                                    "order", "block", "grad_mode", "scale", "iso_iters", "starts",
-                                   "limits", "starts_strategy", "select"))
+                                   "limits", "starts_strategy", "select", "downsample"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
                    iso_iters=0, starts=("cold",), limits=(0,), starts_strategy="map",
-                   select="bic"):
+                   select="bic", downsample=None, seed=None):
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
+    Yn_all = Yn
+    y_index = x_index = None
+    if downsample is not None:  # register K kept points of each set, then map all of Y
+        kx, ky = jax.random.split(jax.random.PRNGKey(seed))
+        if X.shape[0] > downsample:
+            x_index = subsample_indices(kx, x_weights, downsample)
+            Xn, x_weights = Xn[x_index], x_weights[x_index]
+        if Y.shape[0] > downsample:
+            y_index = subsample_indices(ky, y_weights, downsample)
+            Yn, y_weights = Yn[y_index], y_weights[y_index]
     tmodel = make_transform(transform, low_rank=low_rank, scale=scale)
     nmodel = NOISE_MODELS[noise]
     if iso_iters:
@@ -371,8 +400,9 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
                              max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
                              limits=limits, strategy=starts_strategy, select=select)
     fitted = tmodel.export(out.params, out.aux, Yn, hyper)
+    T_all = out.T if y_index is None else tmodel.apply_new(fitted, Yn_all)
     return RegistrationResult(
-        moved=out.T * frame.x_scale + frame.x_mean,
+        moved=T_all * frame.x_scale + frame.x_mean,
         cov=out.Sigma * frame.x_scale**2,
         n_iter=out.n_iter,
         converged=out.converged,
@@ -390,6 +420,8 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
         start_iters=sinfo.n_iters,
         isotropic_fallback=sinfo.fallback,
         fallback_objective=sinfo.fallback_objective,
+        y_index=y_index,
+        x_index=x_index,
         tmodel=tmodel,
         starts=starts,
     )
@@ -425,6 +457,8 @@ def register(
     iso_iters: int | None = None,
     starts_strategy: str = "auto",
     select: str = "bic",
+    downsample: int | None = None,
+    seed: int = 0,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -476,6 +510,14 @@ def register(
         parameters (k = d(d+1)/2 - 1 for ``"anisotropic"``, d - 1 for ``"diagonal"``).  Under
         isotropic noise the full Sigma only fits noise; this keeps such runs at CPD's accuracy.
         No effect with ``starts=("cold",)``.
+      downsample: None, or K (static): register K points drawn at random (uniformly, without
+        replacement, ``seed``) from each set larger than K, then map every model point through
+        the fitted transform (streamed).  Uniform sampling keeps the sets' point densities,
+        which the mixture model's likelihood is about; cost O(n) to choose.  ``res.y_index`` /
+        ``res.x_index`` say which points were kept.  Independent subsamples of X and Y have no
+        one-to-one correspondence any more, so Sigma also absorbs the sampling spread at the
+        reduced density (see the README's large-clouds section).
+      seed: integer seed of ``downsample``'s draw.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -495,7 +537,17 @@ def register(
     _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)
     _check_scalar("tol", tol, lo=0.0, lo_open=False)
     dt = _float_dtype(X, Y)
-    _check_memory(transform, low_rank, Y.shape[0], dt)
+    if downsample is not None and (isinstance(downsample, bool)
+                                   or not isinstance(downsample, numbers.Integral)
+                                   or downsample < 2):
+        raise ValueError(f"downsample: must be None or an integer >= 2, got {downsample!r}")
+    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool):
+        raise ValueError(f"seed: must be an integer, got {seed!r}")
+    M_fit = Y.shape[0] if downsample is None else min(Y.shape[0], int(downsample))
+    if low_rank is not None and low_rank > M_fit:
+        raise ValueError(f"low_rank: must be <= the number of (kept) model points {M_fit}, "
+                         f"got {low_rank}")
+    _check_memory(transform, low_rank, M_fit, dt)
     X = jnp.asarray(X, dt)
     Y = jnp.asarray(Y, dt)
     x_weights = _check_weights("x_weights", x_weights, X.shape[0], dt)
@@ -507,7 +559,8 @@ def register(
                           order=order, block=None if block is None else int(block),
                           grad_mode=as_grad_mode(grad_mode), scale=scale, iso_iters=iso_iters,
                           starts=starts, limits=limits, starts_strategy=starts_strategy,
-                          select=select)
+                          select=select, downsample=None if downsample is None else int(downsample),
+                          seed=None if downsample is None else int(seed))
 
 
 def _check_weights(name, wts, n, dt):
