@@ -5,9 +5,11 @@
 
 Registers a random subsample (``--n-fit`` points of each set, anisotropic, ``low_rank=100``)
 of a generated 3-D blob with a smooth deformation and rotated anisotropic noise, then maps all
-``--n-full`` model points through the fitted field with ``res.transform``.  Reports the warm
+``--n-full`` model points through the fitted field with ``res.transform``; then the same in
+one call, ``register(X, Y, downsample=--n-fit)``.  Reports the warm
 seconds of the fit and of the transform, the transform's first (compiling) call, the RMSE of
-the mapped full set to its noise-free truth and the peak RSS of the process.  ``--dense`` also
+the mapped full set to its noise-free truth, its mean distance to the true surface (scipy's
+KD-tree) and the peak RSS of the process.  ``--dense`` also
 times the dense formula Z + G(Z, Y) V (the |Z| x M kernel materialised, as before the streamed
 product), only sensible for |Z| M up to a few 10^8.  float64 (``--float32`` for float32).
 """
@@ -20,6 +22,13 @@ import time
 
 import jax
 import numpy as np
+
+
+def surface_distance(P, S):
+    """Mean distance from the points P to the nearest point of the (dense) truth S."""
+    from scipy.spatial import cKDTree
+
+    return float(np.mean(cKDTree(S).query(P)[0]))
 
 
 def main():
@@ -65,6 +74,24 @@ def main():
           f"{a.n_full} points (rank {a.low_rank}); transform of {a.n_full} points")
     print(f"fit {t_fit:.2f} s warm; transform {t_tr:.2f} s warm ({t_first:.2f} s first call); "
           f"RMSE of the mapped full set to the truth {rmse:.4f}; peak RSS {rss:.2f} GiB")
+    # the same pipeline in one call: register(..., downsample=K)
+    kw_ds = dict(low_rank=a.low_rank, downsample=a.n_fit)
+    Xf, Yf = case.X.astype(dt), case.Y.astype(dt)
+    r = acpd.register(Xf, Yf, **kw_ds)
+    r.moved.block_until_ready()
+    t0 = time.perf_counter()
+    r = acpd.register(Xf, Yf, **kw_ds)
+    r.moved.block_until_ready()
+    t_ds = time.perf_counter() - t0
+    mv = np.asarray(r.moved, float)
+    rmse_ds = float(np.sqrt(np.mean(np.sum((mv - case.X_clean) ** 2, 1))))
+    surf = surface_distance(mv, case.X_clean)
+    surf0 = surface_distance(case.Y, case.X_clean)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(f"register(X, Y, downsample={a.n_fit}, low_rank={a.low_rank}) on {a.n_full} points: "
+          f"{t_ds:.2f} s warm; RMSE {rmse_ds:.4f} (unregistered "
+          f"{np.sqrt(np.mean(np.sum((case.Y - case.X_clean) ** 2, 1))):.4f}); mean distance to "
+          f"the true surface {surf:.4f} (unregistered {surf0:.4f}); peak RSS {rss:.2f} GiB")
     if a.dense:
         f = res.frame
         W = res.fitted.W if res.fitted.Q is None else res.fitted.Q @ (res.fitted.Q.T @ res.fitted.W)
