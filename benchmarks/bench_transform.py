@@ -24,6 +24,16 @@ import jax
 import numpy as np
 
 
+def first_and_warm(fn):
+    """(result, seconds of the first call, seconds of a second call) of fn() (blocking)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    return out, first, time.perf_counter() - t0
+
+
 def surface_distance(P, S):
     """Mean distance from the points P to the nearest point of the (dense) truth S."""
     from scipy.spatial import cKDTree
@@ -53,21 +63,10 @@ def main():
     iy = rng.choice(a.n_full, a.n_fit, replace=False)
     ix = rng.choice(a.n_full, a.n_fit, replace=False)
     X, Y = case.X[ix].astype(dt), case.Y[iy].astype(dt)
-    kw = dict(low_rank=a.low_rank)
-    res = acpd.register(X, Y, **kw)
-    res.moved.block_until_ready()
-    t0 = time.perf_counter()
-    res = acpd.register(X, Y, **kw)
-    res.moved.block_until_ready()
-    t_fit = time.perf_counter() - t0
+    res, _, t_fit = first_and_warm(lambda: acpd.register(X, Y, low_rank=a.low_rank))
     Z = jnp.asarray(case.Y.astype(dt))
     tr = jax.jit(lambda r, Z: r.transform(Z))
-    t0 = time.perf_counter()
-    out = tr(res, Z).block_until_ready()
-    t_first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    out = tr(res, Z).block_until_ready()
-    t_tr = time.perf_counter() - t0
+    out, t_first, t_tr = first_and_warm(lambda: tr(res, Z))
     rmse = float(np.sqrt(np.mean(np.sum((np.asarray(out, float) - case.X_clean) ** 2, 1))))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"jax {jax.__version__}, {'float32' if a.float32 else 'float64'}; fit on {a.n_fit} of "
@@ -75,14 +74,9 @@ def main():
     print(f"fit {t_fit:.2f} s warm; transform {t_tr:.2f} s warm ({t_first:.2f} s first call); "
           f"RMSE of the mapped full set to the truth {rmse:.4f}; peak RSS {rss:.2f} GiB")
     # the same pipeline in one call: register(..., downsample=K)
-    kw_ds = dict(low_rank=a.low_rank, downsample=a.n_fit)
     Xf, Yf = case.X.astype(dt), case.Y.astype(dt)
-    r = acpd.register(Xf, Yf, **kw_ds)
-    r.moved.block_until_ready()
-    t0 = time.perf_counter()
-    r = acpd.register(Xf, Yf, **kw_ds)
-    r.moved.block_until_ready()
-    t_ds = time.perf_counter() - t0
+    r, _, t_ds = first_and_warm(lambda: acpd.register(Xf, Yf, low_rank=a.low_rank,
+                                                      downsample=a.n_fit))
     mv = np.asarray(r.moved, float)
     rmse_ds = float(np.sqrt(np.mean(np.sum((mv - case.X_clean) ** 2, 1))))
     surf = surface_distance(mv, case.X_clean)
@@ -101,10 +95,7 @@ def main():
             Zn = (Z - f.y_mean) / f.y_scale
             return (Zn + gaussian_kernel(Zn, res.fitted.Y, res.fitted.beta) @ W) * f.x_scale + f.x_mean
 
-        dense(Z).block_until_ready()
-        t0 = time.perf_counter()
-        ref = dense(Z).block_until_ready()
-        t_d = time.perf_counter() - t0
+        ref, _, t_d = first_and_warm(lambda: dense(Z))
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         print(f"dense formula {t_d:.2f} s warm (streamed / dense time {t_tr / t_d:.2f}); max "
               f"difference {float(jnp.max(jnp.abs(ref - out))):.1e}; peak RSS now {rss:.2f} GiB")

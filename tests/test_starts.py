@@ -13,6 +13,14 @@ def rmse(A, B):
     return float(np.sqrt(np.mean(np.sum((np.asarray(A) - np.asarray(B)) ** 2, axis=1))))
 
 
+def grad_and_fd(loss, x, seed, h=1e-5):
+    """(autodiff, central finite difference) of loss along a random unit direction at x."""
+    g = jax.grad(loss)(x)
+    v = jax.random.normal(jax.random.PRNGKey(seed), x.shape)
+    v = v / jnp.linalg.norm(v)
+    return float(jnp.vdot(g, v)), float((loss(x + h * v) - loss(x - h * v)) / (2 * h))
+
+
 @pytest.fixture(scope="module")
 def trap():
     """A generated 2-D case under anisotropic noise where the cold start falls into a far worse
@@ -152,12 +160,8 @@ def test_gradient_through_the_chosen_start_matches_fd(trap, grad_mode):
 
     r = acpd.register(X, Y, **kw)
     assert r.start_name == "isotropic"
-    g = jax.grad(loss)(Y)
-    v = jax.random.normal(jax.random.PRNGKey(0), Y.shape)
-    v = v / jnp.linalg.norm(v)
-    h = 1e-5
-    fd = (loss(Y + h * v) - loss(Y - h * v)) / (2 * h)
-    assert float(jnp.vdot(g, v)) == pytest.approx(float(fd), rel=1e-5)
+    ad, fd = grad_and_fd(loss, Y, 0)
+    assert ad == pytest.approx(fd, rel=1e-5)
 
 
 def test_float32_and_weights(trap):
@@ -277,9 +281,5 @@ def test_gradient_through_the_isotropic_fallback_matches_fd(iso_case, grad_mode)
         return jnp.sum(acpd.register(Xv, Y, **kw).moved * c)
 
     assert bool(acpd.register(X, Y, **kw).isotropic_fallback)
-    g = jax.grad(loss)(X)
-    v = jax.random.normal(jax.random.PRNGKey(3), X.shape)
-    v = v / jnp.linalg.norm(v)
-    h = 1e-5
-    fd = (loss(X + h * v) - loss(X - h * v)) / (2 * h)
-    assert float(jnp.vdot(g, v)) == pytest.approx(float(fd), rel=2e-4)
+    ad, fd = grad_and_fd(loss, X, 3)
+    assert ad == pytest.approx(fd, rel=2e-4)
