@@ -9,6 +9,7 @@ from .api import NOISES, ORDERS, TRANSFORMS, RegistrationResult, register
 from .batch import BatchResult, register_batch
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
+from .io import PointFileError, load_points, load_result, save_points
 
 __version__ = "0.1.0"
 
@@ -16,6 +17,10 @@ __all__ = [
     "register",
     "RegistrationResult",
     "register_batch",
+    "load_points",
+    "save_points",
+    "load_result",
+    "PointFileError",
     "BatchResult",
     "EStats",
     "estep",

@@ -96,6 +96,13 @@ class RegistrationResult(eqx.Module):
     tmodel: Any = eqx.field(static=True, default=None)
     starts: tuple = eqx.field(static=True, default=("cold",))
 
+    def save(self, path) -> None:
+        """Write this result to an ``.npz`` file; :func:`aniso_cpd_jax.load_result` reads it
+        back (its ``transform`` then equals this one's)."""
+        from .io import save_result
+
+        save_result(path, self)
+
     @property
     def start_name(self) -> str:
         """Name of the chosen start (needs a concrete ``start``, i.e. outside jit)."""
@@ -372,11 +379,12 @@ def lax_stop(x):
 
 @partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
                                    "order", "block", "grad_mode", "scale", "iso_iters", "starts",
-                                   "limits", "starts_strategy", "select", "downsample"))
+                                   "limits", "starts_strategy", "select", "downsample",
+                                   "callback"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
                    iso_iters=0, starts=("cold",), limits=(0,), starts_strategy="map",
-                   select="bic", downsample=None, seed=None):
+                   select="bic", downsample=None, seed=None, callback=None):
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
@@ -395,10 +403,12 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
     if iso_iters:
         nmodel = WarmUp(main=nmodel, warm_iters=iso_iters)
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
-             "scale_ratio": frame.y_scale / frame.x_scale}  # s of a scale-free rigid motion
+             "scale_ratio": frame.y_scale / frame.x_scale,  # s of a scale-free rigid motion
+             "x_scale": frame.x_scale}  # for the progress hook's noise std in X's frame
     out, sinfo = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper,
                              max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
-                             limits=limits, strategy=starts_strategy, select=select)
+                             limits=limits, strategy=starts_strategy, select=select,
+                             callback=callback)
     fitted = tmodel.export(out.params, out.aux, Yn, hyper)
     T_all = out.T if y_index is None else tmodel.apply_new(fitted, Yn_all)
     return RegistrationResult(
@@ -459,6 +469,7 @@ def register(
     select: str = "bic",
     downsample: int | None = None,
     seed: int = 0,
+    callback=None,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -518,6 +529,12 @@ def register(
         one-to-one correspondence any more, so Sigma also absorbs the sampling spread at the
         reduced density (see the README's large-clouds section).
       seed: integer seed of ``downsample``'s draw.
+      callback: None, or a function ``f(iteration, objective, noise_std)`` called on the host
+        once per EM iteration (``jax.debug.callback``): the iteration number (from 0; it starts
+        again at 0 for each start), the objective E at its start and the noise standard
+        deviations (ascending, X's frame).  Static: pass the same function object to reuse a
+        compilation.  None (default) adds nothing to the compiled program.  Works under jit and
+        vmap (called per item); gradients are unaffected.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -543,6 +560,8 @@ def register(
         raise ValueError(f"downsample: must be None or an integer >= 2, got {downsample!r}")
     if not isinstance(seed, numbers.Integral) or isinstance(seed, bool):
         raise ValueError(f"seed: must be an integer, got {seed!r}")
+    if callback is not None and not callable(callback):
+        raise ValueError(f"callback: must be None or callable, got {type(callback).__name__}")
     M_fit = Y.shape[0] if downsample is None else min(Y.shape[0], int(downsample))
     if low_rank is not None and low_rank > M_fit:
         raise ValueError(f"low_rank: must be <= the number of (kept) model points {M_fit}, "
@@ -560,7 +579,7 @@ def register(
                           grad_mode=as_grad_mode(grad_mode), scale=scale, iso_iters=iso_iters,
                           starts=starts, limits=limits, starts_strategy=starts_strategy,
                           select=select, downsample=None if downsample is None else int(downsample),
-                          seed=None if downsample is None else int(seed))
+                          seed=None if downsample is None else int(seed), callback=callback)
 
 
 def _check_weights(name, wts, n, dt):

@@ -1,13 +1,22 @@
-"""Command line: ``python -m aniso_cpd_jax demo`` and ``python -m aniso_cpd_jax register X.txt Y.txt``.
+"""Command line ``aniso-cpd`` (also ``python -m aniso_cpd_jax``): demo, register, transform, info.
 
-The CLI (unlike the library) may switch JAX to float64: it does so unless ``--float32`` is given.
+    aniso-cpd demo                                   # built-in example, writes demo.png
+    aniso-cpd register FIXED MOVING -o moved.ply --save-result fit.npz
+    aniso-cpd transform fit.npz OTHER.ply -o other_moved.ply
+    aniso-cpd info scan.ply
+
+Exit codes: 0 success, 2 usage error, 1 failure (one line on stderr, no traceback).  The CLI
+(unlike the library) switches JAX to float64 unless ``--float32`` is given, and turns on JAX's
+persistent compilation cache (``ACPD_CACHE_DIR`` moves it; ``ACPD_CACHE_DIR=off`` disables it).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -84,52 +93,279 @@ def demo(n: int = 1000, seed: int = 0, out: str | None = "demo.png", stds=(0.01,
     return results
 
 
+#: above these sizes the command line switches to the rank-K kernel / to a subsample
+AUTO_EXACT_MAX_M = 3000
+AUTO_RANK = 150
+AUTO_DOWNSAMPLE_OVER = 20000
+AUTO_DOWNSAMPLE = 5000
+
+
+def cache_dir() -> str | None:
+    """The persistent compilation cache folder of the command line (None: disabled)."""
+    env = os.environ.get("ACPD_CACHE_DIR")
+    if env is not None:
+        return None if env.strip().lower() in ("", "off", "0", "none") else env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "aniso_cpd_jax", "jax")
+
+
+def _setup_jax(float32: bool):
+    import jax
+
+    if not float32:
+        jax.config.update("jax_enable_x64", True)
+    d = cache_dir()
+    if d:
+        try:
+            os.makedirs(d, exist_ok=True)
+            jax.config.update("jax_compilation_cache_dir", d)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        except (OSError, AttributeError):
+            pass  # a read-only home: run without the cache
+    return jax
+
+
+class Progress:
+    """The registration's per-iteration hook: a tqdm bar on a terminal, plain lines otherwise."""
+
+    def __init__(self, total: int, starts: int, quiet: bool, stream=sys.stderr):
+        self.quiet, self.stream, self.total, self.starts = quiet, stream, total, starts
+        self.start, self.last_it, self.bar = 0, -1, None
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+
+    def _new_bar(self):
+        if self.bar is not None:
+            self.bar.close()
+        self.bar = None
+        if self.tty:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=self.total, file=self.stream, leave=False,
+                                desc=f"start {self.start + 1}/{self.starts}", unit="it")
+            except ImportError:
+                self.bar = None
+
+    def __call__(self, it, objective, std):
+        if self.quiet:
+            return
+        if it <= self.last_it or self.last_it < 0:  # a new start begins at iteration 0
+            if self.last_it >= 0:
+                self.start += 1
+            self._new_bar()
+        self.last_it = it
+        s = np.array2string(np.asarray(std), precision=4)
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix_str(f"E={objective:.6g} std={s}")
+        elif it % 10 == 0:
+            print(f"start {self.start + 1}/{self.starts} iteration {it:4d}  E = {objective:.8g}  "
+                  f"noise std {s}", file=self.stream, flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _rank_arg(s: str):
+    s = s.strip().lower()
+    if s in ("auto", "exact"):
+        return s
+    try:
+        k = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto', 'exact' or a positive integer, "
+                                         f"got {s!r}") from None
+    if k < 1:
+        raise argparse.ArgumentTypeError(f"the rank must be positive, got {k}")
+    return k
+
+
+def _downsample_arg(s: str):
+    s = s.strip().lower()
+    if s in ("auto", "none", "off"):
+        return s
+    try:
+        k = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto', 'none' or an integer >= 2, "
+                                         f"got {s!r}") from None
+    if k < 2:
+        raise argparse.ArgumentTypeError(f"needs at least 2 points, got {k}")
+    return k
+
+
+def _size_rule(M, N, low_rank, downsample):
+    """Resolve the command line's 'auto' for --low-rank and --downsample."""
+    if downsample == "auto":
+        downsample = AUTO_DOWNSAMPLE if max(M, N) > AUTO_DOWNSAMPLE_OVER else None
+    elif downsample in ("none", "off"):
+        downsample = None
+    else:
+        downsample = int(downsample)
+    m = M if downsample is None else min(M, downsample)
+    if low_rank == "auto":
+        low_rank = None if m <= AUTO_EXACT_MAX_M else AUTO_RANK
+    elif low_rank == "exact":
+        low_rank = None
+    else:
+        low_rank = int(low_rank)
+    return low_rank, downsample
+
+
 def _register_files(args) -> int:
+    from . import io
     from .api import register
 
-    X = np.loadtxt(args.X, ndmin=2)
-    Y = np.loadtxt(args.Y, ndmin=2)
-    res = register(X, Y, transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
-                   w=args.w, max_iter=args.max_iter, tol=args.tol,
-                   normalize=not args.no_normalize, low_rank=args.low_rank)
-    np.savetxt(args.out, np.asarray(res.moved))
-    print(f"n_iter={int(res.n_iter)} converged={bool(res.converged)} objective={float(res.objective):.6g}")
-    print("cov =\n" + np.array2string(np.asarray(res.cov), precision=6))
-    print(f"moved points written to {args.out}")
+    X = io.load_points(args.fixed)
+    Y = io.load_points(args.moving, dim=X.shape[1])
+    low_rank, downsample = _size_rule(len(Y), len(X), args.low_rank, args.downsample)
+    if args.transform != "nonrigid":
+        low_rank = None
+    starts = None if args.starts is None else tuple(args.starts.split(","))
+    opts = dict(transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
+                w=args.w, max_iter=args.max_iter, tol=args.tol, normalize=not args.no_normalize,
+                low_rank=low_rank, downsample=downsample, seed=args.seed, starts=starts)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
+    say(f"fixed {args.fixed}: {len(X)} points; moving {args.moving}: {len(Y)} points; "
+        f"{args.transform}, {args.noise} noise, "
+        f"{'exact kernel' if low_rank is None else f'rank-{low_rank} kernel'}"
+        f"{'' if downsample is None else f', {downsample} points of each set'}")
+    n_starts = 2 if (starts is None and args.noise != "isotropic" and args.transform == "nonrigid") \
+        else (1 if starts is None else len(starts))
+    prog = Progress(args.max_iter, n_starts, args.quiet)
+    t0 = time.perf_counter()
+    try:
+        res = register(X, Y, callback=None if args.quiet else prog, **opts)
+        moved = np.asarray(res.moved)
+    finally:
+        prog.close()
+    dt = time.perf_counter() - t0
+    io.save_points(args.output, moved, like=args.moving if Path(args.output).suffix.lower()
+                   in io.MESH and Path(args.moving).suffix.lower() in io.MESH else None)
+    if args.save_result:
+        res.save(args.save_result)
+    std, _ = res.noise_axes
+    say(f"{int(res.n_iter)} iterations in {dt:.1f} s, start '{res.start_name}'"
+        f"{' (isotropic fallback)' if bool(res.isotropic_fallback) else ''}; objective "
+        f"{float(res.objective):.8g}; noise std {np.array2string(np.asarray(std), precision=5)}")
+    if not bool(res.converged):
+        print(f"aniso-cpd: warning: did not converge in {args.max_iter} iterations "
+              f"(status {int(res.status)}); raise --max-iter or loosen --tol", file=sys.stderr)
+    say(f"moved points written to {args.output}"
+        + (f"; registration saved to {args.save_result}" if args.save_result else ""))
+    if args.plot:
+        try:
+            from .plot import plot_registration
+        except ImportError:
+            raise RuntimeError("--plot needs matplotlib (pip install 'aniso_cpd_jax[plot]')")
+        plot_registration(X, Y, {"registered": res}, path=args.plot)
+        say(f"figure written to {args.plot}")
     return 0
 
 
+def _transform_file(args) -> int:
+    from . import io
+
+    res = io.load_result(args.fit)
+    Z = io.load_points(args.points, dim=res.moved.shape[1])
+    out = np.asarray(res.transform(Z))
+    io.save_points(args.output, out, like=args.points if Path(args.output).suffix.lower()
+                   in io.MESH and Path(args.points).suffix.lower() in io.MESH else None)
+    if not args.quiet:
+        print(f"{len(Z)} points mapped by {args.fit} written to {args.output}", file=sys.stderr)
+    return 0
+
+
+def _info_file(args) -> int:
+    from . import io
+
+    P = io.load_points(args.file)
+    lo, hi = P.min(0), P.max(0)
+    c = P.mean(0)
+    rms = float(np.sqrt(np.mean(np.sum((P - c) ** 2, 1))))
+    print(f"{args.file}: {len(P)} points, dimension {P.shape[1]}")
+    print(f"  min    {np.array2string(lo, precision=6)}")
+    print(f"  max    {np.array2string(hi, precision=6)}")
+    print(f"  centre {np.array2string(c, precision=6)}; RMS radius {rms:.6g}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="aniso-cpd", description="Coherent Point Drift with an anisotropic noise model "
+        "(Min et al. 2019), in JAX. Files: .txt .xyz .csv .npy .npz, and with the [io] extra "
+        ".ply .obj .stl .off .pcd.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    d = sub.add_parser("demo", help="built-in example: isotropic vs anisotropic noise model",
+                       formatter_class=fmt)
+    d.add_argument("-n", "--n", type=int, default=1000, help="points of the generated shape")
+    d.add_argument("--seed", type=int, default=0, help="random seed of the example")
+    d.add_argument("-o", "--out", default="demo.png", help="figure path ('' for none)")
+    r = sub.add_parser("register", help="register MOVING onto FIXED and write the moved points",
+                       formatter_class=fmt)
+    r.add_argument("fixed", metavar="FIXED", help="fixed / observed point file (X)")
+    r.add_argument("moving", metavar="MOVING", help="moving / model point file (Y)")
+    r.add_argument("-o", "--output", required=True, help="where to write the moved MOVING "
+                   "points (a mesh format keeps MOVING's faces when MOVING is a mesh)")
+    r.add_argument("-t", "--transform", default="nonrigid", choices=("nonrigid", "rigid", "affine"),
+                   help="transformation model")
+    r.add_argument("-n", "--noise", default="anisotropic",
+                   choices=("isotropic", "diagonal", "anisotropic"), help="noise model")
+    r.add_argument("-b", "--beta", type=float, default=2.0, help="kernel width (normalised frame)")
+    r.add_argument("-l", "--lam", type=float, default=2.0, help="smoothness weight lambda")
+    r.add_argument("-w", "--w", type=float, default=0.0, help="outlier weight in [0, 1)")
+    r.add_argument("--max-iter", type=int, default=150, help="maximum EM iterations")
+    r.add_argument("--tol", type=float, default=1e-5, help="relative change of the objective "
+                   "at which EM stops")
+    r.add_argument("--low-rank", default="auto", type=_rank_arg, help=f"kernel: 'exact', an integer rank K, or "
+                   f"'auto' (exact up to {AUTO_EXACT_MAX_M} model points, rank {AUTO_RANK} "
+                   f"above: the exact kernel costs O(M^2) memory and minutes at 10^4 points)")
+    r.add_argument("--downsample", default="auto", type=_downsample_arg, help=f"register K random points of each "
+                   f"set and map all: an integer K, 'none', or 'auto' ({AUTO_DOWNSAMPLE} when a "
+                   f"set has more than {AUTO_DOWNSAMPLE_OVER} points)")
+    r.add_argument("--seed", type=int, default=0, help="seed of --downsample's draw")
+    r.add_argument("--starts", default=None, help="comma-separated starts, e.g. 'cold' or "
+                   "'cold,isotropic' (default: the library's choice for the model)")
+    r.add_argument("--no-normalize", action="store_true", help="do not centre and scale the sets")
+    r.add_argument("-s", "--save-result", metavar="FIT.npz", default=None,
+                   help="save the fitted registration (apply it later with 'transform')")
+    r.add_argument("-p", "--plot", metavar="FIG.png", default=None, help="write a figure")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress or summary output")
+    t = sub.add_parser("transform", help="apply a saved registration to other points",
+                       formatter_class=fmt)
+    t.add_argument("fit", metavar="FIT.npz", help="a registration saved with --save-result")
+    t.add_argument("points", metavar="POINTS", help="point file in MOVING's frame")
+    t.add_argument("-o", "--output", required=True, help="where to write the mapped points")
+    t.add_argument("-q", "--quiet", action="store_true", help="no summary output")
+    i = sub.add_parser("info", help="count, dimension and bounds of a point file",
+                       formatter_class=fmt)
+    i.add_argument("file", metavar="FILE", help="point file")
+    return ap
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="aniso-cpd", description=__doc__)
-    ap.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    d = sub.add_parser("demo", help="built-in example: isotropic vs anisotropic noise model")
-    d.add_argument("--n", type=int, default=1000)
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--out", default="demo.png", help="figure path ('' for none)")
-    r = sub.add_parser("register", help="register Y.txt onto X.txt (one point per line)")
-    r.add_argument("X")
-    r.add_argument("Y")
-    r.add_argument("--out", default="moved.txt")
-    r.add_argument("--transform", default="nonrigid")
-    r.add_argument("--noise", default="anisotropic")
-    r.add_argument("--beta", type=float, default=2.0)
-    r.add_argument("--lam", type=float, default=2.0)
-    r.add_argument("--w", type=float, default=0.0)
-    r.add_argument("--max-iter", type=int, default=150)
-    r.add_argument("--tol", type=float, default=1e-5)
-    r.add_argument("--low-rank", type=int, default=None)
-    r.add_argument("--no-normalize", action="store_true")
-    args = ap.parse_args(argv)
-
-    import jax
-
-    if not args.float32:
-        jax.config.update("jax_enable_x64", True)
-    if args.cmd == "demo":
-        demo(n=args.n, seed=args.seed, out=args.out or None)
-        return 0
-    return _register_files(args)
+    args = build_parser().parse_args(argv)  # usage errors exit with status 2
+    try:
+        _setup_jax(args.float32)
+        if args.cmd == "demo":
+            demo(n=args.n, seed=args.seed, out=args.out or None)
+            return 0
+        if args.cmd == "register":
+            return _register_files(args)
+        if args.cmd == "transform":
+            return _transform_file(args)
+        return _info_file(args)
+    except KeyboardInterrupt:
+        print("aniso-cpd: interrupted", file=sys.stderr)
+        return 1
+    except (ValueError, OSError, RuntimeError, TypeError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"aniso-cpd: error: {msg}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

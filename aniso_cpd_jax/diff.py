@@ -374,9 +374,9 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
 def run_em_diff(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, *, max_iter: int,
                 order: str = "cpd", block: int | None = None, grad_mode="implicit",
                 limits: tuple = (0,), strategy: str = "map",
-                select: str = "bic") -> tuple[EMOutput, StartsInfo]:
+                select: str = "bic", callback=None) -> tuple[EMOutput, StartsInfo]:
     """:func:`aniso_cpd_jax.em.run_em` with starts and a differentiation rule (``grad_mode``)."""
     prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
-                        block=block)
+                        block=block, callback=callback)
     return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode, limits=limits,
                          strategy=strategy, select=select)

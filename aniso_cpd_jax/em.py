@@ -34,6 +34,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from .estep import EStats, estep
@@ -154,6 +155,7 @@ class EMProblem(NamedTuple):
     nmodel: Any
     order: str
     block: Any
+    callback: Any = None  # progress hook f(iteration, objective, noise_std) or None
 
     def theta0(self):
         params0 = self.tmodel.init(self.Y, self.aux)
@@ -188,13 +190,13 @@ class EMProblem(NamedTuple):
 
 
 def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *,
-                 order: str = "cpd", block: int | None = None) -> EMProblem:
+                 order: str = "cpd", block: int | None = None, callback=None) -> EMProblem:
     aux = tmodel.prepare(Y, y_weights, hyper)
     s2 = initial_sigma2(X, Y, x_weights, y_weights)
     floor = s2 * relative_floor(X.dtype)
     return EMProblem(X=X, Y=Y, x_weights=x_weights, y_weights=y_weights, hyper=hyper, aux=aux,
                      floor=floor, sigma2_init=s2, tmodel=tmodel, nmodel=nmodel, order=order,
-                     block=block)
+                     block=block, callback=callback)
 
 
 def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max_iter: int,
@@ -250,6 +252,8 @@ def em_step(prob: EMProblem, s: EMState) -> EMState:
     params, Sigma = prob.m_step((s.params, s.Sigma), T, st, warm=warm)
     ok = jnp.isfinite(E) & _all_finite((params, Sigma))
     active = ~s.converged & ~s.bad
+    if prob.callback is not None:
+        report(prob, s, E, active)
     upd = active & ok
     keep = lambda new, old: jnp.where(upd, new, old)  # noqa: E731
     hist = jnp.where(active, jnp.where(ok, E, jnp.nan), s.history[s.it])
@@ -274,6 +278,22 @@ def em_step(prob: EMProblem, s: EMState) -> EMState:
         warm_limit=s.warm_limit,
         snap=snap,
     )
+
+
+def report(prob: EMProblem, s: EMState, E, active):
+    """Call the progress hook (on the host, ``jax.debug.callback``) with the iteration number,
+    the objective E at its start and the noise standard deviations (ascending, X's frame);
+    iterations of a frozen (converged) state are not reported."""
+    sg = lax.stop_gradient
+    std = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(sg(s.Sigma)), 0.0))
+    std = std * sg(prob.hyper.get("x_scale", 1.0))
+    fn = prob.callback
+
+    def host(it, E, std, active):
+        if bool(active):
+            fn(int(it), float(E), np.asarray(std))
+
+    jax.debug.callback(host, s.it, sg(E), std, active)
 
 
 def finish(prob: EMProblem, s: EMState) -> EMOutput:

@@ -1,0 +1,156 @@
+"""Point files, saved registrations, the progress hook and the command line."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import aniso_cpd_jax as acpd
+from aniso_cpd_jax import cli, datasets
+from aniso_cpd_jax.io import PointFileError, load_points, save_points
+
+meshio = pytest.importorskip("meshio")
+
+
+@pytest.fixture(scope="module")
+def case():
+    return datasets.synthetic_case(60, stds=(0.01, 0.01, 0.04), seed=5)
+
+
+@pytest.mark.parametrize("ext", [".txt", ".xyz", ".csv", ".npy", ".npz", ".ply", ".obj", ".off",
+                                 ".pcd"])
+def test_point_files_round_trip(tmp_path, case, ext):
+    p = tmp_path / f"pts{ext}"
+    save_points(p, case.X)
+    tol = 1e-6 if ext == ".pcd" else 0.0  # PCD stores float32
+    np.testing.assert_allclose(load_points(p), case.X, rtol=0, atol=tol)
+
+
+def test_text_with_header_binary_ply_and_mesh_faces(tmp_path, case):
+    (tmp_path / "h.csv").write_text("x,y,z\n" + "\n".join(",".join(map(str, r)) for r in case.X))
+    np.testing.assert_allclose(load_points(tmp_path / "h.csv"), case.X)
+    tri = np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4]])
+    src = tmp_path / "m.ply"
+    meshio.write(str(src), meshio.Mesh(case.Y[:5], [("triangle", tri)]), binary=True)
+    np.testing.assert_allclose(load_points(src), case.Y[:5])
+    for ext in (".ply", ".obj", ".off", ".stl"):
+        out = tmp_path / f"o{ext}"
+        save_points(out, case.Y[:5] + 1.0, like=src)
+        m = meshio.read(str(out))
+        np.testing.assert_array_equal(m.cells[0].data, tri)  # the faces are kept
+        np.testing.assert_allclose(load_points(out), case.Y[:5] + 1.0, atol=1e-6)
+
+
+def test_point_file_errors_name_the_file(tmp_path):
+    (tmp_path / "empty.txt").write_text("")
+    (tmp_path / "nan.txt").write_text("1 2 3\n4 nan 6\n")
+    (tmp_path / "words.txt").write_text("hello world\nfoo bar\n")
+    np.savez(tmp_path / "two.npz", a=np.zeros((3, 3)), b=np.ones((3, 3)))
+    (tmp_path / "bad.ply").write_text("not a ply")
+    (tmp_path / "p.xyzw").write_text("1 2 3")
+    cases = [("missing.txt", "no such file"), ("empty.txt", "no points"), ("nan.txt", "NaN"),
+             ("words.txt", "not a table of numbers"), ("two.npz", "points"),
+             ("bad.ply", "cannot read"),
+             ("p.xyzw", "unknown point-file extension")]
+    for name, msg in cases:
+        with pytest.raises(PointFileError, match=msg) as e:
+            load_points(tmp_path / name)
+        assert name in str(e.value)
+    save_points(tmp_path / "two_d.txt", np.zeros((4, 2)))
+    with pytest.raises(PointFileError, match="dimension 2, expected 3"):
+        load_points(tmp_path / "two_d.txt", dim=3)
+    with pytest.raises(PointFileError, match="STL"):
+        save_points(tmp_path / "x.stl", np.zeros((4, 3)))
+
+
+@pytest.mark.parametrize("opts", [dict(), dict(low_rank=15), dict(transform="rigid"),
+                                  dict(transform="affine")])
+def test_saved_result_transforms_like_the_original(tmp_path, case, opts):
+    r = acpd.register(case.X, case.Y, max_iter=25, **opts)
+    p = tmp_path / "fit.npz"
+    r.save(p)
+    loaded = acpd.load_result(p)
+    Z = np.random.default_rng(0).standard_normal((17, 3))
+    np.testing.assert_array_equal(np.asarray(loaded.transform(Z)), np.asarray(r.transform(Z)))
+    np.testing.assert_array_equal(np.asarray(loaded.moved), np.asarray(r.moved))
+    assert loaded.starts == r.starts and loaded.tmodel == r.tmodel
+    assert int(loaded.n_iter) == int(r.n_iter)
+    with pytest.raises(PointFileError):
+        acpd.load_result(tmp_path / "missing.npz")
+
+
+def test_progress_callback(case):
+    calls = []
+
+    def hook(it, E, std):
+        calls.append((it, E, np.asarray(std)))
+
+    r = acpd.register(case.X, case.Y, callback=hook, starts=("cold",))
+    assert [c[0] for c in calls] == list(range(int(r.n_iter)))
+    np.testing.assert_allclose([c[1] for c in calls], np.asarray(r.history)[: int(r.n_iter)])
+    assert calls[-1][2].shape == (3,) and np.all(np.diff(calls[-1][2]) >= 0)
+    calls.clear()
+    both = acpd.register(case.X, case.Y, callback=hook)  # two starts: two runs reported
+    assert len(calls) == int(np.sum(np.asarray(both.start_iters)))
+    # the result does not depend on the hook, and gradients still work
+    np.testing.assert_array_equal(np.asarray(both.moved), np.asarray(acpd.register(case.X, case.Y).moved))
+    g = jax.grad(lambda X: jnp.sum(acpd.register(X, case.Y, callback=hook, max_iter=10,
+                                                 starts=("cold",)).moved))(jnp.asarray(case.X))
+    assert np.all(np.isfinite(np.asarray(g)))
+    with pytest.raises(ValueError, match="callback"):
+        acpd.register(case.X, case.Y, callback=3)
+
+
+def test_cli_register_transform_info(tmp_path, case, capsys, monkeypatch):
+    monkeypatch.setenv("ACPD_CACHE_DIR", "off")
+    X, Y, fit = tmp_path / "X.txt", tmp_path / "Y.ply", tmp_path / "fit.npz"
+    save_points(X, case.X)
+    save_points(Y, case.Y)
+    out = tmp_path / "moved.ply"
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "-s", str(fit)]) == 0
+    err = capsys.readouterr().err
+    assert "iteration" in err and "written to" in err
+    moved = load_points(out)
+    res = acpd.load_result(fit)
+    np.testing.assert_allclose(moved, np.asarray(res.moved), atol=1e-12)
+    again = tmp_path / "again.npy"
+    assert cli.main(["transform", str(fit), str(Y), "-o", str(again), "-q"]) == 0
+    np.testing.assert_allclose(np.load(again), moved, atol=1e-10)
+    assert cli.main(["info", str(out)]) == 0
+    assert f"{len(case.Y)} points, dimension 3" in capsys.readouterr().out
+    # not converged: said so; still exit 0
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--max-iter", "2", "-q"]) == 0
+    assert "did not converge" in capsys.readouterr().err
+
+
+def test_cli_errors_and_exit_codes(tmp_path, case, capsys, monkeypatch):
+    monkeypatch.setenv("ACPD_CACHE_DIR", "off")
+    X = tmp_path / "X.txt"
+    save_points(X, case.X)
+    (tmp_path / "bad.txt").write_text("1 2 3\n4 5 inf\n")
+    save_points(tmp_path / "flat.txt", case.X[:, :2])
+    for argv in (["register", str(X), str(tmp_path / "bad.txt"), "-o", "m.txt"],
+                 ["register", str(X), str(tmp_path / "nope.txt"), "-o", "m.txt"],
+                 ["register", str(X), str(tmp_path / "flat.txt"), "-o", "m.txt"],
+                 ["transform", str(X), str(X), "-o", "m.txt"],
+                 ["register", str(X), str(X), "-o", str(tmp_path / "m.txt"), "-w", "1.5", "-q"]):
+        assert cli.main(argv) == 1
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("aniso-cpd: error:") and len(err.splitlines()) == 1, err
+    for argv in (["register", str(X)], ["register", str(X), str(X), "-o", "m", "--low-rank", "x"],
+                 ["frobnicate"]):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        assert e.value.code == 2
+    capsys.readouterr()
+
+
+def test_cli_size_rule():
+    assert cli._size_rule(1000, 1000, "auto", "auto") == (None, None)
+    assert cli._size_rule(8000, 8000, "auto", "auto") == (cli.AUTO_RANK, None)
+    assert cli._size_rule(100_000, 50_000, "auto", "auto") == (cli.AUTO_RANK, cli.AUTO_DOWNSAMPLE)
+    assert cli._size_rule(100_000, 50_000, "exact", "none") == (None, None)
+    assert cli._size_rule(2000, 30_000, 40, 1500) == (40, 1500)
+    assert cli.cache_dir() is None or os.path.isabs(cli.cache_dir())
