@@ -14,7 +14,6 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .diff import as_grad_mode, run_em_diff
-from .em import run_em
 from .noise import NOISE_MODELS, WarmUp
 from .transforms import make_transform
 
@@ -534,7 +533,9 @@ def register(
         again at 0 for each start), the objective E at its start and the noise standard
         deviations (ascending, X's frame).  Static: pass the same function object to reuse a
         compilation.  None (default) adds nothing to the compiled program.  Works under jit and
-        vmap (called per item); gradients are unaffected.
+        vmap (called per item); gradients are unaffected (reverse mode with
+        ``grad_mode="unrolled"`` reports the rematerialised iterations again).  JAX's persistent
+        compilation cache does not store programs with host callbacks.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,

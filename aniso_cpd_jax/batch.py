@@ -17,8 +17,9 @@ partitions the computation, each device registering its share of the batch.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import partial
-from typing import Any, Sequence
+from typing import Any
 
 import equinox as eqx
 import jax

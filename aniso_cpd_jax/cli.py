@@ -70,7 +70,8 @@ def demo(n: int = 1000, seed: int = 0, out: str | None = "demo.png", stds=(0.01,
         rmse = float(np.sqrt(np.mean(np.sum((mv - case.X_clean) ** 2, axis=1))))
         est_std, est_axes = res.noise_axes
         est_std = np.asarray(est_std, dtype=float)
-        ang = "n/a" if noise == "isotropic" else f"{_angle_deg(np.asarray(est_axes)[:, -1], major_true):.2f} deg"
+        ang = ("n/a" if noise == "isotropic"
+               else f"{_angle_deg(np.asarray(est_axes)[:, -1], major_true):.2f} deg")
         p(f"{noise:<12} {rmse:>13.5f} {np.array2string(est_std, precision=4):>28} {ang:>14} "
           f"{int(res.n_iter):>5d} {cold:>7.2f} {warm:>7.2f}")
         results[noise] = res
@@ -82,7 +83,9 @@ def demo(n: int = 1000, seed: int = 0, out: str | None = "demo.png", stds=(0.01,
         try:
             from .plot import plot_registration
 
-            plot_registration(case.X, case.Y, {f"{k} (RMSE {np.sqrt(np.mean(np.sum((np.asarray(v.moved) - case.X_clean) ** 2, 1))):.4f})": v
+            err = {k: np.sqrt(np.mean(np.sum((np.asarray(v.moved) - case.X_clean) ** 2, 1)))
+                   for k, v in results.items()}
+            plot_registration(case.X, case.Y, {f"{k} (RMSE {err[k]:.4f})": v
                                                for k, v in results.items()},
                               path=out, truth=case.X_clean,
                               title="CPD with isotropic vs anisotropic noise (colour: error to truth)")
@@ -258,7 +261,7 @@ def _register_files(args) -> int:
         try:
             from .plot import plot_registration
         except ImportError:
-            raise RuntimeError("--plot needs matplotlib (pip install 'aniso_cpd_jax[plot]')")
+            raise RuntimeError("--plot needs matplotlib (pip install 'aniso_cpd_jax[plot]')") from None
         plot_registration(X, Y, {"registered": res}, path=args.plot)
         say(f"figure written to {args.plot}")
     return 0
@@ -321,12 +324,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-iter", type=int, default=150, help="maximum EM iterations")
     r.add_argument("--tol", type=float, default=1e-5, help="relative change of the objective "
                    "at which EM stops")
-    r.add_argument("--low-rank", default="auto", type=_rank_arg, help=f"kernel: 'exact', an integer rank K, or "
-                   f"'auto' (exact up to {AUTO_EXACT_MAX_M} model points, rank {AUTO_RANK} "
-                   f"above: the exact kernel costs O(M^2) memory and minutes at 10^4 points)")
-    r.add_argument("--downsample", default="auto", type=_downsample_arg, help=f"register K random points of each "
-                   f"set and map all: an integer K, 'none', or 'auto' ({AUTO_DOWNSAMPLE} when a "
-                   f"set has more than {AUTO_DOWNSAMPLE_OVER} points)")
+    r.add_argument("--low-rank", default="auto", type=_rank_arg,
+                   help=f"kernel: 'exact', an integer rank K, or 'auto' (exact up to "
+                   f"{AUTO_EXACT_MAX_M} model points, rank {AUTO_RANK} above: the exact kernel "
+                   f"costs O(M^2) memory and minutes at 10^4 points)")
+    r.add_argument("--downsample", default="auto", type=_downsample_arg,
+                   help=f"register K random points of each set and map all: an integer K, "
+                   f"'none', or 'auto' ({AUTO_DOWNSAMPLE} when a set has more than "
+                   f"{AUTO_DOWNSAMPLE_OVER} points)")
     r.add_argument("--seed", type=int, default=0, help="seed of --downsample's draw")
     r.add_argument("--starts", default=None, help="comma-separated starts, e.g. 'cold' or "
                    "'cold,isotropic' (default: the library's choice for the model)")

@@ -43,7 +43,8 @@ def blob(n: int, seed: int = 0, bumps: int = 6, amplitude: float = 0.25) -> np.n
     S = fibonacci_sphere(n)
     centers = fibonacci_sphere(bumps) @ random_rotation(3, rng).T
     r = 1.0 + amplitude * np.sum(
-        rng.uniform(0.5, 1.0, bumps)[None, :] * np.exp(-np.sum((S[:, None, :] - centers[None]) ** 2, -1) / 0.3),
+        rng.uniform(0.5, 1.0, bumps)[None, :]
+        * np.exp(-np.sum((S[:, None, :] - centers[None]) ** 2, -1) / 0.3),
         axis=1)
     P = S * r[:, None]
     return P * np.array([1.4, 1.0, 0.7])

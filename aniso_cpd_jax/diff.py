@@ -19,7 +19,8 @@ the backward pass costs a few tens of EM iterations' worth of (linearised) work,
 how many iterations the forward run took.  Two rules, same numbers:
 
 * ``rule="jvp"`` (default): a ``custom_jvp`` whose tangent solve is a transposable GMRES
-  (``lax.custom_linear_solve``), traced only when a derivative is taken.  JAX transposes it for reverse mode, so
+  (``lax.custom_linear_solve``), traced only when a derivative is taken.  JAX transposes it for
+  reverse mode, so
   ``jax.jvp``, ``jax.jacfwd``, ``jax.grad``, ``jax.vjp`` and ``jax.jacrev`` all work, under jit
   and vmap.
 * ``rule="vjp"``: a hand-written ``custom_vjp`` whose backward pass is its own loop (GMRES on
@@ -62,9 +63,22 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .em import (STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK, EMOutput, EMProblem, StartsInfo,
-                 candidates, em_step, init_state, make_problem, map_starts, run_starts,
-                 take_start, truncate_history)
+from .em import (
+    STATUS_MAX_ITER,
+    STATUS_NONFINITE,
+    STATUS_OK,
+    EMOutput,
+    EMProblem,
+    StartsInfo,
+    candidates,
+    em_step,
+    init_state,
+    make_problem,
+    map_starts,
+    run_starts,
+    take_start,
+    truncate_history,
+)
 
 __all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
            "solve_problem"]

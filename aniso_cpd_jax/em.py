@@ -82,7 +82,8 @@ def warm_phase(prob, s: EMState, E):
 
     ``warm``: this iteration's M-step is a warm-up step -- the previous one was, the relative change
     of E still exceeds tol (WARM_TOL when tol = 0; the warm-up phase has not converged) and fewer than the
-    run's ``warm_limit`` iterations have run.  ``conv``: the change is below tol after an M-step of the final model.
+    run's ``warm_limit`` iterations have run.  ``conv``: the change is below tol after an M-step
+    of the final model.
     """
     change = jnp.abs(E - s.E_prev)
     small = change <= prob.hyper["tol"] * jnp.abs(E)

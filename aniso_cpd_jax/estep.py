@@ -150,7 +150,8 @@ def estep(
     Tw = whiten(T, L, center)
     # padded model points: a huge finite (not infinite: 0 * inf inside a GEMM kernel is NaN)
     # negative log-kernel, so exp underflows to exactly 0
-    neg_half_t2 = jnp.where(y_weights > 0, -0.5 * jnp.sum(Tw * Tw, axis=1), -1e300 if dtype == jnp.float64 else -1e30)
+    masked = -1e300 if dtype == jnp.float64 else -1e30
+    neg_half_t2 = jnp.where(y_weights > 0, -0.5 * jnp.sum(Tw * Tw, axis=1), masked)
     A = jnp.concatenate([Tw, neg_half_t2[:, None]], axis=1)  # (M, d+1)
 
     nblk = -(-N // block)

@@ -55,8 +55,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import zlib
 import time
+import zlib
 from pathlib import Path
 
 import jax
@@ -218,7 +218,8 @@ def run_one(X, xw, Y, truth, cov, w, dense, opts):
     iso = opts.get("noise") == "isotropic"  # sigma^2 I has no major axis
     return dict(rmse=float(np.sqrt(np.mean(np.sum((moved - truth) ** 2, 1)))),
                 surface=surface_distance(moved, dense),
-                angle=np.nan if iso else axis_angle(C, cov), cov_err=float(np.linalg.norm(C - cov) / np.linalg.norm(cov)),
+                angle=np.nan if iso else axis_angle(C, cov),
+                cov_err=float(np.linalg.norm(C - cov) / np.linalg.norm(cov)),
                 iters=int(r.n_iter), all_iters=int(np.sum(np.asarray(r.start_iters))), time=dt,
                 start=r.start_name)
 
@@ -443,7 +444,8 @@ def main():
                       None if a.factors is None else a.factors.split(","))
         datas.append(name)
     md = ["# Accuracy study (benchmarks/accuracy.py)", "",
-          f"{seeds} seeds a cell; jax {jax.__version__}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
+          f"{seeds} seeds a cell; jax {jax.__version__}; "
+          f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
           f"{time.perf_counter() - t0:.0f} s in all.", "", "## Headline", ""] + headline(rows, datas)
     md += ["", "## Tables", ""]
     for data in datas:

@@ -38,7 +38,7 @@ import resource
 import subprocess
 import sys
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -209,10 +209,14 @@ def floor_worker(n: int, block: int | None) -> dict:
         jax.block_until_ready(f(*a))
     te, tf = [], []
     for _ in range(7):  # interleaved
-        t = time.perf_counter(); jax.block_until_ready(f_e(X, T)); te.append(time.perf_counter() - t)
-        t = time.perf_counter(); jax.block_until_ready(f_f(A, Xp)); tf.append(time.perf_counter() - t)
+        for f, a, acc in ((f_e, (X, T), te), (f_f, (A, Xp), tf)):
+            t = time.perf_counter()
+            jax.block_until_ready(f(*a))
+            acc.append(time.perf_counter() - t)
     a = rng.standard_normal((n, min(n, 2000)))
-    t = time.perf_counter(); np.exp(a); tnp = (time.perf_counter() - t) * n / a.shape[1]
+    t = time.perf_counter()
+    np.exp(a)
+    tnp = (time.perf_counter() - t) * n / a.shape[1]
     del f_x
     te, tf = float(np.median(te)), float(np.median(tf))
     return dict(n=n, block=B, estep_s=te, floor_s=tf, numpy_exp_s=tnp,
@@ -355,7 +359,7 @@ def machine():
         except md.PackageNotFoundError:
             pass
     mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return (f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC; {cpu}, {os.cpu_count()} cores, "
+    return (f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC; {cpu}, {os.cpu_count()} cores, "
             f"{mem:.0f} GiB; load avg {os.getloadavg()[0]:.1f}; {platform.python_version()}; "
             + ", ".join(vers))
 
@@ -412,7 +416,8 @@ def main(argv=None):
                 continue
             r = spawn(c, a.timeout)
             results.append(r)
-            msg = r.get("error") or f"{r['s_per_iter']:.4f} s/it, {r['rss_mib']:.0f} MiB, rmse {r['rmse']:.2e}"
+            msg = r.get("error") or (f"{r['s_per_iter']:.4f} s/it, {r['rss_mib']:.0f} MiB, "
+                                     f"rmse {r['rmse']:.2e}")
             print(f"  [{rep}] {c['shape']} {c['n']} {label(c)}: {msg}", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(dict(machine=machine(), results=results, floors=floors), indent=1))

@@ -9,7 +9,8 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-SHARED = Path(os.environ.get("ACPD_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+SHARED = Path(os.environ.get("ACPD_SHARED_DATA",
+                            Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 
 
 def shared_file(rel: str) -> Path:

@@ -4,10 +4,10 @@ and registers more accurately than isotropic CPD."""
 import numpy as np
 import pytest
 from scipy import stats
+from test_estep import assert_nonincreasing
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
-from test_estep import assert_nonincreasing
 
 N_POINTS = 200
 SEEDS = range(8)
@@ -60,7 +60,7 @@ def test_recovers_principal_noise_axis(runs):
 
 def test_isotropic_model_cannot_see_the_axis(runs):
     """Control: CPD's sigma^2 sits between the minor and major variances."""
-    for c, r, _ in runs:
+    for _c, r, _ in runs:
         cov = np.asarray(r.cov)
         np.testing.assert_allclose(cov, cov[0, 0] * np.eye(3), rtol=0, atol=0)
         assert STDS[0] ** 2 < cov[0, 0] < STDS[2] ** 2

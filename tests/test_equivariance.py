@@ -3,10 +3,10 @@ rotates ``cov`` (Sigma -> R Sigma R^T); permuting X changes nothing (normalize T
 
 import numpy as np
 import pytest
+from test_estep import assert_nonincreasing
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
-from test_estep import assert_nonincreasing
 
 OPTS = dict(noise="anisotropic", max_iter=30, tol=0.0)
 

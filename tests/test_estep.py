@@ -13,7 +13,6 @@ import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
 from aniso_cpd_jax.estep import estep
 
-
 # ----------------------------------------------------------------------------------------------
 # shared helper
 # ----------------------------------------------------------------------------------------------

@@ -7,8 +7,7 @@ import pytest
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
-from aniso_cpd_jax.kernels import (factor_eig, gaussian_kernel, kernel_matmul, low_rank_eig,
-                                   pivoted_cholesky)
+from aniso_cpd_jax.kernels import factor_eig, gaussian_kernel, kernel_matmul, low_rank_eig, pivoted_cholesky
 from aniso_cpd_jax.transforms import nonrigid as nr
 
 
@@ -177,9 +176,9 @@ def test_estep_far_outlier_uses_exact_shift(w):
     """A point ~60 sigma from every model point: the column-max log-sum-exp keeps it finite and
     equal to the dense log-space reference (a |x|^2/2 bound shift would underflow here)."""
     from scipy.special import logsumexp
+    from test_estep import _compare
 
     from aniso_cpd_jax.estep import estep
-    from test_estep import _compare
 
     rng = np.random.default_rng(8)
     N, M, d = 23, 17, 3

@@ -179,7 +179,6 @@ def test_anisotropic_floor_is_constrained_minimiser():
     """With the eigenvalue floor active, the clipped Sigma satisfies the KKT conditions of
     min Q over {Sigma >= f I}: zero gradient on free eigen-directions, dQ/dlam > 0 on clipped."""
     rng, X, Y, P, stats = _problem(3)
-    d = X.shape[1]
     # make the data nearly planar so one eigenvalue of S/N_P is tiny
     X = X.copy()
     X[:, 2] *= 1e-3

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import load_shared
 from pycpd import AffineRegistration, RigidRegistration
 from scipy.linalg import expm
 
@@ -14,8 +15,6 @@ from aniso_cpd_jax.estep import estep
 from aniso_cpd_jax.noise import Anisotropic, Diagonal, Isotropic, WarmUp
 from aniso_cpd_jax.transforms import Affine, Rigid
 from aniso_cpd_jax.transforms.rigid import procrustes, rigid_moments, rigid_rotation_step
-
-from conftest import load_shared
 
 
 def rot_deg(Ra, Rb):
@@ -400,7 +399,7 @@ def test_options_and_parameter_errors():
         acpd.register(X, Y, transform="rigid", iso_iters=-1)
     res = acpd.register(X, Y, transform="affine", max_iter=150)
     with pytest.raises(AttributeError, match="R"):
-        res.R
+        _ = res.R
     assert res.t.shape == (2,)
     assert set(acpd.TRANSFORMS) >= {"rigid", "affine", "nonrigid"}
 

@@ -13,11 +13,10 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import load_shared, shared_file
 
 from aniso_cpd_jax import datasets
 from aniso_cpd_jax import shape_model as sm
-
-from conftest import load_shared, shared_file
 
 
 def _rms(A, B):

@@ -5,10 +5,10 @@ import re
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_estep import assert_nonincreasing
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
-from test_estep import assert_nonincreasing
 
 OPTS = dict(noise="anisotropic", max_iter=30)
 

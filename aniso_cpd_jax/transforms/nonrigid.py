@@ -44,8 +44,15 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from ..kernels import (factor_eig, gaussian_kernel, kernel_matmul, limit_lapack_threads,
-                       low_rank_eig, pivoted_cholesky)
+
+from ..kernels import (
+    factor_eig,
+    gaussian_kernel,
+    kernel_matmul,
+    limit_lapack_threads,
+    low_rank_eig,
+    pivoted_cholesky,
+)
 from ..linalg import batch_all, spd_solve
 from .base import TransformModel
 

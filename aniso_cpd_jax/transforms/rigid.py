@@ -194,7 +194,6 @@ def _newton_step(R, Om, A, Syy, scale, s_fixed):
     (at a stationary point the derivative of the step is -H^-1 dg whatever H's derivative is).
     """
     d = A.shape[0]
-    eye = jnp.eye(d, dtype=A.dtype)
     g, H = _grad_hess(R, Om, A, Syy, scale, s_fixed)
     h, V = jnp.linalg.eigh(lax.stop_gradient(H))
     ha = jnp.abs(h)
