@@ -61,7 +61,7 @@ def test_grad_through_vmap_equals_loop():
         np.testing.assert_allclose(gY[i], rY, rtol=0, atol=1e-7 * scale)
 
 
-@pytest.mark.parametrize("strategy", ["vmap", "map"])
+@pytest.mark.parametrize("strategy", [pytest.param("vmap", marks=pytest.mark.slow), "map"])
 def test_padded_equals_unpadded(strategy):
     """Ragged batch: padding with weight-0 points (both X and Y) changes nothing, whether the items
     run vectorised (one EM loop) or mapped (lax.map, each its own loop)."""

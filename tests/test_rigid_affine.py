@@ -242,7 +242,7 @@ def test_affine_update_is_sigma_free_and_stationary(d):
 # end to end: recovery, anisotropic advantage, equivariance, reflections, warm-up
 # --------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("noise", ["isotropic", "anisotropic"])
+@pytest.mark.parametrize("noise", ["isotropic", pytest.param("anisotropic", marks=pytest.mark.slow)])
 def test_recovers_known_similarity_from_clean_data(noise):
     # noise-free data drive Sigma to its floor (1e-10 sigma_0^2), where E-step rounding limits the
     # accuracy to ~1e-8 (relative): rotations to 1e-5 degrees

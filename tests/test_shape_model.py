@@ -109,6 +109,7 @@ def _run_isolated(name, timeout=240):
     assert p.returncode == 0, p.stderr[-4000:]
 
 
+@pytest.mark.slow
 def test_generated_family_modes_and_reconstruction():
     _run_isolated("_family_check")
 

@@ -268,7 +268,8 @@ def test_bic_falls_back_to_cpd_under_isotropic_noise(iso_case, small):
         acpd.register(X, Y, select="aic")
 
 
-@pytest.mark.parametrize("grad_mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("grad_mode", ["implicit", "unrolled"])
 def test_gradient_through_the_isotropic_fallback_matches_fd(iso_case, grad_mode):
     """At the fallback the implicit derivative is that of the isotropic EM map's fixed point."""
     X, Y = jnp.asarray(iso_case.X), jnp.asarray(iso_case.Y)
