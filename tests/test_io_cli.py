@@ -28,6 +28,7 @@ def test_point_files_round_trip(tmp_path, case, ext):
     np.testing.assert_allclose(load_points(p), case.X, rtol=0, atol=tol)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # meshio's STL sniffing
 def test_text_with_header_binary_ply_and_mesh_faces(tmp_path, case):
     (tmp_path / "h.csv").write_text("x,y,z\n" + "\n".join(",".join(map(str, r)) for r in case.X))
     np.testing.assert_allclose(load_points(tmp_path / "h.csv"), case.X)
