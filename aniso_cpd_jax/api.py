@@ -160,6 +160,27 @@ class RegistrationResult(eqx.Module):
         return Tn * f.x_scale + f.x_mean
 
 
+    def inverse_transform(self, Z: Float[Array, "K d"], *, iters: int = 20,
+                          return_residual: bool = False):
+        """Map points Z from X's frame back to Y's frame: the Y with ``transform(Y) = Z``.
+
+        Exact for rigid and affine.  Non-rigid: Newton's method on y + v(y) = z per point
+        (``iters`` steps from y = z - v(z), halving a step that does not lower the residual),
+        which converges where the field is invertible (|grad v| < 1, i.e. no folding).
+        return_residual: also return |transform(Y) - Z| per point (X's frame), to check it.
+        """
+        Z = jnp.asarray(Z, dtype=self.moved.dtype)
+        if Z.ndim != 2 or Z.shape[1] != self.moved.shape[1]:
+            raise ValueError(f"Z: expected shape (K, {self.moved.shape[1]}), got {Z.shape}")
+        if isinstance(iters, bool) or not isinstance(iters, numbers.Integral) or iters < 1:
+            raise ValueError(f"iters: must be a positive integer, got {iters!r}")
+        f = self.frame
+        Zn = (Z - f.x_mean) / f.x_scale
+        Yn, res = self.tmodel.inverse_new(self.fitted, Zn, int(iters))
+        Y = Yn * f.y_scale + f.y_mean
+        return (Y, res * f.x_scale) if return_residual else Y
+
+
 # --------------------------------------------------------------------------------------------
 # validation (Python boundary; skipped for values that are tracers so vmap/jit still work)
 # --------------------------------------------------------------------------------------------

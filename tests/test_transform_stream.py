@@ -64,3 +64,36 @@ def test_transform_memory_does_not_grow_with_Z_times_M():
     if stats is None:
         pytest.skip("this backend reports no memory analysis")
     assert stats.temp_size_in_bytes < 64 * 2**20, stats
+
+
+@pytest.mark.parametrize("opts", [dict(), dict(low_rank=30), dict(transform="rigid"),
+                                  dict(transform="affine")])
+def test_inverse_transform_round_trip(opts):
+    case = datasets.synthetic_case(150, seed=1, amplitude=0.15)
+    res = acpd.register(case.X, case.Y, max_iter=60, **opts)
+    P = case.Y + 0.05 * np.random.default_rng(0).standard_normal(case.Y.shape)
+    Z = res.transform(P)
+    back, resid = res.inverse_transform(Z, return_residual=True)
+    np.testing.assert_allclose(np.asarray(back), P, atol=1e-9)
+    assert resid.shape == (len(P),) and float(np.max(np.asarray(resid))) < 1e-9
+    # the residual is honest: one Newton step from z - v(z) is not converged yet
+    if opts.get("transform", "nonrigid") == "nonrigid":
+        _, r1 = res.inverse_transform(Z, iters=1, return_residual=True)
+        assert float(np.max(np.asarray(r1))) > 1e3 * float(np.max(np.asarray(resid)))
+
+
+def test_inverse_transform_gradient_and_validation():
+    case = datasets.synthetic_case(120, seed=2, amplitude=0.15)
+    res = acpd.register(case.X, case.Y, max_iter=60)
+    Z = jnp.asarray(res.transform(case.Y))
+    c = jax.random.normal(jax.random.PRNGKey(0), Z.shape)
+    f = lambda Z: jnp.sum(res.inverse_transform(Z) * c)  # noqa: E731
+    g = jax.grad(f)(Z)
+    v = jax.random.normal(jax.random.PRNGKey(1), Z.shape)
+    h = 1e-6
+    fd = (f(Z + h * v) - f(Z - h * v)) / (2 * h)
+    assert float(jnp.vdot(g, v)) == pytest.approx(float(fd), rel=1e-6)
+    with pytest.raises(ValueError, match="iters"):
+        res.inverse_transform(Z, iters=0)
+    with pytest.raises(ValueError, match="Z"):
+        res.inverse_transform(Z[:, :2])

@@ -55,6 +55,10 @@ class Affine(TransformModel):
     def apply_new(self, fitted, Z):
         return Z @ fitted.B.T + fitted.t
 
+    def inverse_new(self, fitted, Z, iters: int = 20):
+        Y = jnp.linalg.solve(fitted.B, (Z - fitted.t).T).T
+        return Y, jnp.linalg.norm(self.apply_new(fitted, Y) - Z, axis=1)
+
     def parameters(self, fitted, frame):
         """B, t in the original frames: T(y) = B y + t maps Y's frame to X's frame."""
         ratio = frame.x_scale / frame.y_scale

@@ -12,6 +12,8 @@ pure methods on pytrees.  The engine never looks inside ``params`` or ``aux``:
   transform at fixed Sigma; it may use only the E-step statistics (P1, Pt1, PX, Np), X and Y;
 * ``export(params, aux, Y, hyper) -> fitted``: what ``apply_new`` needs for new points;
 * ``apply_new(fitted, Z) -> T(Z)``: apply the fitted transform to new points (normalised frame);
+* ``inverse_new(fitted, Z, iters) -> (Y, residual)``: points with T(Y) = Z (normalised frame) and
+  the per-point residual |T(Y) - Z| (exact for rigid and affine, Newton's method otherwise);
 * ``parameters(fitted, frame) -> dict``: named parameters mapped to the original frames (e.g.
   ``R, s, t`` for rigid, ``B, t`` for affine); empty where a transform has none to expose.
 """
@@ -36,6 +38,9 @@ class TransformModel:
 
     def apply(self, params, aux, Y):
         raise NotImplementedError
+
+    def inverse_new(self, fitted, Z, iters: int = 20):
+        raise NotImplementedError(f"{self.name}: no inverse transform")
 
     def penalty(self, params, aux, hyper):
         return 0.0

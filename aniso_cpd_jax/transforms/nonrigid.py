@@ -181,6 +181,59 @@ class Nonrigid(TransformModel):
     def export(self, params, aux, Y, hyper):
         return NonrigidFitted(Y=Y, W=params.W, beta=hyper["beta"], Q=aux.get("Q"))
 
+    def inverse_new(self, fitted, Z, iters: int = 20):
+        """Y with Y + v(Y) = Z by Newton's method per point, from Y = Z - v(Z).
+
+        The Jacobian of T at y is I + sum_m w_m grad G(y, y_m)^T
+        = I - (1/beta^2) [(G V)(y) y^T - (G (V (x) Y))(y)]; both kernel products are streamed
+        together (one ``kernel_matmul`` with d + d^2 columns), and each step solves a d x d
+        system per point.  A point whose full step would not lower its residual takes half the
+        step.  Stops after ``iters`` steps or once every residual is at rounding level.
+        Returns (Y, residual |T(Y) - Z|)."""
+        V = fitted.W if fitted.Q is None else fitted.Q @ (fitted.Q.T @ fitted.W)
+        Yc = fitted.Y
+        d = Z.shape[1]
+        rhs = jnp.concatenate([V, (V[:, :, None] * Yc[:, None, :]).reshape(V.shape[0], d * d)],
+                              axis=1)
+        inv_b2 = 1.0 / (fitted.beta * fitted.beta)
+        eye = jnp.eye(d, dtype=Z.dtype)
+        tol = 100 * jnp.finfo(Z.dtype).eps * (1.0 + jnp.max(jnp.abs(Z)))
+
+        def residual(Yp):
+            return Yp + kernel_matmul(Yp, Yc, fitted.beta, V) - Z
+
+        def newton(Yp, r):
+            out = kernel_matmul(Yp, Yc, fitted.beta, rhs)
+            v, gvy = out[:, :d], out[:, d:].reshape(-1, d, d)
+            J = eye[None] - inv_b2 * (v[:, :, None] * Yp[:, None, :] - gvy)
+            return jnp.linalg.solve(J, r[..., None])[..., 0]
+
+        def body(c):
+            k, Yp, r = c
+            delta = newton(Yp, r)
+            full = Yp - delta
+            r_full = residual(full)
+            better = jnp.linalg.norm(r_full, axis=1) < jnp.linalg.norm(r, axis=1)
+            half = Yp - 0.5 * delta
+            Yn = jnp.where(better[:, None], full, half)
+            rn = jnp.where(better[:, None], r_full, residual(half))
+            return k + 1, Yn, rn
+
+        def cond(c):
+            k, _, r = c
+            return (k < iters) & (jnp.max(jnp.abs(r)) > tol)
+
+        sg = jax.lax.stop_gradient
+        Z0 = sg(Z)
+        Y0 = Z0 - kernel_matmul(Z0, sg(Yc), sg(fitted.beta), sg(V))
+        c0 = (jnp.zeros((), jnp.int32), Y0, residual(Y0))
+        _, Y, _ = jax.lax.while_loop(cond, body, sg(c0))
+        # one more (differentiable) Newton step from the stopped solution: at a solution its
+        # derivative is the implicit one, dY = -J^-1 (dT) (with respect to Z and the fit)
+        Y = sg(Y)
+        Y = Y - newton(Y, residual(Y))
+        return Y, jnp.linalg.norm(residual(Y), axis=1)
+
     def apply_new(self, fitted, Z):
         """T(Z) = Z + G(Z, Y) V, streamed (``kernels.kernel_matmul``: never the |Z| x M kernel).
 

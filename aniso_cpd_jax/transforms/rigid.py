@@ -334,6 +334,10 @@ class Rigid(TransformModel):
     def apply_new(self, fitted, Z):
         return fitted.s * (Z @ fitted.R.T) + fitted.t
 
+    def inverse_new(self, fitted, Z, iters: int = 20):
+        Y = ((Z - fitted.t) / fitted.s) @ fitted.R  # R^-1 = R^T
+        return Y, jnp.linalg.norm(self.apply_new(fitted, Y) - Z, axis=1)
+
     def parameters(self, fitted, frame):
         """R, s, t in the original frames: T(y) = s R y + t maps Y's frame to X's frame."""
         ratio = frame.x_scale / frame.y_scale
