@@ -87,7 +87,7 @@ def test_inverse_transform_gradient_and_validation():
     res = acpd.register(case.X, case.Y, max_iter=60)
     Z = jnp.asarray(res.transform(case.Y))
     c = jax.random.normal(jax.random.PRNGKey(0), Z.shape)
-    f = lambda Z: jnp.sum(res.inverse_transform(Z) * c)  # noqa: E731
+    f = jax.jit(lambda Z: jnp.sum(res.inverse_transform(Z) * c))  # one compilation for grad/FD
     g = jax.grad(f)(Z)
     v = jax.random.normal(jax.random.PRNGKey(1), Z.shape)
     h = 1e-6
