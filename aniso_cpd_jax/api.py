@@ -256,7 +256,7 @@ def default_starts(transform: str, noise: str) -> tuple:
     start falls into a far worse optimum on some shapes, the isotropic warm-up on others).  Rigid
     and affine: the isotropic warm-up alone -- anisotropy from the first iteration shrinks their
     basin of convergence, and adding the cold start changed no result in our measurements
-    (rigid: 21/24 rotations found either way; affine: mean RMSE 0.1894 vs 0.1898) at twice the
+    (rigid: 21/24 rotations found either way; affine: mean RMSE 0.1892 vs 0.1896) at twice the
     cost.
     """
     if noise == "isotropic":
