@@ -71,19 +71,16 @@ def _quiet():
 
 
 def _read_text(path, delimiter):
-    try:
-        return np.loadtxt(path, delimiter=delimiter, ndmin=2)
-    except ValueError:  # a header line, or commas in a .txt
-        pass
-    for delim in ((delimiter,) if delimiter else (None, ",")):
-        try:
-            return np.loadtxt(path, delimiter=delim, ndmin=2, skiprows=1)
-        except ValueError:
-            continue
-    try:
-        return np.loadtxt(path, delimiter=",", ndmin=2)
-    except ValueError as e:
-        raise PointFileError(f"{path}: not a table of numbers ({e})") from None
+    """A table of numbers: the given delimiter (None: whitespace, then commas), without and
+    then with one header line skipped."""
+    delims = (delimiter,) if delimiter else (None, ",")
+    for skip in (0, 1):
+        for delim in delims:
+            try:
+                return np.loadtxt(path, delimiter=delim, ndmin=2, skiprows=skip)
+            except ValueError:
+                continue
+    raise PointFileError(f"{path}: not a table of numbers")
 
 
 def _read(path):

@@ -30,8 +30,13 @@ def test_point_files_round_trip(tmp_path, case, ext):
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # meshio's STL sniffing
 def test_text_with_header_binary_ply_and_mesh_faces(tmp_path, case):
-    (tmp_path / "h.csv").write_text("x,y,z\n" + "\n".join(",".join(map(str, r)) for r in case.X))
+    rows = "\n".join(",".join(f"{float(v):.17g}" for v in r) for r in case.X)
+    (tmp_path / "h.csv").write_text("x,y,z\n" + rows)
     np.testing.assert_allclose(load_points(tmp_path / "h.csv"), case.X)
+    (tmp_path / "c.txt").write_text(rows)  # commas in a .txt, no header: every row kept
+    np.testing.assert_allclose(load_points(tmp_path / "c.txt"), case.X)
+    (tmp_path / "h.xyz").write_text("# x y z\n" + rows.replace(",", " "))
+    np.testing.assert_allclose(load_points(tmp_path / "h.xyz"), case.X)
     tri = np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4]])
     src = tmp_path / "m.ply"
     meshio.write(str(src), meshio.Mesh(case.Y[:5], [("triangle", tri)]), binary=True)
