@@ -154,10 +154,7 @@ class RegistrationResult(eqx.Module):
         Z = jnp.asarray(Z, dtype=self.moved.dtype)
         if Z.ndim != 2 or Z.shape[1] != self.moved.shape[1]:
             raise ValueError(f"Z: expected shape (K, {self.moved.shape[1]}), got {Z.shape}")
-        f = self.frame
-        Zn = (Z - f.y_mean) / f.y_scale
-        Tn = self.tmodel.apply_new(self.fitted, Zn)
-        return Tn * f.x_scale + f.x_mean
+        return _transform_impl(self.tmodel, self.fitted, self.frame, Z)
 
 
     def inverse_transform(self, Z: Float[Array, "K d"], *, iters: int = 20,
@@ -174,11 +171,21 @@ class RegistrationResult(eqx.Module):
             raise ValueError(f"Z: expected shape (K, {self.moved.shape[1]}), got {Z.shape}")
         if isinstance(iters, bool) or not isinstance(iters, numbers.Integral) or iters < 1:
             raise ValueError(f"iters: must be a positive integer, got {iters!r}")
-        f = self.frame
-        Zn = (Z - f.x_mean) / f.x_scale
-        Yn, res = self.tmodel.inverse_new(self.fitted, Zn, int(iters))
-        Y = Yn * f.y_scale + f.y_mean
-        return (Y, res * f.x_scale) if return_residual else Y
+        Y, res = _inverse_impl(self.tmodel, self.fitted, self.frame, Z, iters=int(iters))
+        return (Y, res) if return_residual else Y
+
+
+# one compiled program per transform model, shapes and dtype (not one per call)
+@partial(jax.jit, static_argnames=("tmodel",))
+def _transform_impl(tmodel, fitted, f, Z):
+    Zn = (Z - f.y_mean) / f.y_scale
+    return tmodel.apply_new(fitted, Zn) * f.x_scale + f.x_mean
+
+
+@partial(jax.jit, static_argnames=("tmodel", "iters"))
+def _inverse_impl(tmodel, fitted, f, Z, iters):
+    Yn, res = tmodel.inverse_new(fitted, (Z - f.x_mean) / f.x_scale, iters)
+    return Yn * f.y_scale + f.y_mean, res * f.x_scale
 
 
 # --------------------------------------------------------------------------------------------
@@ -227,7 +234,7 @@ def _check_scalar(name, v, *, lo=None, lo_open=True, hi=None, hi_open=True):
         raise ValueError(f"{name}: expected a scalar, got shape {jnp.shape(v)}")
 
 
-def _check_options(transform, noise, max_iter, low_rank, order, block, M):
+def _check_options(transform, noise, max_iter, low_rank, order, block):
     if transform not in TRANSFORMS:
         raise ValueError(f"transform: must be one of {TRANSFORMS}, got {transform!r}")
     if noise not in NOISES:
@@ -241,8 +248,6 @@ def _check_options(transform, noise, max_iter, low_rank, order, block, M):
             raise ValueError(f"low_rank: must be None or a positive integer, got {low_rank!r}")
         if transform != "nonrigid":
             raise ValueError("low_rank: only applies to transform='nonrigid'")
-        if low_rank > M:
-            raise ValueError(f"low_rank: must be <= the number of model points M={M}, got {low_rank}")
     if block is not None and (isinstance(block, bool) or not isinstance(block, numbers.Integral)
                               or block < 1):
         raise ValueError(f"block: must be None or a positive integer, got {block!r}")
@@ -317,7 +322,7 @@ def _scale_option(transform, scale):
 def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strategy, select="bic"):
     """Validate ``starts`` / ``iso_iters`` / ``starts_strategy``.
 
-    Returns (start names, warm-up limit of each start, static warm-up cap, strategy), all static.
+    Returns (start names, warm-up limit of each start, strategy), all static.
     """
     if iso_iters is not None and (isinstance(iso_iters, bool)
                                   or not isinstance(iso_iters, numbers.Integral) or iso_iters < 0):
@@ -355,7 +360,7 @@ def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strate
         starts_strategy = "map" if jax.default_backend() == "cpu" else "vmap"
     if select not in SELECTIONS:
         raise ValueError(f"select: must be one of {SELECTIONS}, got {select!r}")
-    return names, limits, (cap if any(limits) else 0), starts_strategy
+    return names, limits, starts_strategy
 
 
 # --------------------------------------------------------------------------------------------
@@ -389,21 +394,17 @@ def subsample_indices(key, weights, K: int):
     fewer than K real points the padding is picked and keeps its weight 0."""
     g = jax.random.gumbel(key, weights.shape, weights.dtype)
     score = jnp.where(weights > 0, g, -jnp.inf)
-    _, idx = jax.lax.top_k(lax_stop(score), K)
+    _, idx = jax.lax.top_k(jax.lax.stop_gradient(score), K)
     return jnp.sort(idx)
 
 
-def lax_stop(x):
-    return jax.lax.stop_gradient(x)
-
-
 @partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
-                                   "order", "block", "grad_mode", "scale", "iso_iters", "starts",
+                                   "order", "block", "grad_mode", "scale", "starts",
                                    "limits", "starts_strategy", "select", "downsample",
                                    "callback"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
-                   iso_iters=0, starts=("cold",), limits=(0,), starts_strategy="map",
+                   starts=("cold",), limits=(0,), starts_strategy="map",
                    select="bic", downsample=None, seed=None, callback=None):
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
@@ -420,8 +421,8 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
             Yn, y_weights = Yn[y_index], y_weights[y_index]
     tmodel = make_transform(transform, low_rank=low_rank, scale=scale)
     nmodel = NOISE_MODELS[noise]
-    if iso_iters:
-        nmodel = WarmUp(main=nmodel, warm_iters=iso_iters)
+    if max(limits) > 0:  # an isotropic start: the warm-up machinery, capped per start
+        nmodel = WarmUp(main=nmodel, warm_iters=max(limits))
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
              "scale_ratio": frame.y_scale / frame.x_scale,  # s of a scale-free rigid motion
              "x_scale": frame.x_scale}  # for the progress hook's noise std in X's frame
@@ -567,9 +568,9 @@ def register(
     Y = _check_points("Y", Y)
     if X.shape[1] != Y.shape[1]:
         raise ValueError(f"X and Y: dimension mismatch, X has d={X.shape[1]} and Y has d={Y.shape[1]}")
-    _check_options(transform, noise, max_iter, low_rank, order, block, Y.shape[0])
+    _check_options(transform, noise, max_iter, low_rank, order, block)
     scale = _scale_option(transform, scale)
-    starts, limits, iso_iters, starts_strategy = _starts_options(
+    starts, limits, starts_strategy = _starts_options(
         transform, noise, starts, iso_iters, max_iter, starts_strategy, select)
     _check_scalar("beta", beta, lo=0.0)
     _check_scalar("lam", lam, lo=0.0)
@@ -598,7 +599,7 @@ def register(
                           transform=transform, noise=noise, max_iter=int(max_iter),
                           normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
                           order=order, block=None if block is None else int(block),
-                          grad_mode=as_grad_mode(grad_mode), scale=scale, iso_iters=iso_iters,
+                          grad_mode=as_grad_mode(grad_mode), scale=scale,
                           starts=starts, limits=limits, starts_strategy=starts_strategy,
                           select=select, downsample=None if downsample is None else int(downsample),
                           seed=None if downsample is None else int(seed), callback=callback)

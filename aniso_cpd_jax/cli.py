@@ -170,32 +170,27 @@ class Progress:
             self.bar.close()
 
 
-def _rank_arg(s: str):
-    s = s.strip().lower()
-    if s in ("auto", "exact"):
-        return s
-    try:
-        k = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'auto', 'exact' or a positive integer, "
-                                         f"got {s!r}") from None
-    if k < 1:
-        raise argparse.ArgumentTypeError(f"the rank must be positive, got {k}")
-    return k
+def _size_arg(words: tuple, minimum: int, what: str):
+    """An argparse type: one of ``words`` or an integer >= ``minimum``."""
+
+    def parse(s: str):
+        s = s.strip().lower()
+        if s in words:
+            return s
+        try:
+            k = int(s)
+        except ValueError:
+            k = None
+        if k is None or k < minimum:
+            raise argparse.ArgumentTypeError(f"expected {' or '.join(map(repr, words))} or "
+                                             f"{what} (an integer >= {minimum}), got {s!r}")
+        return k
+
+    return parse
 
 
-def _downsample_arg(s: str):
-    s = s.strip().lower()
-    if s in ("auto", "none", "off"):
-        return s
-    try:
-        k = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'auto', 'none' or an integer >= 2, "
-                                         f"got {s!r}") from None
-    if k < 2:
-        raise argparse.ArgumentTypeError(f"needs at least 2 points, got {k}")
-    return k
+_rank_arg = _size_arg(("auto", "exact"), 1, "a rank")
+_downsample_arg = _size_arg(("auto", "none", "off"), 2, "a number of points")
 
 
 def _size_rule(M, N, low_rank, downsample):
@@ -218,7 +213,7 @@ def _size_rule(M, N, low_rank, downsample):
 
 def _register_files(args) -> int:
     from . import io
-    from .api import register
+    from .api import default_starts, register
 
     X = io.load_points(args.fixed)
     Y = io.load_points(args.moving, dim=X.shape[1])
@@ -234,8 +229,7 @@ def _register_files(args) -> int:
         f"{args.transform}, {args.noise} noise, "
         f"{'exact kernel' if low_rank is None else f'rank-{low_rank} kernel'}"
         f"{'' if downsample is None else f', {downsample} points of each set'}")
-    n_starts = 2 if (starts is None and args.noise != "isotropic" and args.transform == "nonrigid") \
-        else (1 if starts is None else len(starts))
+    n_starts = len(default_starts(args.transform, args.noise) if starts is None else starts)
     prog = Progress(args.max_iter, n_starts, args.quiet)
     t0 = time.perf_counter()
     try:

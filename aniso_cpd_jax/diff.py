@@ -64,20 +64,17 @@ import jax.numpy as jnp
 from jax import lax
 
 from .em import (
-    STATUS_MAX_ITER,
-    STATUS_NONFINITE,
-    STATUS_OK,
+    Chosen,
     EMOutput,
     EMProblem,
     StartsInfo,
-    candidates,
+    choose,
     em_step,
     init_state,
+    loop_status,
     make_problem,
     map_starts,
     run_starts,
-    take_start,
-    truncate_history,
 )
 
 __all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
@@ -196,7 +193,7 @@ def _tsub(a, b):
     return jax.tree_util.tree_map(jnp.subtract, a, b)
 
 
-def _loop_info(out: EMOutput, starts: StartsInfo):
+def _loop_info(out: Chosen, starts: StartsInfo):
     """The loop's non-differentiable outputs: (n_iter, converged, status, history, objectives of
     every start, iterations of every start, chosen start, fallback flag, fallback objective)."""
     sg = lax.stop_gradient
@@ -214,7 +211,7 @@ def _warm_flag(prob: EMProblem, fallback):
 def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str, select: str):
     """(dyn, F, run) for the implicit rules: the problem's arrays as one explicit argument, the
     fixed-point map F(theta, dyn, fallback) and the engine's multi-start loop
-    run(dyn, theta0) -> (EMOutput of the chosen candidate, StartsInfo).
+    run(dyn, theta0) -> (the chosen candidate, StartsInfo).
 
     Every array leaf goes into ``dyn``, bool ones too (e.g. the kernel factor's "F_ok"): a traced
     array closed over by a custom rule leaks out of vmap(grad) as a constant."""
@@ -325,30 +322,11 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, st
         E = prob.e_step((s.params, s.Sigma))[2]
         return s, E
 
-    S = len(limits)
-    if S == 1:
-        ss, Es = jax.tree_util.tree_map(lambda a: a[None], one(limits[0]))
-    else:
-        ss, Es = map_starts(one, limits, strategy)
-    k = candidates(prob, Es, ss.snap, select)
-    j = (k % S).astype(jnp.int32)
-    s = take_start(ss, j)
-    fb = k >= S
-    params, Sigma, it, hist, conv = s.params, s.Sigma, s.it, s.history, s.converged
-    if ss.snap is not None:
-        sn = s.snap
-        params = jax.tree_util.tree_map(lambda a, b: jnp.where(fb, a, b), sn.params, params)
-        Sigma = jnp.where(fb, sn.Sigma, Sigma)
-        hist = jnp.where(fb, truncate_history(hist, sn.it), hist)
-        it = jnp.where(fb, sn.it, it)
-        conv = fb | conv
-        fbo = jnp.min(jnp.where(ss.snap.ok, ss.snap.E, jnp.inf))
-    else:
-        fbo = jnp.zeros((), Es.dtype) + jnp.inf
-    status = jnp.where(fb, STATUS_OK, jnp.where(s.bad, STATUS_NONFINITE,
-                                                jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER)))
-    sg = lax.stop_gradient
-    return (params, Sigma), (it, conv, status, sg(hist), sg(Es), ss.it, j, fb, sg(fbo))
+    ss, Es = map_starts(one, limits, strategy)
+    runs = Chosen(params=ss.params, Sigma=ss.Sigma, history=lax.stop_gradient(ss.history),
+                  n_iter=ss.it, converged=ss.converged, status=loop_status(ss.bad, ss.converged))
+    c, info = choose(prob, runs, Es, ss.snap, select)
+    return (c.params, c.Sigma), _loop_info(c, info)
 
 
 def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta0=None,

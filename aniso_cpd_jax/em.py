@@ -41,7 +41,8 @@ from .estep import EStats, estep
 from .noise import NoiseModel, initial_sigma2, relative_floor
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
-           "run_starts", "StartsInfo", "Snapshot", "select_start", "candidates", "bic_penalty",
+           "run_starts", "StartsInfo", "Snapshot", "Chosen", "choose", "select_start",
+           "candidates", "bic_penalty", "loop_status",
            "SELECTIONS", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
            "STATUS_NONFINITE", "warm_phase"]
 
@@ -297,10 +298,15 @@ def report(prob: EMProblem, s: EMState, E, active):
     jax.debug.callback(host, s.it, sg(E), std, active)
 
 
+def loop_status(bad, converged):
+    """The status code of a loop that stopped with these flags."""
+    return jnp.where(bad, STATUS_NONFINITE, jnp.where(converged, STATUS_OK, STATUS_MAX_ITER))
+
+
 def finish(prob: EMProblem, s: EMState) -> EMOutput:
     """E-step statistics and the objective at the final parameters, plus the loop's diagnostics."""
     T, st, E = prob.e_step((s.params, s.Sigma))
-    status = jnp.where(s.bad, STATUS_NONFINITE, jnp.where(s.converged, STATUS_OK, STATUS_MAX_ITER))
+    status = loop_status(s.bad, s.converged)
     return EMOutput(params=s.params, aux=prob.aux, Sigma=s.Sigma, T=T, stats=st, objective=E,
                     history=s.history, n_iter=s.it, converged=s.converged, status=status,
                     sigma2_init=prob.sigma2_init, snap=s.snap)
@@ -374,7 +380,10 @@ def candidates(prob: EMProblem, objectives, snaps, select: str):
 
 def map_starts(fn, limits, strategy: str):
     """``fn(limit)`` for every start's warm-up limit, stacked: ``lax.map`` (one start after the
-    other, each loop stopping at its own convergence) or ``vmap`` (one loop for all starts)."""
+    other, each loop stopping at its own convergence) or ``vmap`` (one loop for all starts).
+    A single start calls ``fn`` directly with its static limit."""
+    if len(limits) == 1:
+        return jax.tree_util.tree_map(lambda a: a[None], fn(limits[0]))
     limits = jnp.asarray(limits, jnp.int32)
     if strategy == "vmap":
         return jax.vmap(fn)(limits)
@@ -386,12 +395,50 @@ def take_start(stacked, index):
     return jax.tree_util.tree_map(lambda a: a[index], stacked)
 
 
+class Chosen(NamedTuple):
+    """The chosen candidate of a multi-start run: the iterate and its loop diagnostics."""
+
+    params: Any
+    Sigma: jax.Array
+    history: jax.Array
+    n_iter: jax.Array
+    converged: jax.Array
+    status: jax.Array
+
+
+def choose(prob: EMProblem, runs: Chosen, objectives, snaps, select: str):
+    """Pick the candidate among stacked runs (leading axis: the S starts) and their warm-up
+    snapshots (see :func:`candidates`).  A snapshot candidate carries its own iteration count
+    and the history up to it.  Returns (Chosen, StartsInfo).  Used by the while-loop engine
+    (:func:`run_starts`) and by the unrolled gradient mode alike."""
+    S = objectives.shape[0]
+    k = candidates(prob, objectives, snaps, select)
+    j = (k % S).astype(jnp.int32)
+    best = take_start(runs, j)
+    fb = k >= S
+    if snaps is not None:
+        sn = take_start(snaps, j)
+        pick = lambda a, b: jnp.where(fb, a, b)  # noqa: E731
+        best = Chosen(params=jax.tree_util.tree_map(pick, sn.params, best.params),
+                      Sigma=pick(sn.Sigma, best.Sigma),
+                      history=pick(truncate_history(best.history, sn.it), best.history),
+                      n_iter=pick(sn.it, best.n_iter), converged=fb | best.converged,
+                      status=pick(STATUS_OK, best.status))
+        fb_obj = jnp.min(jnp.where(snaps.ok, snaps.E, jnp.inf))
+    else:
+        fb_obj = jnp.zeros((), objectives.dtype) + jnp.inf
+    sg = lax.stop_gradient
+    info = StartsInfo(objectives=sg(objectives), n_iters=runs.n_iter, index=j, fallback=fb,
+                      fallback_objective=sg(fb_obj))
+    return best, info
+
+
 def truncate_history(history, n):
     return jnp.where(jnp.arange(history.shape[0]) < n, history, jnp.nan)
 
 
 def run_starts(prob: EMProblem, *, max_iter: int, limits: tuple, theta0=None,
-               strategy: str = "map", select: str = "bic") -> tuple[EMOutput, StartsInfo]:
+               strategy: str = "map", select: str = "bic") -> tuple[Chosen, StartsInfo]:
     """Run EM once per start and return the best candidate.
 
     ``limits``: one warm-up limit per start (static ints; 0 = cold start: the noise model from
@@ -402,35 +449,12 @@ def run_starts(prob: EMProblem, *, max_iter: int, limits: tuple, theta0=None,
 
     Candidates: every start's final state and, for a start whose warm-up converged, the state
     where it did (a fixed point of EM with isotropic noise, i.e. CPD's solution).  ``select``:
-    see :func:`candidates`.  The chosen candidate's output carries its own iteration count and
-    history (a warm-up state: the iterations up to it).
+    see :func:`candidates`.  Returns the chosen iterate and diagnostics (:class:`Chosen`); its
+    E-step statistics are the caller's to compute (``EMProblem.e_step``), once.
     """
     theta0 = prob.theta0() if theta0 is None else theta0
-    S = len(limits)
-    if S == 1:
-        one = run_problem(prob, max_iter=max_iter, theta0=theta0, warm_limit=limits[0])
-        outs = jax.tree_util.tree_map(lambda a: a[None], one)
-    else:
-        outs = map_starts(lambda L: run_problem(prob, max_iter=max_iter, theta0=theta0,
-                                                warm_limit=L), limits, strategy)
-    k = candidates(prob, outs.objective, outs.snap, select)
-    j = k % S
-    best = take_start(outs, j)
-    fb = k >= S
-    if outs.snap is not None:
-        sn = take_start(outs.snap, j)
-        params = jax.tree_util.tree_map(lambda a, b: jnp.where(fb, a, b), sn.params, best.params)
-        Sigma = jnp.where(fb, sn.Sigma, best.Sigma)
-        T, st, E = prob.e_step((params, Sigma))
-        best = best._replace(
-            params=params, Sigma=Sigma, T=T, stats=st, objective=E,
-            history=jnp.where(fb, truncate_history(best.history, sn.it), best.history),
-            n_iter=jnp.where(fb, sn.it, best.n_iter),
-            converged=fb | best.converged,
-            status=jnp.where(fb, STATUS_OK, best.status))
-        fb_obj = jnp.min(jnp.where(outs.snap.ok, outs.snap.E, jnp.inf))
-    else:
-        fb_obj = jnp.zeros((), outs.objective.dtype) + jnp.inf
-    info = StartsInfo(objectives=lax.stop_gradient(outs.objective), n_iters=outs.n_iter,
-                      index=j.astype(jnp.int32), fallback=fb, fallback_objective=lax.stop_gradient(fb_obj))
-    return best, info
+    outs = map_starts(lambda L: run_problem(prob, max_iter=max_iter, theta0=theta0,
+                                            warm_limit=L), limits, strategy)
+    runs = Chosen(params=outs.params, Sigma=outs.Sigma, history=outs.history,
+                  n_iter=outs.n_iter, converged=outs.converged, status=outs.status)
+    return choose(prob, runs, outs.objective, outs.snap, select)

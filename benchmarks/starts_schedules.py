@@ -35,7 +35,6 @@ def run(X, Y, noise, limits):
     r = _register_impl(jnp.asarray(X), jnp.asarray(Y), one_x, one_y, f(2.0), f(2.0), f(0.0), f(1e-5),
                        transform="nonrigid", noise=noise, max_iter=150, normalize=True,
                        low_rank=None, order="cpd", block=None,
-                       iso_iters=CAP if any(limits) else 0,
                        starts=tuple(f"start{i}" for i in range(len(limits))), limits=limits,
                        starts_strategy="map")
     return np.asarray(r.moved), int(np.sum(np.asarray(r.start_iters)))

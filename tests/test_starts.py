@@ -81,7 +81,8 @@ def test_defaults_per_model(small):
     from aniso_cpd_jax.api import _starts_options
 
     def resolve(transform, noise, starts=None, iso_iters=None, max_iter=40):
-        return _starts_options(transform, noise, starts, iso_iters, max_iter, "map")[:3]
+        names, limits, _ = _starts_options(transform, noise, starts, iso_iters, max_iter, "map")
+        return names, limits, max(limits)  # the warm-up cap is the largest start limit
 
     assert resolve("nonrigid", "anisotropic") == (("cold", "isotropic"), (0, 20), 20)
     assert resolve("nonrigid", "diagonal", iso_iters=7) == (("cold", "isotropic"), (0, 7), 7)

@@ -214,9 +214,12 @@ class Nonrigid(TransformModel):
             full = Yp - delta
             r_full = residual(full)
             better = jnp.linalg.norm(r_full, axis=1) < jnp.linalg.norm(r, axis=1)
+            # points whose full step did not help take half of it; the extra kernel product
+            # is paid only when some point needs it
             half = Yp - 0.5 * delta
             Yn = jnp.where(better[:, None], full, half)
-            rn = jnp.where(better[:, None], r_full, residual(half))
+            rn = jax.lax.cond(jnp.all(better), lambda: r_full,
+                              lambda: jnp.where(better[:, None], r_full, residual(Yn)))
             return k + 1, Yn, rn
 
         def cond(c):
