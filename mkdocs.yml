@@ -90,3 +90,10 @@ plugins:
             separate_signature: true
             heading_level: 2
             filters: ["!^_"]
+
+# broken links and anchors between the pages fail `mkdocs build --strict`
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
