@@ -1,6 +1,6 @@
 """Measure the adjoints for gradients through ``register`` (implicit vs unrolled vs libraries).
 
-    python notebooks/bench_adjoints.py [M]
+    python benchmarks/bench_adjoints.py [M]
 
 Loss: <moved, V> + sum(cov) at a converged non-rigid anisotropic registration (M = N points, 3-D),
 gradient w.r.t. (X, Y, beta, lam).  Prints the time of one forward registration and of one
