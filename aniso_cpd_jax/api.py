@@ -14,6 +14,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .diff import as_grad_mode, run_em_diff
+from .landmarks import check_landmarks, make_landmarks, n_landmark_points
 from .noise import NOISE_MODELS, WarmUp
 from .transforms import make_transform
 
@@ -388,12 +389,15 @@ def _normalize_frame(X, Y, x_weights, y_weights, normalize: bool) -> Frame:
     return Frame(x_mean=xm, x_scale=xs, y_mean=ym, y_scale=ys)
 
 
-def subsample_indices(key, weights, K: int):
+def subsample_indices(key, weights, K: int, keep=None):
     """K distinct indices drawn uniformly among the points of positive weight (Gumbel top-K:
     O(n log K), static shape, jittable and vmappable).  Points of weight 0 come last, so with
-    fewer than K real points the padding is picked and keeps its weight 0."""
+    fewer than K real points the padding is picked and keeps its weight 0.  ``keep``: optional
+    (n,) bool of points that are always kept (landmarks); the rest are drawn uniformly."""
     g = jax.random.gumbel(key, weights.shape, weights.dtype)
     score = jnp.where(weights > 0, g, -jnp.inf)
+    if keep is not None:
+        score = jnp.where(keep, jnp.inf, score)
     _, idx = jax.lax.top_k(jax.lax.stop_gradient(score), K)
     return jnp.sort(idx)
 
@@ -402,7 +406,8 @@ def subsample_indices(key, weights, K: int):
                                    "order", "block", "grad_mode", "scale", "starts",
                                    "limits", "starts_strategy", "select", "downsample",
                                    "callback"))
-def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, noise, max_iter,
+def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None,
+                   landmark_alpha=None, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
                    starts=("cold",), limits=(0,), starts_strategy="map",
                    select="bic", downsample=None, seed=None, callback=None):
@@ -411,14 +416,22 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
     Yn = (Y - frame.y_mean) / frame.y_scale
     Yn_all = Yn
     y_index = x_index = None
+    lm = None
+    if landmarks is not None:  # (y index, x index, confidence): targets from the full X
+        lm_y, lm_x, lm_c = landmarks
+        # alpha is a variance in X's units: alpha / x_scale^2 in the normalised frame
+        lm = make_landmarks(lm_y, lm_x, lm_c, Xn, landmark_alpha / frame.x_scale**2)
     if downsample is not None:  # register K kept points of each set, then map all of Y
         kx, ky = jax.random.split(jax.random.PRNGKey(seed))
         if X.shape[0] > downsample:
             x_index = subsample_indices(kx, x_weights, downsample)
             Xn, x_weights = Xn[x_index], x_weights[x_index]
         if Y.shape[0] > downsample:
-            y_index = subsample_indices(ky, y_weights, downsample)
+            keep = None if lm is None else jnp.zeros((Y.shape[0],), bool).at[lm.idx].set(True)
+            y_index = subsample_indices(ky, y_weights, downsample, keep)
             Yn, y_weights = Yn[y_index], y_weights[y_index]
+            if lm is not None:  # the landmarks' model points are kept: their new positions
+                lm = lm._replace(idx=jnp.searchsorted(y_index, lm.idx).astype(lm.idx.dtype))
     tmodel = make_transform(transform, low_rank=low_rank, scale=scale)
     nmodel = NOISE_MODELS[noise]
     if max(limits) > 0:  # an isotropic start: the warm-up machinery, capped per start
@@ -426,6 +439,8 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, *, transform, 
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
              "scale_ratio": frame.y_scale / frame.x_scale,  # s of a scale-free rigid motion
              "x_scale": frame.x_scale}  # for the progress hook's noise std in X's frame
+    if lm is not None:
+        hyper["lm"] = lm
     out, sinfo = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper,
                              max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
                              limits=limits, strategy=starts_strategy, select=select,
@@ -491,6 +506,8 @@ def register(
     downsample: int | None = None,
     seed: int = 0,
     callback=None,
+    landmarks=None,
+    landmark_alpha: float = 1e-8,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -558,6 +575,17 @@ def register(
         vmap (called per item); gradients are unaffected (reverse mode with
         ``grad_mode="unrolled"`` reports the rematerialised iterations again).  JAX's persistent
         compilation cache does not store programs with host callbacks.
+      landmarks: None, or known correspondences ``(y_index, x_index)`` -- integer arrays of
+        equal length K: model point ``y_index[k]`` should land on observed point
+        ``x_index[k]`` -- or ``(y_index, x_index, confidence)`` with a non-negative weight per
+        pair (0 drops a pair).  Each pair adds 1/2 confidence |x - T(y)|^2 / landmark_alpha to
+        the objective (the Extended CPD of Golyanik et al.); every transform and noise model
+        accepts them.  Duplicate pairs count once; K = 0 is the same as None.  With
+        ``downsample`` the landmarks' model points are always among the kept points.
+      landmark_alpha: the landmark residuals' variance alpha, in X's squared units (small =
+        trusted; ECPD's ``e_alpha``, default 1e-8).  Traced (differentiable).  In float32 keep
+        alpha above about 1e-6 of X's squared scale: smaller values only ill-condition the
+        M-step systems.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -586,6 +614,15 @@ def register(
     if callback is not None and not callable(callback):
         raise ValueError(f"callback: must be None or callable, got {type(callback).__name__}")
     M_fit = Y.shape[0] if downsample is None else min(Y.shape[0], int(downsample))
+    lms = check_landmarks(landmarks, Y.shape[0], X.shape[0], landmark_alpha)
+    if lms is not None:
+        n_lm = n_landmark_points(lms[0])
+        if downsample is not None and Y.shape[0] > downsample and n_lm is not None \
+                and n_lm > downsample:
+            raise ValueError(f"landmarks: {n_lm} distinct model points have landmarks, more "
+                             f"than downsample={downsample} points can keep")
+        conf = jnp.ones(lms[0].shape, dt) if lms[2] is None else jnp.asarray(lms[2], dt)
+        lms = (lms[0], lms[1], conf)
     if low_rank is not None and low_rank > M_fit:
         raise ValueError(f"low_rank: must be <= the number of (kept) model points {M_fit}, "
                          f"got {low_rank}")
@@ -596,6 +633,7 @@ def register(
     y_weights = _check_weights("y_weights", y_weights, Y.shape[0], dt)
     scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
     return _register_impl(X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
+                          lms, None if lms is None else scal(landmark_alpha),
                           transform=transform, noise=noise, max_iter=int(max_iter),
                           normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
                           order=order, block=None if block is None else int(block),

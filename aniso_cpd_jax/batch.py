@@ -73,15 +73,24 @@ STRATEGIES = ("auto", "vmap", "map")
 
 
 @partial(jax.jit, static_argnames=("opts", "shared_y", "hyper_axes", "strategy", "n_dev"))
-def _batched(X, Y, xw, yw, beta, lam, w, tol, *, opts, shared_y, hyper_axes, strategy="vmap",
-             n_dev=1):
+def _batched(X, Y, xw, yw, beta, lam, w, tol, lmy=None, lmx=None, lmc=None, la=None, *, opts,
+             shared_y, hyper_axes, strategy="vmap", n_dev=1):
     kw = dict(opts)
     ya = None if shared_y else 0
-    in_axes = (0, ya, 0, ya) + hyper_axes
+    has_lm = lmy is not None
+    in_axes = (0, ya, 0, ya) + hyper_axes[:4]
     args = (X, Y, xw, yw, beta, lam, w, tol)
+    if has_lm:  # per-item landmark lists, padded with confidence-0 pairs
+        in_axes = in_axes + (0, 0, 0, hyper_axes[4])
+        args = args + (lmy, lmx, lmc, la)
 
-    def one(X, Y, xw, yw, beta, lam, w, tol):
-        return register(X, Y, x_weights=xw, y_weights=yw, beta=beta, lam=lam, w=w, tol=tol, **kw)
+    def one(X, Y, xw, yw, beta, lam, w, tol, *lm):
+        if lm:
+            kw_lm = dict(landmarks=lm[:3], landmark_alpha=lm[3])
+        else:
+            kw_lm = {}
+        return register(X, Y, x_weights=xw, y_weights=yw, beta=beta, lam=lam, w=w, tol=tol,
+                        **kw_lm, **kw)
 
     if strategy == "vmap":
         return jax.vmap(one, in_axes=in_axes)(*args)
@@ -185,6 +194,43 @@ def _hyper(v, B, name, dt):
     return jnp.asarray(a), 0
 
 
+def _pad_landmarks(landmarks, B, n_x, n_y, dt):
+    """Per-item landmark lists -> (B, K) y indices, x indices and confidences (padding: index 0,
+    confidence 0), validated against each item's real sizes; None without landmarks."""
+    if landmarks is None:
+        return None
+    if isinstance(landmarks, tuple) and len(landmarks) in (2, 3) and np.ndim(landmarks[0]) == 1:
+        landmarks = [landmarks] * B
+    if len(landmarks) != B:
+        raise ValueError(f"landmarks: expected one entry per item ({B}), got {len(landmarks)}")
+    items = []
+    for i, lm in enumerate(landmarks):
+        if lm is None:
+            items.append((np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0)))
+            continue
+        if not isinstance(lm, (tuple, list)) or len(lm) not in (2, 3):
+            raise ValueError(f"landmarks {i}: expected (y_index, x_index[, confidence])")
+        yi, xi = np.asarray(lm[0]), np.asarray(lm[1])
+        for name, a, n in (("y_index", yi, n_y[i]), ("x_index", xi, n_x[i])):
+            if a.ndim != 1 or not (np.issubdtype(a.dtype, np.integer) or a.size == 0):
+                raise ValueError(f"landmarks {i}: {name} must be a 1-D array of integer indices")
+            if a.size and (a.min() < 0 or a.max() >= n):
+                raise ValueError(f"landmarks {i}: {name} must hold indices in [0, {n})")
+        if yi.shape != xi.shape:
+            raise ValueError(f"landmarks {i}: y_index and x_index must have the same length")
+        c = np.ones(yi.shape) if len(lm) == 2 or lm[2] is None else np.asarray(lm[2], float)
+        if c.shape != yi.shape or not np.all(np.isfinite(c)) or np.any(c < 0):
+            raise ValueError(f"landmarks {i}: confidence must be finite, non-negative, one per pair")
+        items.append((yi.astype(np.int32), xi.astype(np.int32), c))
+    K = max(len(t[0]) for t in items)
+    if K == 0:
+        return None
+    ys, xs, cs = (np.zeros((B, K), np.int32), np.zeros((B, K), np.int32), np.zeros((B, K)))
+    for i, (yi, xi, c) in enumerate(items):
+        ys[i, :len(yi)], xs[i, :len(xi)], cs[i, :len(c)] = yi, xi, c
+    return jnp.asarray(ys), jnp.asarray(xs), jnp.asarray(cs, dt)
+
+
 def register_batch(
     Xs: Sequence | Any,
     Ys: Sequence | Any,
@@ -198,6 +244,8 @@ def register_batch(
     shard: bool | None = None,
     devices=None,
     strategy: str = "auto",
+    landmarks=None,
+    landmark_alpha=1e-8,
     **options,
 ) -> BatchResult:
     """Register B pairs (X_i, Y_i) in one compiled call: pad, vmap or map, and shard.
@@ -218,6 +266,10 @@ def register_batch(
         CPU: "vmap" took 2.7x the time of "map"; benchmarks/bench_batch.py).  ``"auto"``
         (default): "map" when the devices are CPUs, else "vmap".  Results agree to rounding;
         with sharding, "map" maps over the items of each device.
+      landmarks: None, one ``(y_index, x_index[, confidence])`` tuple for every item, or a list
+        of B such tuples (or None entries) of any lengths: padded to the longest with
+        confidence-0 pairs, which change nothing (see ``register(landmarks=...)``).
+      landmark_alpha: a scalar or (B,) per-item values.
       **options: ``register``'s static options (transform, noise, max_iter, normalize, low_rank,
         order, block, grad_mode, ...).
 
@@ -253,6 +305,14 @@ def register_batch(
     hvals = [h[0] for h in hy]
     haxes = tuple(h[1] for h in hy)
 
+    lm_args = _pad_landmarks(landmarks, B, n_x, n_y, dt)
+    if lm_args is not None:
+        la, la_ax = _hyper(landmark_alpha, B, "landmark_alpha", dt)
+        if np.any(np.asarray(la) <= 0) or not np.all(np.isfinite(np.asarray(la))):
+            raise ValueError("landmark_alpha: must be finite and > 0")
+        haxes = haxes + (la_ax,)
+        hvals = hvals + list(lm_args) + [la]
+
     devs = list(jax.devices() if devices is None else devices)
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy: must be one of {STRATEGIES}, got {strategy!r}")
@@ -263,7 +323,9 @@ def register_batch(
     n_dev = len(devs) if shard else 1
     Bp = -(-B // n_dev) * n_dev
     args = [X, Y, xw, yw] + hvals
-    batched = [True, not shared_y, True, not shared_y] + [a == 0 for a in haxes]
+    batched = [True, not shared_y, True, not shared_y] + [a == 0 for a in haxes[:4]]
+    if lm_args is not None:
+        batched = batched + [True, True, True, haxes[4] == 0]
     if Bp != B:  # pad the batch with copies of item 0 (finite, cheap, dropped below)
         args = [jnp.concatenate([a, jnp.broadcast_to(a[:1], (Bp - B,) + a.shape[1:])]) if b else a
                 for a, b in zip(args, batched)]

@@ -3,7 +3,8 @@
 A registration is (noise model) x (transform model) run by this engine.  One iteration:
 
 1. E-step at the current parameters -> statistics (P1, Pt1, PX, Np) and the exact objective
-   E = -sum_n log p(x_n) + penalty, recorded in the history;
+   E = -sum_n log p(x_n) + penalty (+ the landmark term, see :mod:`aniso_cpd_jax.landmarks`),
+   recorded in the history;
 2. M-steps that consume only those statistics.  ``order="cpd"`` (default, as CPD and pycpd):
    transform with the old Sigma, then Sigma from the new T.  ``order="paper"`` (Min et al.):
    Sigma from the old T, then the transform with the new Sigma.  Both are exact ECM sweeps, so E
@@ -38,6 +39,7 @@ import numpy as np
 from jax import lax
 
 from .estep import EStats, estep
+from .landmarks import landmark_energy
 from .noise import NoiseModel, initial_sigma2, relative_floor
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
@@ -170,7 +172,8 @@ class EMProblem(NamedTuple):
         T = self.tmodel.apply(params, self.aux, self.Y)
         st = estep(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights, self.y_weights,
                    self.block)
-        return T, st, st.nll + self.tmodel.penalty(params, self.aux, self.hyper)
+        E = st.nll + self.tmodel.penalty(params, self.aux, self.hyper)
+        return T, st, E + landmark_energy(T, self.hyper.get("lm"))
 
     def m_step(self, theta, T, st, *, warm=None):
         """The M-steps of one iteration; ``warm`` (see :func:`warm_phase`) goes to the noise model."""

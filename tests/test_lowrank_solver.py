@@ -80,14 +80,15 @@ def test_factored_solve_equals_dense_solve(shared):
     P1[::17] = 0.0  # model points with no posterior mass
     B = rng.standard_normal((M, 3)) * P1[:, None]
     shifts = np.array([3e-3, 3e-3, 3e-3]) if shared else np.array([2e-4, 1e-3, 5e-3])
-    W = nr._solve_factored(F, jnp.asarray(P1), jnp.asarray(B), jnp.asarray(shifts), shared)
+    D = nr._Diag(jnp.asarray(P1), None, None)
+    W = nr._solve_factored(F, D, jnp.asarray(B), jnp.asarray(shifts), shared)
     Gn = np.asarray(G)
     for j in range(3):
         ref = np.linalg.solve(P1[:, None] * Gn + shifts[j] * np.eye(M), B[:, j])
         # the dense system's own conditioning sets the scale of agreement
         np.testing.assert_allclose(np.asarray(W[:, j]), ref, rtol=0,
                                    atol=1e-9 * np.abs(ref).max())
-    Wc = nr.Nonrigid._solve_full(G, jnp.asarray(P1), jnp.asarray(B), jnp.asarray(shifts), shared)
+    Wc = nr.Nonrigid._solve_full(G, D, jnp.asarray(B), jnp.asarray(shifts), shared)
     np.testing.assert_allclose(np.asarray(W), np.asarray(Wc), rtol=0,
                                atol=1e-9 * float(jnp.abs(Wc).max()))
 
@@ -104,8 +105,8 @@ def test_exact_solve_fallback_and_derivative():
     G = gaussian_kernel(Y, Y, 2.0)
     F_bad, err = pivoted_cholesky(Y, 2.0, 3, 1e-14)
     assert float(err) > 1e-14
-    Wc = nr.Nonrigid._solve_full(G, P1, B, s, False)
-    Wb = nr._solve_exact(G, F_bad, err <= 1e-14, P1, B, s, False)
+    Wc = nr.Nonrigid._solve_full(G, nr._Diag(P1, None, None), B, s, False)
+    Wb = nr._solve_exact(G, F_bad, err <= 1e-14, nr._Diag(P1, None, None), B, s, False)
     np.testing.assert_allclose(np.asarray(Wb), np.asarray(Wc), rtol=0, atol=1e-11 * float(jnp.abs(Wc).max()))
     F, err = pivoted_cholesky(Y, 2.0, 250, 1e-14)
     ok = err <= 1e-14
@@ -116,10 +117,10 @@ def test_exact_solve_fallback_and_derivative():
     ds = jnp.asarray([1e-3, -2e-3, 1e-3])
 
     def exact(beta, P1, B, s):
-        return nr._solve_exact(gaussian_kernel(Y, Y, beta), F, ok, P1, B, s, False)
+        return nr._solve_exact(gaussian_kernel(Y, Y, beta), F, ok, nr._Diag(P1, None, None), B, s, False)
 
     def dense(beta, P1, B, s):
-        return nr.Nonrigid._solve_full(gaussian_kernel(Y, Y, beta), P1, B, s, False)
+        return nr.Nonrigid._solve_full(gaussian_kernel(Y, Y, beta), nr._Diag(P1, None, None), B, s, False)
 
     args, tans = (2.0, P1, B, s), (0.1, dP1, dB, ds)
     _, t1 = jax.jvp(exact, args, tans)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from .base import TransformModel
-from .rigid import rigid_moments
+from .rigid import _precision, rigid_moments
 
 __all__ = ["Affine", "AffineParams"]
 
@@ -27,6 +27,30 @@ __all__ = ["Affine", "AffineParams"]
 class AffineParams(NamedTuple):
     B: jax.Array  # (d, d)
     t: jax.Array  # (d,)
+
+
+def _landmark_solve(Y, Np, Om, lm, mux, muy, A, Syy):
+    """(B, t') minimising the surrogate plus the landmark term (centred coordinates,
+    t' = t - mu_x + B mu_y).  With theta = [B, t'] (d x (d+1)) and y~ = [y; 1], the stationarity
+    conditions are the linear system Omega theta S_D + theta S_L = Omega A_D + A_L, with
+    S_D = blockdiag(Syy, Np), A_D = [A, 0] and the landmarks' S_L = sum_k w_k y~_k y~_k^T,
+    A_L = sum_k w_k x_k y~_k^T; solved exactly in Kronecker form,
+    (S_D (x) Omega + S_L (x) I) vec(theta) = vec(Omega A_D + A_L), a d(d+1)-square system.
+    The landmark metric (I / alpha) differs from the data's (Omega), so Sigma no longer drops
+    out as it does without landmarks."""
+    d = Y.shape[1]
+    dt = Y.dtype
+    w = lm.w
+    yt = jnp.concatenate([Y[lm.idx] - muy, jnp.ones((w.shape[0], 1), dt)], axis=1)
+    xL = lm.x - mux
+    SL = (w[:, None] * yt).T @ yt
+    AL = (w[:, None] * xL).T @ yt
+    SD = jnp.zeros((d + 1, d + 1), dt).at[:d, :d].set(Syy).at[d, d].set(Np)
+    AD = jnp.concatenate([A, jnp.zeros((d, 1), dt)], axis=1)
+    K = jnp.kron(SD, Om) + jnp.kron(SL, jnp.eye(d, dtype=dt))
+    rhs = (Om @ AD + AL).T.reshape(-1)  # column-major vec
+    theta = jnp.linalg.solve(0.5 * (K + K.T), rhs).reshape(d + 1, d).T
+    return theta[:, :d], theta[:, d]
 
 
 @dataclass(frozen=True)
@@ -45,6 +69,10 @@ class Affine(TransformModel):
 
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
         mux, muy, A, Syy, _ = rigid_moments(X, Y, stats)
+        lm = hyper.get("lm")
+        if lm is not None:
+            B, tp = _landmark_solve(Y, stats.Np, _precision(Sigma), lm, mux, muy, A, Syy)
+            return AffineParams(B=B, t=mux - B @ muy + tp)
         B = jnp.linalg.solve(Syy, A.T).T  # A Syy^-1 (Syy symmetric)
         t = mux - B @ muy
         return AffineParams(B=B, t=t)

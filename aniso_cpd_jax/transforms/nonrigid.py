@@ -53,6 +53,7 @@ from ..kernels import (
     low_rank_eig,
     pivoted_cholesky,
 )
+from ..landmarks import landmark_stats
 from ..linalg import batch_all, spd_solve
 from .base import TransformModel
 
@@ -139,43 +140,58 @@ class Nonrigid(TransformModel):
         lamS, U = noise.eig(Sigma)
         shifts = hyper["lam"] * lamS  # (d,)
         B = (stats.PX - P1[:, None] * Y) @ U  # b' = (PX - diag(P1) Y) U
+        Pl = None
+        lm = hyper.get("lm")
+        if lm is not None:
+            # landmarks (see aniso_cpd_jax.landmarks): axis j's diagonal is P1 + l_j P~1 and
+            # its right side gains l_j (P~X - diag(P~1) Y) U_j
+            Pl, PXl = landmark_stats(lm, Y.shape[0])
+            B = B + lamS[None, :] * ((PXl - Pl[:, None] * Y) @ U)
+        D = _Diag(P1, Pl, lamS)
         if self.low_rank is None and "F" in aux:
-            Wp = _solve_exact(aux["G"], aux["F"], aux["F_ok"], P1, B, shifts, noise.shared_shift)
+            Wp = _solve_exact(aux["G"], aux["F"], aux["F_ok"], D, B, shifts, noise.shared_shift)
         elif self.low_rank is None:
-            Wp = self._solve_full(aux["G"], P1, B, shifts, noise.shared_shift)
+            Wp = self._solve_full(aux["G"], D, B, shifts, noise.shared_shift)
         else:
-            Wp = self._solve_low_rank(aux["Q"], aux["lam"], P1, B, shifts)
+            Wp = self._solve_low_rank(aux["Q"], aux["lam"], D, B, shifts)
         return NonrigidParams(W=Wp @ U.T)
 
     @staticmethod
-    def _solve_full(G, P1, B, shifts, shared):
+    def _solve_full(G, D, B, shifts, shared):
+        """Columns of (diag(D_j) G + s_j I) w_j = b_j by Cholesky of the symmetric form."""
         M = G.shape[0]
-        pos = P1 > 0
-        sq = jnp.sqrt(jnp.where(pos, P1, 0.0))
-        K = sq[:, None] * G * sq[None, :]
-        rhs = jnp.where(pos[:, None], B / jnp.where(pos, sq, 1.0)[:, None], 0.0)
         eye = jnp.eye(M, dtype=G.dtype)
-        if shared:
-            U = spd_solve(K + shifts[0] * eye, rhs)
-        else:
-            # a Python loop over the d axes: d independent one-matrix LAPACK calls, which the
-            # runtime overlaps (see aniso_cpd_jax.linalg for why never one batched call)
-            U = jnp.stack([spd_solve(K + shifts[j] * eye, rhs[:, j])
-                           for j in range(rhs.shape[1])], axis=1)
-        return sq[:, None] * U
+
+        def one(Dj, Bj, sj):  # Bj (M, k): k right sides sharing D_j and s_j
+            pos = Dj > 0
+            sq = jnp.sqrt(jnp.where(pos, Dj, 0.0))
+            K = sq[:, None] * G * sq[None, :]
+            rhs = jnp.where(pos[:, None], Bj / jnp.where(pos, sq, 1.0)[:, None], 0.0)
+            return sq[:, None] * spd_solve(K + sj * eye, rhs)
+
+        if shared:  # every axis has the same diagonal and shift: one factorisation
+            return one(D.col(0), B, shifts[0])
+        # a Python loop over the d axes: d independent one-matrix LAPACK calls, which the
+        # runtime overlaps (see aniso_cpd_jax.linalg for why never one batched call)
+        return jnp.concatenate([one(D.col(j), B[:, j:j + 1], shifts[j])
+                                for j in range(B.shape[1])], axis=1)
 
     @staticmethod
-    def _solve_low_rank(Q, lam, P1, B, shifts):
+    def _solve_low_rank(Q, lam, D, B, shifts):
         K = Q.shape[1]
         rl = jnp.sqrt(lam)
         Qs = Q * rl[None, :]  # Q L^1/2
-        C = Qs.T @ (P1[:, None] * Qs)  # L^1/2 Q^T D Q L^1/2, shared by all axes
+        C = Qs.T @ (D.P1[:, None] * Qs)  # L^1/2 Q^T D Q L^1/2, shared by all axes
+        Cl = None if D.Pl is None else Qs.T @ (D.Pl[:, None] * Qs)
         eye = jnp.eye(K, dtype=Q.dtype)
         QtB = Qs.T @ B  # (K, d)
 
-        Z = jnp.stack([spd_solve(C + shifts[j] * eye, QtB[:, j])
-                       for j in range(B.shape[1])], axis=1)  # loop over axes (see _solve_full)
-        return (B - P1[:, None] * (Qs @ Z)) / shifts[None, :]
+        cols = []
+        for j in range(B.shape[1]):  # loop over axes (see _solve_full)
+            Cj = C if Cl is None else C + D.c[j] * Cl
+            z = spd_solve(Cj + shifts[j] * eye, QtB[:, j])
+            cols.append((B[:, j] - D.col(j) * (Qs @ z)) / shifts[j])
+        return jnp.stack(cols, axis=1)
 
     # --- new points --------------------------------------------------------------------------
     def export(self, params, aux, Y, hyper):
@@ -246,46 +262,77 @@ class Nonrigid(TransformModel):
         return Z + kernel_matmul(Z, fitted.Y, fitted.beta, V)
 
 
-def _solve_factored(F, P1, B, shifts, shared=False):
-    """Columns w_j of (D F F^T + s_j I) w_j = b_j by Woodbury; D = diag(P1), never D^-1.
+class _Diag(NamedTuple):
+    """The per-axis diagonals of the M-W systems: D_j = P1 + c_j Pl (Pl: landmarks, or None)."""
 
-    w_j = (1/s_j) [b_j - D F (s_j I + F^T D F)^-1 F^T b_j]; F^T D F is shared by all shifts and
-    the r x r matrices s_j I + F^T D F are SPD with eigenvalues >= s_j (Cholesky-safe).
+    P1: jax.Array  # (M,)
+    Pl: jax.Array | None  # (M,) landmark weights P~1, or None
+    c: jax.Array  # (d,) their scale per axis (Sigma's eigenvalues)
+
+    def col(self, j):
+        return self.P1 if self.Pl is None else self.P1 + self.c[j] * self.Pl
+
+
+def _solve_factored(F, D, B, shifts, shared=False):
+    """Columns w_j of (D_j F F^T + s_j I) w_j = b_j by Woodbury; D_j = diag(P1 + c_j P~1).
+
+    w_j = (1/s_j) [b_j - D_j F (s_j I + F^T D_j F)^-1 F^T b_j]; F^T D_j F = F^T P1 F
+    + c_j F^T P~1 F is assembled from two Grams shared by all axes, and the r x r matrices
+    s_j I + F^T D_j F are SPD with eigenvalues >= s_j (Cholesky-safe).  Never forms D^-1.
     """
     r = F.shape[1]
-    C = F.T @ (P1[:, None] * F)
+    C = F.T @ (D.P1[:, None] * F)
     C = 0.5 * (C + C.T)
+    Cl = None
+    if D.Pl is not None:
+        Cl = F.T @ (D.Pl[:, None] * F)
+        Cl = 0.5 * (Cl + Cl.T)
     eye = jnp.eye(r, dtype=F.dtype)
     FtB = F.T @ B  # (r, d)
 
     if shared:  # isotropic: one factorisation for all d columns
-        Z = spd_solve(C + shifts[0] * eye, FtB)
-    else:  # a loop over the d axes (see _solve_full)
-        Z = jnp.stack([spd_solve(C + shifts[j] * eye, FtB[:, j])
-                       for j in range(B.shape[1])], axis=1)
-    return (B - P1[:, None] * (F @ Z)) / shifts[None, :]
+        Cs = C if Cl is None else C + D.c[0] * Cl
+        Z = spd_solve(Cs + shifts[0] * eye, FtB)
+        return (B - D.col(0)[:, None] * (F @ Z)) / shifts[None, :]
+    cols = []
+    for j in range(B.shape[1]):  # a loop over the d axes (see Nonrigid._solve_full)
+        Cj = C if Cl is None else C + D.c[j] * Cl
+        z = spd_solve(Cj + shifts[j] * eye, FtB[:, j])
+        cols.append((B[:, j] - D.col(j) * (F @ z)) / shifts[j])
+    return jnp.stack(cols, axis=1)
 
 
-def _solve_exact_primal(G, F, ok, P1, B, shifts, shared):
+def _solve_exact_primal(G, F, ok, D, B, shifts, shared):
     # batch_all: under vmap one branch for the whole batch (factored only if every item's factor
     # resolves its kernel), not a select that would run the O(M^3) fallback for every item
-    return jax.lax.cond(batch_all(ok), lambda: _solve_factored(F, P1, B, shifts, shared),
-                        lambda: Nonrigid._solve_full(G, P1, B, shifts, shared))
+    return jax.lax.cond(batch_all(ok), lambda: _solve_factored(F, D, B, shifts, shared),
+                        lambda: Nonrigid._solve_full(G, D, B, shifts, shared))
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(6,))
-def _solve_exact(G, F, ok, P1, B, shifts, shared):
-    """Exact solve of (diag(P1) G + s_j I) w_j = b_j (factored when F resolves G, else Cholesky)."""
-    return _solve_exact_primal(G, F, ok, P1, B, shifts, shared)
+def _solve_exact(G, F, ok, D, B, shifts, shared):
+    """Exact solve of (diag(D_j) G + s_j I) w_j = b_j (factored when F resolves G, else Cholesky)."""
+    return _solve_exact_primal(G, F, ok, D, B, shifts, shared)
 
 
 @_solve_exact.defjvp
 def _solve_exact_jvp(shared, primals, tangents):
-    G, F, ok, P1, B, shifts = primals
-    dG, _, _, dP1, dB, dshifts = tangents
-    W = _solve_exact_primal(G, F, ok, P1, B, shifts, shared)
-    # d[(D G + S) w] = 0  =>  (D G + S) dw = dB - dD G w - D dG w - dS w   (exact system)
+    G, F, ok, D, B, shifts = primals
+    dG, _, _, dD, dB, dshifts = tangents
+    W = _solve_exact_primal(G, F, ok, D, B, shifts, shared)
+    # d[(D_j G + S) w] = 0  =>  (D_j G + S) dw = dB - dD_j G w - D_j dG w - dS w  (exact system)
+    d = B.shape[1]
     GW = G @ W
-    rhs = dB - dP1[:, None] * GW - P1[:, None] * (dG @ W) - W * dshifts[None, :]
-    dW = _solve_exact_primal(G, F, ok, P1, rhs, shifts, shared)
+    dGW = dG @ W
+    Dm = jnp.stack([D.col(j) for j in range(d)], axis=1)
+    dDm = jnp.stack([_dcol(D, dD, j) for j in range(d)], axis=1)
+    rhs = dB - dDm * GW - Dm * dGW - W * dshifts[None, :]
+    dW = _solve_exact_primal(G, F, ok, D, rhs, shifts, shared)
     return W, dW
+
+
+def _dcol(D, dD, j):
+    """Tangent of D.col(j) = P1 + c_j Pl."""
+    if D.Pl is None:
+        return dD.P1
+    return dD.P1 + dD.c[j] * D.Pl + D.c[j] * dD.Pl

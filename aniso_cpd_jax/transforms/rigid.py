@@ -99,6 +99,13 @@ def cayley(K):
     return jnp.eye(K.shape[0], dtype=K.dtype) + _cayley_minus_eye(K)
 
 
+def _precision(Sigma):
+    """Omega = Sigma^-1 (through the Cholesky factor)."""
+    L = jnp.linalg.cholesky(0.5 * (Sigma + Sigma.T))
+    Li = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+    return Li.T @ Li
+
+
 def rigid_moments(X, Y, stats):
     """(mu_x, mu_y, A, Syy, Sxx) of the rigid / affine M-step, evaluated on centred data."""
     Np = stats.Np
@@ -113,9 +120,23 @@ def rigid_moments(X, Y, stats):
     return mux, muy, A, 0.5 * (Syy + Syy.T), 0.5 * (Sxx + Sxx.T)
 
 
-def _ab(R, Om, A, Syy):
-    """a = tr(R^T Omega A), b = tr(R^T Omega R Syy)."""
-    return jnp.sum(R * (Om @ A)), jnp.sum((Om @ R) * (R @ Syy))
+class _Quad(NamedTuple):
+    """The rotation subproblem's data: q(R, s) = -s a(R) + s^2 b(R) / 2 with
+    a(R) = tr(R^T At) and b(R) = sum_p tr(R^T Om_p R S_p) + c (Om_p, S_p symmetric PSD).
+
+    Without landmarks there is one pair (Omega, Syy), At = Omega A and c = 0; landmarks add a
+    second pair and a constant (see :meth:`Rigid.update`)."""
+
+    At: jax.Array  # (d, d)
+    Om: jax.Array  # (P, d, d)
+    S: jax.Array  # (P, d, d)
+    c: jax.Array  # ()
+
+
+def _ab(R, q: _Quad):
+    """a = tr(R^T At), b = sum_p tr(R^T Om_p R S_p) + c."""
+    b = sum(jnp.sum((q.Om[p] @ R) * (R @ q.S[p])) for p in range(q.Om.shape[0]))
+    return jnp.sum(R * q.At), b + q.c
 
 
 def _s_of(a, b, scale, s_fixed):
@@ -131,11 +152,12 @@ def _q_of(a, b, scale, s_fixed):
     return -s * a + 0.5 * s * s * b
 
 
-def _dq(R, dR, Om, A, Syy, scale, s_fixed):
+def _dq(R, dR, q: _Quad, scale, s_fixed):
     """q(R + dR) - q(R), evaluated from dR without cancellation (accurate for tiny steps)."""
-    a, b = _ab(R, Om, A, Syy)
-    da = jnp.sum(dR * (Om @ A))
-    db = 2.0 * jnp.sum(dR * (Om @ R @ Syy)) + jnp.sum((Om @ dR) * (dR @ Syy))
+    a, b = _ab(R, q)
+    da = jnp.sum(dR * q.At)
+    db = sum(2.0 * jnp.sum(dR * (q.Om[p] @ R @ q.S[p])) + jnp.sum((q.Om[p] @ dR) * (dR @ q.S[p]))
+             for p in range(q.Om.shape[0]))
     if not scale:
         return -s_fixed * da + 0.5 * s_fixed * s_fixed * db
     a1, b1 = a + da, b + db
@@ -145,30 +167,35 @@ def _dq(R, dR, Om, A, Syy, scale, s_fixed):
     return jnp.where(both, exact, _q_of(a1, b1, scale, s_fixed) - _q_of(a, b, scale, s_fixed))
 
 
-def _grad_hess(R, Om, A, Syy, scale, s_fixed):
+def _grad_hess(R, q: _Quad, scale, s_fixed):
     """Gradient and Hessian at w = 0 of w -> q(R J(w)), J = I + K + K^2/2, K = sum_k w_k E_k.
 
     (Those of any second-order retraction, i.e. the Riemannian gradient and Hessian of q on SO(d)
-    in the body frame.)  With Ma = R^T Omega A, Op = R^T Omega R, P = Op Syy:
+    in the body frame.)  With Ma = R^T At, Op_p = R^T Om_p R, P = sum_p Op_p S_p:
     a_k = <E_k, Ma>, a_kl = <E_k E_l + E_l E_k, Ma> / 2, b_k = 2 <E_k, P>,
-    b_kl = <E_k, Op E_l Syy> + <E_l, Op E_k Syy> + <E_k E_l + E_l E_k, P>, composed with
-    q = -s a + s^2 b / 2 (s fixed) or q = -a^2 / (2 b) (s = a / b).
+    b_kl = sum_p <E_k, Op_p E_l S_p> + <E_l, Op_p E_k S_p> + <E_k E_l + E_l E_k, P>, composed
+    with q = -s a + s^2 b / 2 (s fixed) or q = -a^2 / (2 b) (s = a / b).
     """
-    d = A.shape[0]
+    d = R.shape[0]
     E = _skew_basis(d)
     k = E.shape[0]
-    Ef = jnp.asarray(E.reshape(k, d * d), A.dtype)  # row-major vec(E_k)
+    dt = R.dtype
+    Ef = jnp.asarray(E.reshape(k, d * d), dt)  # row-major vec(E_k)
     EE = np.einsum("kij,ljm->klim", E, E)
-    EEs = jnp.asarray((EE + EE.transpose(1, 0, 2, 3)).reshape(k * k, d * d), A.dtype)
-    Ma = R.T @ Om @ A
-    Op = R.T @ Om @ R
-    P = Op @ Syy
+    EEs = jnp.asarray((EE + EE.transpose(1, 0, 2, 3)).reshape(k * k, d * d), dt)
+    Ma = R.T @ q.At
+    P = jnp.zeros((d, d), dt)
+    C = jnp.zeros((k, k), dt)
+    for p in range(q.Om.shape[0]):
+        Op = R.T @ q.Om[p] @ R
+        P = P + Op @ q.S[p]
+        # <E_k, Op E_l S>: vec(Op X S) = (Op (x) S^T) vec X (row-major vec)
+        C = C + Ef @ jnp.kron(Op, q.S[p].T) @ Ef.T
     a1 = Ef @ Ma.reshape(-1)
     a2 = 0.5 * (EEs @ Ma.reshape(-1)).reshape(k, k)
-    C = Ef @ jnp.kron(Op, Syy.T) @ Ef.T  # <E_k, Op E_l Syy>: vec(Op X Syy) = (Op (x) Syy^T) vec X
     b1 = 2.0 * (Ef @ P.reshape(-1))
     b2 = C + C.T + (EEs @ P.reshape(-1)).reshape(k, k)
-    a0, b0 = jnp.sum(Ma * jnp.eye(d, dtype=A.dtype)), jnp.trace(P)
+    a0, b0 = jnp.trace(Ma), jnp.trace(P) + q.c
     if scale:
         ok = (a0 > 0) & (b0 > 0)
         bb = jnp.where(ok, b0, 1.0)
@@ -186,18 +213,18 @@ def _grad_hess(R, Om, A, Syy, scale, s_fixed):
     return g, 0.5 * (H + H.T)
 
 
-def _newton_step(R, Om, A, Syy, scale, s_fixed):
+def _newton_step(R, q: _Quad, scale, s_fixed):
     """dR of one Riemannian Newton step from R (Cayley retraction, body frame).
 
     The step is R cay(K) - R = R (I - K/2)^-1 K with K = K(-H^-1 g) (:func:`_grad_hess`); the
     Hessian is made positive definite by taking absolute eigenvalues, and carries no derivative
     (at a stationary point the derivative of the step is -H^-1 dg whatever H's derivative is).
     """
-    d = A.shape[0]
-    g, H = _grad_hess(R, Om, A, Syy, scale, s_fixed)
+    d = R.shape[0]
+    g, H = _grad_hess(R, q, scale, s_fixed)
     h, V = jnp.linalg.eigh(lax.stop_gradient(H))
     ha = jnp.abs(h)
-    ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(A.dtype).tiny)
+    ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(R.dtype).tiny)
     K = skew(-V @ ((V.T @ g) / ha), d)
     return R @ _cayley_minus_eye(K)
 
@@ -213,39 +240,42 @@ def _cayley_minus_eye(K):
     return inv @ K
 
 
-def _solve_rotation(R0, Om, A, Syy, scale, s_fixed, n_inner):
-    d = A.shape[0]
+def _solve_rotation(R0, q: _Quad, scale, s_fixed, n_inner, starts):
+    d = R0.shape[0]
     k = d * (d - 1) // 2
-    lam_max = jnp.linalg.eigvalsh(Om)[-1]
-    eye = jnp.eye(d, dtype=A.dtype)
-    qR = lambda R: _q_of(*_ab(R, Om, A, Syy), scale, s_fixed)  # noqa: E731
+    eye = jnp.eye(d, dtype=R0.dtype)
+    lam_max = [jnp.linalg.eigvalsh(q.Om[p])[-1] for p in range(q.Om.shape[0])]
+    qR = lambda R: _q_of(*_ab(R, q), scale, s_fixed)  # noqa: E731
 
     def best(R, steps):
         """The best of R and R + dR for dR in steps (ties -> R)."""
-        dqs = jnp.stack([jnp.zeros((), A.dtype)] + [_dq(R, dR, Om, A, Syy, scale, s_fixed)
+        dqs = jnp.stack([jnp.zeros((), R0.dtype)] + [_dq(R, dR, q, scale, s_fixed)
                                                      for dR in steps])
         dqs = jnp.where(jnp.isfinite(dqs), dqs, jnp.inf)
         i = jnp.argmin(dqs)
         dR = jnp.stack([jnp.zeros_like(R)] + list(steps))[i]
         return R + dR, dqs[i]
 
-    R, _ = best(R0, [procrustes(A) - R0, procrustes(Om @ A) - R0])
-    q = qR(R)
-    trace = jnp.zeros((n_inner + 1,), A.dtype) + q
+    R, _ = best(R0, [Rs - R0 for Rs in starts])
+    qv = qR(R)
+    trace = jnp.zeros((n_inner + 1,), R0.dtype) + qv
     if k == 0:
         return R, trace
 
     def body(i, carry):
-        R, q, trace = carry
-        s = _s_of(*_ab(R, Om, A, Syy), scale, s_fixed)
-        # majorise-minimise step
-        R_mm = procrustes(s * (Om @ A) + s * s * ((lam_max * eye - Om) @ R @ Syy))
-        dR_nt = _newton_step(R, Om, A, Syy, scale, s_fixed)
+        R, qv, trace = carry
+        s = _s_of(*_ab(R, q), scale, s_fixed)
+        # majorise-minimise step: tr(R^T Om R S) <= lam_max tr(S) - tr(R^T L R S) (L = lam_max
+        # I - Om >= 0) and the concave part is majorised by its tangent at the current R
+        lin = s * q.At + s * s * sum((lam_max[p] * eye - q.Om[p]) @ R @ q.S[p]
+                                     for p in range(q.Om.shape[0]))
+        R_mm = procrustes(lin)
+        dR_nt = _newton_step(R, q, scale, s_fixed)
         R, dq = best(R, [R_mm - R, dR_nt])
-        q = q + dq
-        return R, q, trace.at[i + 1].set(q)
+        qv = qv + dq
+        return R, qv, trace.at[i + 1].set(qv)
 
-    R, q, trace = lax.fori_loop(0, n_inner, body, (R, q, trace))
+    R, qv, trace = lax.fori_loop(0, n_inner, body, (R, qv, trace))
     # re-project onto SO(d) (removes the rounding drift of R + dR)
     return procrustes(R), trace
 
@@ -264,26 +294,34 @@ def rigid_rotation_step(R0, Om, A, Syy, *, scale: bool, s_fixed, n_inner: int = 
     the implicit-function derivative of the argmin, dR = R K(-H^-1 dg); R0 gets no derivative.
     """
     Om = 0.5 * (Om + Om.T)
-    s_fixed = jnp.asarray(s_fixed, A.dtype)
-    R, trace = _rotation(R0, Om, A, Syy, s_fixed, scale, n_inner)
-    return R, _s_of(*_ab(R, Om, A, Syy), scale, s_fixed), trace
+    q = _Quad(At=Om @ A, Om=Om[None], S=Syy[None], c=jnp.zeros((), A.dtype))
+    return _rotation_step(R0, q, [procrustes(A), procrustes(Om @ A)], scale=scale,
+                          s_fixed=s_fixed, n_inner=n_inner)
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(5, 6))
-def _rotation(R0, Om, A, Syy, s_fixed, scale, n_inner):
-    return _solve_rotation(R0, Om, A, Syy, scale, s_fixed, n_inner)
+def _rotation_step(R0, q: _Quad, starts, *, scale: bool, s_fixed, n_inner: int):
+    """:func:`rigid_rotation_step` for a general :class:`_Quad` (``starts``: candidate starting
+    rotations besides R0)."""
+    s_fixed = jnp.asarray(s_fixed, R0.dtype)
+    R, trace = _rotation(R0, q, jnp.stack(starts), s_fixed, scale, n_inner)
+    return R, _s_of(*_ab(R, q), scale, s_fixed), trace
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(4, 5))
+def _rotation(R0, q, starts, s_fixed, scale, n_inner):
+    return _solve_rotation(R0, q, scale, s_fixed, n_inner, list(starts))
 
 
 @_rotation.defjvp
 def _rotation_jvp(scale, n_inner, primals, tangents):
     """Tangent of the argmin: that of one Newton step from the solution (IFT, see above)."""
-    R0, Om, A, Syy, s_fixed = primals
-    _, dOm, dA, dSyy, ds = tangents
-    R, trace = _rotation(R0, Om, A, Syy, s_fixed, scale, n_inner)
-    if A.shape[0] == 1:
+    R0, q, starts, s_fixed = primals
+    _, dq, _, ds = tangents
+    R, trace = _rotation(R0, q, starts, s_fixed, scale, n_inner)
+    if R0.shape[0] == 1:
         return (R, trace), (jnp.zeros_like(R), jnp.zeros_like(trace))
-    step = lambda Om, A, Syy, s: _newton_step(R, Om, A, Syy, scale, s)  # noqa: E731
-    _, dR = jax.jvp(step, (Om, A, Syy, s_fixed), (dOm, dA, dSyy, ds))
+    step = lambda q, s: _newton_step(R, q, scale, s)  # noqa: E731
+    _, dR = jax.jvp(step, (q, s_fixed), (dq, ds))
     return (R, trace), (dR, jnp.zeros_like(trace))
 
 
@@ -312,6 +350,10 @@ class Rigid(TransformModel):
 
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
         mux, muy, A, Syy, _ = rigid_moments(X, Y, stats)
+        lm = hyper.get("lm")
+        if lm is not None:
+            return self._update_landmarks(params, aux, Y, stats.Np, Sigma, noise, lm, mux, muy,
+                                          A, Syy)
         if noise.shared_shift:  # Sigma = sigma^2 I: CPD's closed form
             R = procrustes(A)
             if self.scale:
@@ -320,13 +362,54 @@ class Rigid(TransformModel):
             else:
                 s = aux["s_fixed"] + jnp.zeros_like(params.s)
         else:
-            L = jnp.linalg.cholesky(0.5 * (Sigma + Sigma.T))
-            Li = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
-            Om = Li.T @ Li
-            R, s, _ = rigid_rotation_step(params.R, Om, A, Syy, scale=self.scale,
+            R, s, _ = rigid_rotation_step(params.R, _precision(Sigma), A, Syy, scale=self.scale,
                                           s_fixed=aux["s_fixed"], n_inner=self.n_inner)
         t = mux - s * (R @ muy)
         return RigidParams(R=R, s=s, t=t)
+
+    def _update_landmarks(self, params, aux, Y, Np, Sigma, noise, lm, mux, muy, A, Syy):
+        """The M-step with landmarks: minimise, over (R, s, t),
+
+            1/2 sum_mn p_mn |x_n - s R y_m - t|^2_Omega + 1/2 sum_k w_k |x_k - s R y_k - t|^2.
+
+        In coordinates centred on the data means, t' = t - mu_x + s R mu_y enters through
+        1/2 Np t'^T Omega t' + W/2 |e - t'|^2 (W = sum_k w_k, e = xb - s R yb, the landmarks'
+        weighted means), minimised by t' = W H^-1 e with H = Np Omega + W I, leaving
+        1/2 e^T Mm e, Mm = W H^-1 Np Omega.  What remains is q(R, s) = -s tr(R^T At) + s^2 b(R)/2
+        with At = Omega A + A_L + Mm xb yb^T and b(R) = tr(R^T Omega R Syy) + tr(R^T Mm R yb yb^T)
+        + tr(S_L) (A_L, S_L: the landmarks' centred moments): the rotation solver's problem
+        with a second quadratic pair and a constant.  Isotropic Omega: b does not depend on R and
+        R is the Procrustes solution of At, s = tr(R^T At) / b -- weighted Procrustes on the
+        data plus the landmarks.
+        """
+        d = Y.shape[1]
+        eye = jnp.eye(d, dtype=Y.dtype)
+        Om = _precision(Sigma)
+        w = lm.w
+        Wt = jnp.sum(w)
+        Ws = jnp.where(Wt > 0, Wt, 1.0)
+        xL = lm.x - mux
+        yL = Y[lm.idx] - muy
+        xb = (w @ xL) / Ws
+        yb = (w @ yL) / Ws
+        xc, yc = xL - xb, yL - yb
+        AL = (w[:, None] * xc).T @ yc
+        SL = (w[:, None] * yc).T @ yc
+        H = Np * Om + Wt * eye
+        Mm = Wt * jnp.linalg.solve(H, Np * Om)
+        Mm = 0.5 * (Mm + Mm.T)
+        q = _Quad(At=Om @ A + AL + Mm @ jnp.outer(xb, yb), Om=jnp.stack([Om, Mm]),
+                  S=jnp.stack([Syy, jnp.outer(yb, yb)]), c=jnp.trace(SL))
+        if noise.shared_shift:
+            R = procrustes(q.At)
+            a, b = _ab(R, q)
+            s = _s_of(a, b, self.scale, aux["s_fixed"])
+        else:
+            R, s, _ = _rotation_step(params.R, q, [procrustes(q.At), procrustes(A)],
+                                     scale=self.scale, s_fixed=aux["s_fixed"],
+                                     n_inner=self.n_inner)
+        tp = Wt * jnp.linalg.solve(H, xb - s * (R @ yb))
+        return RigidParams(R=R, s=s, t=mux - s * (R @ muy) + tp)
 
     def export(self, params, aux, Y, hyper):
         return params
