@@ -1,0 +1,429 @@
+"""Large clouds side by side: aniso_cpd_jax (rank K, downsample) against BCPD / BCPD++ in one run.
+
+    python benchmarks/large.py                          # M = N in {20 000, 100 000}
+    python benchmarks/large.py --quick                  # M = N in {3000, 10 000}, a fast check
+    python benchmarks/large.py --sizes 20000 --bcpd /path/to/bcpd --out benchmarks/results/large.md
+
+Data (``aniso_cpd_jax.datasets.synthetic_case``, the same as ``bench_transform.py``): the 3-D
+"blob" surface with M points, its smooth deformation (the noise-free truth) and an observation
+with rotated anisotropic noise (std 0.005, 0.005, 0.03 of the RMS radius), one-to-one and
+shuffled; float64.  Every method fits the same non-rigid model settings, beta = lambda = 2,
+at most 50 iterations, tolerance 1e-5 (this library's default and ``-c1e-5`` for BCPD).
+
+Methods (each in its own subprocess, so the peak RSS is the method's own: the child's VmHWM from
+/proc, see ``vm_hwm``):
+
+* ours, anisotropic / isotropic, ``low_rank=100`` on all points (only up to ``--full-max``
+  points, 20 000 by default: beyond that it is E-step bound and takes many minutes);
+* ours, anisotropic / isotropic, ``register(X, Y, downsample=5000, low_rank=100)``: a fit on
+  5000 random points of each set, then ``moved`` for every model point through the fitted field;
+* BCPD ``-A`` (Nystrom + KD-tree) and BCPD++ (``-A -DB,5000,0.08``: voxel downsampling to 5000
+  points and interpolation) from ``--bcpd`` or ``$BCPD`` (build it with
+  ``../shared/peers/build-bcpd.sh DIR``); skipped with a message when absent.  Its default
+  transformation model (similarity + nonrigid) is used, as the peers README's command line;
+* rustcpd (rank 300, pivoted Cholesky) where importable, up to ``--full-max`` points.  pycpd is
+  not run: it forms the M x N posterior and solves with the dense M x M kernel (20 000^3 flops
+  per iteration), far beyond the 10-minute cap at 20 000 points.
+
+Columns: wall s = seconds of the call.  For this library it is the warm (second) call when the
+first call took less than ``--warm-below`` seconds, otherwise the first call (compilation
+included) -- ``cold s`` is always the first call.  For BCPD it is the wall time of the whole
+process (text input and output included).  s/iter = wall s / the EM iterations run (this
+library's default runs two starts, "cold" and "isotropic", and the count is their sum; BCPD's
+is its VB loops, on the downsampled sets for BCPD++).  RSS = the method's peak resident set.
+RMSE = the moved model's point RMSE to the noise-free truth (one-to-one).  surface = mean
+distance from the moved points to the true surface, measured against a 2 000 000-point sample
+of the same deformed surface (its floor, the truth's own points, is printed).  ratio = wall s
+over BCPD's (``-A`` for the full-resolution rows, BCPD++ for the downsampled ones, at the same
+size); < 1 means faster than BCPD.
+
+Other processes share the machine's cores: the load average is recorded; compare ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+BETA, LAM, MAX_ITER, TOL = 2.0, 2.0, 50, 1e-5
+STDS = (0.005, 0.005, 0.03)
+DS = 5000  # points kept by the downsampled modes (ours and BCPD++)
+
+
+# ----------------------------------------------------------------------------------------------
+# data: the case and a dense sample of the same deformed surface
+# ----------------------------------------------------------------------------------------------
+
+def make_case(n: int):
+    from aniso_cpd_jax import datasets
+
+    return datasets.synthetic_case(n, stds=STDS, seed=0)
+
+
+def dense_truth(n: int, n_dense: int = 2_000_000):
+    """n_dense points of the deformed surface of ``synthetic_case(n, seed=0)``.
+
+    Re-derives the case's normalisation (from the n-point model) and its deformation field (the
+    same bump centres and weights as ``datasets.smooth_deformation``) and applies them to a
+    denser sampling of the same blob surface (``blob`` is a fixed map of the sphere's directions).
+    """
+    import numpy as np
+
+    from aniso_cpd_jax import datasets
+
+    Y0 = datasets.blob(n, 0)
+    mean = Y0.mean(0)
+    Yn = Y0 - mean
+    scale = np.sqrt(np.mean(np.sum(Yn**2, 1)))
+    Yn = Yn / scale
+    # datasets.smooth_deformation(Yn, amplitude=0.06, seed=1), its field kept
+    rng = np.random.default_rng(1)
+    s = np.sqrt(np.mean(np.sum((Yn - Yn.mean(0)) ** 2, 1)))
+    C = Yn[rng.choice(len(Yn), size=min(8, len(Yn)), replace=False)]
+    V = rng.standard_normal((len(C), 3)) * 0.06 * s
+    w = 0.8 * s
+
+    def field(P):
+        K = np.exp(-np.sum((P[:, None, :] - C[None]) ** 2, -1) / (2 * w * w))
+        return P + K @ V
+
+    D = (datasets.blob(n_dense, 0) - mean) / scale
+    out = np.empty_like(D)
+    for i in range(0, len(D), 200_000):
+        out[i:i + 200_000] = field(D[i:i + 200_000])
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# workers (each in its own process)
+# ----------------------------------------------------------------------------------------------
+
+def worker_ours(a):
+    import jax
+    import numpy as np
+
+    jax.config.update("jax_enable_x64", True)
+    import aniso_cpd_jax as acpd
+
+    d = np.load(a.data)
+    X, Y = d["X"], d["Y"]
+    kw = dict(noise=a.noise, beta=BETA, lam=LAM, max_iter=MAX_ITER, tol=TOL, low_rank=100)
+    if a.downsample:
+        kw["downsample"] = a.downsample
+
+    def call():
+        r = acpd.register(X, Y, **kw)
+        return jax.block_until_ready(r)
+
+    t = time.perf_counter()
+    r = call()
+    cold = time.perf_counter() - t
+    warm = None
+    if cold < a.warm_below:
+        t = time.perf_counter()
+        r = call()
+        warm = time.perf_counter() - t
+    np.save(a.moved, np.asarray(r.moved, np.float64))
+    return dict(cold=cold, warm=warm, iters=int(np.sum(np.asarray(r.start_iters))),
+                iters_detail=[int(i) for i in np.asarray(r.start_iters)],
+                fallback=bool(r.isotropic_fallback))
+
+
+def worker_rustcpd(a):
+    import numpy as np
+    import rustcpd
+
+    d = np.load(a.data)
+    t = time.perf_counter()
+    r = rustcpd.register_deformable(d["X"], d["Y"], alpha=LAM, beta=BETA, low_rank=300,
+                                    low_rank_method="pivoted_cholesky", max_iterations=MAX_ITER,
+                                    tolerance=TOL, outlier_weight=0.0, normalize=False)
+    cold = time.perf_counter() - t
+    np.save(a.moved, np.asarray(r.points, np.float64))
+    it = getattr(r, "iterations", None)
+    return dict(cold=cold, warm=None, iters=None if it is None else int(it))
+
+
+# ----------------------------------------------------------------------------------------------
+# the driver
+# ----------------------------------------------------------------------------------------------
+
+def vm_hwm(pid="self"):
+    """Peak resident set (GiB) of a process from /proc/PID/status (VmHWM), or None.
+
+    Not ``ru_maxrss``: Linux carries the pre-exec high-water mark (that of the forking parent,
+    this driver with its 2-million-point KD-tree) over into the child's ``ru_maxrss``.  VmHWM
+    belongs to the process's own (post-exec) address space.
+    """
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for ln in fh:
+                if ln.startswith("VmHWM:"):
+                    return int(ln.split()[1]) / 2**20
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def run_child(cmd, timeout, cwd=None):
+    """Run cmd; return (rc, wall seconds, peak RSS in GiB of that child, stdout+stderr tail).
+
+    The peak RSS is the child's VmHWM, polled every 20 ms while it runs (the last value read
+    before it exits; the Python workers also report their own at the end, which is used instead).
+    """
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    killed = False
+    hwm = 0.0
+    import threading
+
+    buf = []
+    th = threading.Thread(target=lambda: buf.append(p.stdout.read()), daemon=True)
+    th.start()
+    while True:
+        pid, status, _ru = os.wait4(p.pid, os.WNOHANG)
+        if pid:
+            break
+        hwm = max(hwm, vm_hwm(p.pid) or 0.0)
+        if time.perf_counter() - t0 > timeout and not killed:
+            p.kill()
+            killed = True
+        time.sleep(0.02)
+    wall = time.perf_counter() - t0
+    p.returncode = os.waitstatus_to_exitcode(status)
+    th.join(5)
+    out = b"".join(buf).decode(errors="replace")
+    rc = 124 if killed else p.returncode
+    return rc, wall, hwm, out[-2000:]
+
+
+def find_bcpd(arg):
+    for c in (arg, os.environ.get("BCPD"), shutil.which("bcpd")):
+        if c and Path(c).is_file() and os.access(c, os.X_OK):
+            return c
+    return None
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="20000,100000", help="comma-separated M = N")
+    ap.add_argument("--quick", action="store_true", help="sizes 3000,10000 (a fast check)")
+    ap.add_argument("--bcpd", default=None, help="BCPD binary (default: $BCPD, then PATH)")
+    ap.add_argument("--full-max", type=int, default=20000,
+                    help="largest size for the full-resolution rank-100 runs (and rustcpd)")
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per method (killed after)")
+    ap.add_argument("--warm-below", type=float, default=150.0,
+                    help="repeat our call (warm timing) when its first call took less than this")
+    ap.add_argument("--methods", default="", help="comma-separated subset of the method keys")
+    ap.add_argument("--out", default=None, help="markdown file to write (default: print only)")
+    # worker mode
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--data", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--moved", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--json", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--noise", default="anisotropic", help=argparse.SUPPRESS)
+    ap.add_argument("--downsample", type=int, default=0, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+
+    if a.worker:
+        fn = {"ours": worker_ours, "rustcpd": worker_rustcpd}[a.worker]
+        res = fn(a)
+        res["rss"] = vm_hwm()
+        Path(a.json).write_text(json.dumps(res))
+        return
+
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    sizes = [3000, 10000] if a.quick else [int(s) for s in a.sizes.split(",") if s]
+    full_max = min(a.full_max, 3000) if a.quick else a.full_max
+    ds = 1000 if a.quick else DS
+    bcpd = find_bcpd(a.bcpd)
+    only = {m for m in a.methods.split(",") if m}
+    notes = []
+    if bcpd is None:
+        notes.append("BCPD skipped: no binary (pass --bcpd PATH or set $BCPD; build with "
+                     "../shared/peers/build-bcpd.sh DIR)")
+        print(notes[-1], flush=True)
+    try:
+        import importlib.util
+
+        have_rust = importlib.util.find_spec("rustcpd") is not None
+    except Exception:  # noqa: BLE001
+        have_rust = False
+    if not have_rust:
+        notes.append("rustcpd skipped: not installed (pip install -e .[bench])")
+        print(notes[-1], flush=True)
+    notes.append("pycpd skipped: dense M x N posterior and M x M solve, far over 10 minutes at "
+                 "20 000 points")
+
+    rows = []
+    tmp = Path(tempfile.mkdtemp(prefix="acpd_large_"))
+    me = [sys.executable, str(Path(__file__).resolve())]
+    try:
+        for n in sizes:
+            case = make_case(n)
+            truth = cKDTree(dense_truth(n))
+            surf = lambda P: float(np.mean(truth.query(P, workers=1)[0]))  # noqa: E731
+            rmse = lambda P: float(np.sqrt(np.mean(np.sum((P - case.X_clean) ** 2, 1))))  # noqa: E731
+            base = dict(n=n, method="unregistered", rmse=rmse(case.Y), surface=surf(case.Y))
+            floor = surf(case.X_clean)
+            print(f"M = N = {n}: unregistered RMSE {base['rmse']:.4f}, surface {base['surface']:.4f};"
+                  f" surface floor (the truth's own points) {floor:.5f}", flush=True)
+            rows.append(dict(base, floor=floor))
+            data = tmp / f"case{n}.npz"
+            np.savez(data, X=case.X, Y=case.Y)
+            np.savetxt(tmp / f"X{n}.txt", case.X)
+            np.savetxt(tmp / f"Y{n}.txt", case.Y)
+
+            jobs = []  # (key, label, kind, extra)
+            for noise, tag in (("anisotropic", "aniso"), ("isotropic", "iso")):
+                if n <= full_max:
+                    jobs.append((f"ours-{tag}-k100", f"ours, {tag}, `low_rank=100`", "ours",
+                                 dict(noise=noise, downsample=0)))
+                jobs.append((f"ours-{tag}-ds", f"ours, {tag}, `downsample={ds}, low_rank=100`",
+                             "ours", dict(noise=noise, downsample=ds)))
+            if bcpd:
+                jobs.append(("bcpd-A", "BCPD `-A`", "bcpd", ["-A"]))
+                jobs.append(("bcpd++", f"BCPD++ `-A -DB,{ds},0.08`", "bcpd",
+                             ["-A", f"-DB,{ds},0.08"]))
+            if have_rust and n <= full_max:
+                jobs.append(("rustcpd", "rustcpd, rank 300, pivoted Cholesky", "rustcpd", {}))
+
+            for key, label, kind, extra in jobs:
+                if only and key not in only:
+                    continue
+                moved = tmp / f"{key}-{n}.npy"
+                js = tmp / f"{key}-{n}.json"
+                row = dict(n=n, key=key, method=label)
+                if kind in ("ours", "rustcpd"):
+                    cmd = me + ["--worker", kind, "--data", str(data), "--moved", str(moved),
+                                "--json", str(js), "--warm-below", str(a.warm_below)]
+                    if kind == "ours":
+                        cmd += ["--noise", extra["noise"], "--downsample", str(extra["downsample"])]
+                    rc, wall, rss, tail = run_child(cmd, a.timeout)
+                    if rc == 0:
+                        info = json.loads(js.read_text())
+                        row.update(cold=info["cold"], wall=info["warm"] or info["cold"],
+                                   warm=info["warm"] is not None, iters=info["iters"],
+                                   iters_detail=info.get("iters_detail"),
+                                   fallback=info.get("fallback"))
+                        rss = info["rss"] or rss
+                        P = np.load(moved)
+                else:
+                    od = tmp / f"{key}-{n}"
+                    od.mkdir(exist_ok=True)
+                    cmd = [bcpd, "-x", str(tmp / f"X{n}.txt"), "-y", str(tmp / f"Y{n}.txt"),
+                           f"-l{LAM:g}", f"-b{BETA:g}", f"-n{MAX_ITER}", f"-c{TOL:g}", *extra,
+                           "-syt", "-q", "-o", str(od) + "/"]
+                    rc, wall, rss, tail = run_child(cmd, a.timeout)
+                    if rc == 0:
+                        info = dict(ln.split("\t")[:2] for ln in
+                                    (od / "info.txt").read_text().splitlines() if "\t" in ln)
+                        row.update(cold=wall, wall=wall, warm=False, iters=int(info["loops"]))
+                        P = np.loadtxt(od / "y.txt")
+                row.update(rss=rss, rc=rc)
+                if rc == 0:
+                    row.update(rmse=rmse(P), surface=surf(P))
+                    row["s_iter"] = row["wall"] / row["iters"] if row.get("iters") else None
+                else:
+                    row["error"] = "killed after the time limit" if rc == 124 else tail[-300:]
+                rows.append(row)
+                print(fmt_row(row), flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    # ratios to BCPD at the same size
+    for r in rows:
+        if "wall" not in r or r.get("key", "").startswith("bcpd"):
+            continue
+        ref_key = "bcpd++" if r["key"].endswith("-ds") else "bcpd-A"
+        ref = next((q for q in rows if q["n"] == r["n"] and q.get("key") == ref_key
+                    and "wall" in q), None)
+        if ref:
+            r["ratio"] = r["wall"] / ref["wall"]
+            r["ratio_ref"] = ref_key
+    table = render(rows, notes, sizes)
+    print()
+    print(table)
+    if a.out:
+        cmdline = "python benchmarks/large.py " + " ".join(sys.argv[1:])
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(header(cmdline) + table + "\n")
+        print(f"written: {a.out}")
+
+
+def fmt_row(r):
+    if "wall" not in r:
+        return f"{r['n']:>7} {r['method']:<45} FAILED rc={r.get('rc')} {r.get('error', '')[:200]}"
+    si = f"{r['s_iter']:.3f}" if r.get("s_iter") else "-"
+    return (f"{r['n']:>7} {r['method']:<45} wall {r['wall']:8.2f} s (cold {r['cold']:.2f}) "
+            f"iters {r.get('iters')} s/iter {si} RSS {r['rss']:.2f} GiB RMSE {r['rmse']:.4f} "
+            f"surface {r['surface']:.4f}")
+
+
+def render(rows, notes, sizes):
+    out = ["| M = N | method | wall s | cold s | iterations | s / iteration | peak RSS GiB | "
+           "RMSE | surface | time ratio to BCPD |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["method"] == "unregistered":
+            out.append(f"| {r['n']:,} | unregistered (surface floor {r['floor']:.4f}) | | | | | | "
+                       f"{r['rmse']:.4f} | {r['surface']:.4f} | |".replace(",", " "))
+            continue
+        if "wall" not in r:
+            out.append(f"| {r['n']:,} | {r['method']} | {r.get('error', 'failed')} | | | | "
+                       f"{r['rss']:.2f} | | | |".replace(",", " ", 1))
+            continue
+        it = r.get("iters")
+        if r.get("iters_detail") and len(r["iters_detail"]) > 1:
+            it = f"{it} ({' + '.join(map(str, r['iters_detail']))})"
+        wall = f"{r['wall']:.2f}" + ("" if r.get("warm") or r["key"].startswith(("bcpd", "rust"))
+                                     else " (cold)")
+        si = f"{r['s_iter']:.3f}" if r.get("s_iter") else "—"
+        ratio = (f"{r['ratio']:.2f}× {'BCPD++' if r['ratio_ref'] == 'bcpd++' else '`-A`'}"
+                 if "ratio" in r else "")
+        cold = f"{r['cold']:.2f}" if not r["key"].startswith("bcpd") else "—"
+        out.append(f"| {r['n']:,} | {r['method']} | {wall} | {cold} | {it} | {si} | "
+                   f"{r['rss']:.2f} | {r['rmse']:.4f} | {r['surface']:.4f} | {ratio} |"
+                   .replace(",", " ", 1))
+    out.append("")
+    out += [f"- {s}" for s in notes]
+    return "\n".join(out)
+
+
+def header(cmdline):
+    try:
+        mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError):
+        mem = float("nan")
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for ln in open("/proc/cpuinfo"):
+            if ln.startswith("model name"):
+                cpu = ln.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (f"# Large clouds: aniso_cpd_jax vs BCPD\n\n"
+            f"Written by `benchmarks/large.py` (see its docstring for the setup and columns).\n\n"
+            f"```\n{cmdline}\n```\n\n"
+            f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC; {cpu}, {os.cpu_count()} cores, {mem:.0f} GiB; "
+            f"load average at the end {os.getloadavg()[0]:.1f}; Python {platform.python_version()}; "
+            f"jax {jax.__version__}; float64\n\n")
+
+
+if __name__ == "__main__":
+    main()
