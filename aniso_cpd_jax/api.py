@@ -21,7 +21,9 @@ from .transforms import make_transform
 __all__ = ["register", "RegistrationResult", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
            "STARTS_STRATEGIES", "SELECTIONS"]
 
-TRANSFORMS = ("nonrigid", "rigid", "affine")
+TRANSFORMS = ("nonrigid", "rigid", "affine", "rigid+nonrigid")
+#: transforms with a Gaussian-kernel displacement field (low_rank applies, the kernel costs M^2)
+KERNEL_TRANSFORMS = ("nonrigid", "rigid+nonrigid")
 NOISES = tuple(NOISE_MODELS)
 ORDERS = ("cpd", "paper")
 #: start names of ``register(starts=...)``: "cold" = the noise model from the first iteration;
@@ -70,7 +72,10 @@ class RegistrationResult(eqx.Module):
       Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
       params: the transform's own parameters (normalised frame), e.g. ``params.W`` for nonrigid.
       R, s, t: (rigid) rotation (det +1), scale and translation in the original frames:
-        ``moved = s * Y @ R.T + t``.  B, t: (affine) ``moved = Y @ B.T + t``.
+        ``moved = s * Y @ R.T + t``.  B, t: (affine) ``moved = Y @ B.T + t``.  (rigid+nonrigid)
+        R, s, t and V: ``moved = s * (Y + v(Y)) @ R.T + t``.
+      V: (nonrigid, rigid+nonrigid) the displacement's kernel coefficients in Y's units,
+        v(y) = sum_m exp(-|y - y_m|^2 / (2 (beta y_scale)^2)) V_m.
     """
 
     moved: Float[Array, "M d"]
@@ -123,18 +128,23 @@ class RegistrationResult(eqx.Module):
 
     @property
     def R(self) -> Float[Array, "d d"]:
-        """Rigid: rotation matrix (det +1), T(y) = s R y + t."""
+        """Rigid: rotation matrix (det +1), T(y) = s R y + t (rigid+nonrigid: s R (y + v(y)) + t)."""
         return self._parameter("R")
 
     @property
     def s(self) -> Array:
-        """Rigid: scale factor in the original frames (1 with ``scale=False``)."""
+        """Rigid, rigid+nonrigid: scale factor in the original frames (1 with ``scale=False``)."""
         return self._parameter("s")
 
     @property
     def t(self) -> Float[Array, " d"]:
         """Rigid / affine: translation in X's frame."""
         return self._parameter("t")
+
+    @property
+    def V(self) -> Float[Array, "M d"]:
+        """Non-rigid: the displacement's kernel coefficients in Y's units (see the class doc)."""
+        return self._parameter("V")
 
     @property
     def B(self) -> Float[Array, "d d"]:
@@ -247,8 +257,8 @@ def _check_options(transform, noise, max_iter, low_rank, order, block):
     if low_rank is not None:
         if isinstance(low_rank, bool) or not isinstance(low_rank, numbers.Integral) or low_rank < 1:
             raise ValueError(f"low_rank: must be None or a positive integer, got {low_rank!r}")
-        if transform != "nonrigid":
-            raise ValueError("low_rank: only applies to transform='nonrigid'")
+        if transform not in KERNEL_TRANSFORMS:
+            raise ValueError(f"low_rank: only applies to transform in {KERNEL_TRANSFORMS}")
     if block is not None and (isinstance(block, bool) or not isinstance(block, numbers.Integral)
                               or block < 1):
         raise ValueError(f"block: must be None or a positive integer, got {block!r}")
@@ -257,6 +267,8 @@ def _check_options(transform, noise, max_iter, low_rank, order, block):
 def default_starts(transform: str, noise: str) -> tuple:
     """The starts ``register`` runs when ``starts=None``.
 
+    rigid+nonrigid: both starts, whatever the noise model (its warm-up also holds the
+    deformation at zero, so the starts differ even under isotropic noise).
     Isotropic noise: one start (every schedule is the same run).  Non-rigid with a
     non-isotropic model: both starts, the lower final objective wins (on real faces the cold
     start falls into a far worse optimum on some shapes, the isotropic warm-up on others).  Rigid
@@ -265,6 +277,11 @@ def default_starts(transform: str, noise: str) -> tuple:
     (rigid: 21/24 rotations found either way; affine: mean RMSE 0.1892 vs 0.1896) at twice the
     cost.
     """
+    if transform == "rigid+nonrigid":
+        # the "isotropic" start runs the similarity alone (rigid CPD) first, then the joint
+        # model; the cold start fits both from the first iteration.  Measured
+        # (benchmarks/large_rotations.py): each wins cases the other loses
+        return ("cold", "isotropic")
     if noise == "isotropic":
         return ("cold",)
     if transform in ("rigid", "affine"):
@@ -300,7 +317,7 @@ def exact_kernel_bytes(M: int, itemsize: int) -> int:
 
 
 def _check_memory(transform, low_rank, M, dtype):
-    if transform != "nonrigid" or low_rank is not None:
+    if transform not in KERNEL_TRANSFORMS or low_rank is not None:
         return
     need = exact_kernel_bytes(M, jnp.dtype(dtype).itemsize)
     budget = memory_budget()
@@ -315,8 +332,8 @@ def _check_memory(transform, low_rank, M, dtype):
 def _scale_option(transform, scale):
     if not isinstance(scale, (bool, np.bool_)):
         raise ValueError(f"scale: must be True or False, got {scale!r}")
-    if not scale and transform != "rigid":
-        raise ValueError("scale: scale=False only applies to transform='rigid'")
+    if not scale and transform not in ("rigid", "rigid+nonrigid"):
+        raise ValueError("scale: scale=False only applies to transform='rigid' or 'rigid+nonrigid'")
     return bool(scale)
 
 
@@ -350,10 +367,14 @@ def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strate
         if "isotropic" in names and iso_iters == 0:
             raise ValueError("iso_iters: 0 leaves the 'isotropic' start no warm-up; "
                              "drop it from starts or give iso_iters > 0")
-    if noise == "isotropic":
+    # a staged transform's warm-up also restricts the transform (rigid+nonrigid: the similarity
+    # first), so its starts differ even under isotropic noise
+    staged = transform == "rigid+nonrigid"
+    if noise == "isotropic" and not staged:
         names = names[:1]  # every schedule is the same run under isotropic noise
     cap = max(1, max_iter // 2) if iso_iters in (None, 0) else int(iso_iters)
-    limits = tuple(0 if (n == "cold" or noise == "isotropic") else cap for n in names)
+    limits = tuple(0 if (n == "cold" or (noise == "isotropic" and not staged)) else cap
+                   for n in names)
     if starts_strategy not in STARTS_STRATEGIES:
         raise ValueError(f"starts_strategy: must be one of {STARTS_STRATEGIES}, "
                          f"got {starts_strategy!r}")
@@ -387,6 +408,14 @@ def _normalize_frame(X, Y, x_weights, y_weights, normalize: bool) -> Frame:
     xm, xs = stats(X, x_weights)
     ym, ys = stats(Y, y_weights)
     return Frame(x_mean=xm, x_scale=xs, y_mean=ym, y_scale=ys)
+
+
+def _rms(A, wts):
+    """Weighted RMS distance of the points from their weighted mean."""
+    n = jnp.sum(wts)
+    Ac = A - jnp.sum(A * wts[:, None], axis=0) / n
+    r = jnp.sqrt(jnp.sum(wts * jnp.sum(Ac * Ac, axis=1)) / n)
+    return jnp.where(r > 0, r, 1.0)
 
 
 def subsample_indices(key, weights, K: int, keep=None):
@@ -437,6 +466,8 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
     if max(limits) > 0:  # an isotropic start: the warm-up machinery, capped per start
         nmodel = WarmUp(main=nmodel, warm_iters=max(limits))
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
+             # RMS radius of X over Y's (normalised frame): rigid+nonrigid's scale
+             "rms_ratio": _rms(Xn, x_weights) / _rms(Yn, y_weights),
              "scale_ratio": frame.y_scale / frame.x_scale,  # s of a scale-free rigid motion
              "x_scale": frame.x_scale}  # for the progress hook's noise std in X's frame
     if lm is not None:
@@ -515,7 +546,9 @@ def register(
       X: (N, d) fixed / observed points.
       Y: (M, d) moving / model points (the GMM centroids).
       transform: ``"nonrigid"`` (Gaussian-kernel displacement field T = Y + G W), ``"rigid"``
-        (T = s R Y + t, R a rotation) or ``"affine"`` (T = B Y + t).
+        (T = s R Y + t, R a rotation), ``"affine"`` (T = B Y + t) or ``"rigid+nonrigid"``
+        (T = s R (Y + G W) + t: a similarity and a deformation in the model's frame, fitted
+        jointly; for large rotations, where plain non-rigid CPD fails).
       noise: ``"isotropic"`` (CPD's sigma^2 I), ``"diagonal"`` or ``"anisotropic"`` (full Sigma,
         Min et al. 2019).
       beta: width of the Gaussian kernel (normalised frame when ``normalize``).
@@ -534,7 +567,7 @@ def register(
         ``"implicit"`` (default; implicit function theorem at the EM fixed point, matrix-free
         GMRES adjoint) or ``"unrolled"`` (``lax.scan`` over ``max_iter`` iterations: the gradient
         of exactly the iterations run).  See :mod:`aniso_cpd_jax.diff`.
-      scale: rigid only: estimate the scale s (default, as CPD) or keep s = 1.
+      scale: rigid and rigid+nonrigid: estimate the scale s (default, as CPD) or keep s = 1.
       starts: tuple of start names (static), each a full EM run from the same initial state;
         the result is the run with the lowest final objective E (``res.start``,
         ``res.start_objectives`` say which won and by how much).  ``"cold"``: ``noise``'s model

@@ -193,6 +193,24 @@ _rank_arg = _size_arg(("auto", "exact"), 1, "a rank")
 _downsample_arg = _size_arg(("auto", "none", "off"), 2, "a number of points")
 
 
+def _read_landmarks(path):
+    """(y_index, x_index[, confidence]) from a text file of 2 or 3 columns."""
+    from .io import PointFileError
+
+    try:
+        a = np.loadtxt(path, ndmin=2, delimiter=None, comments="#")
+    except (OSError, ValueError) as e:
+        raise PointFileError(f"{path}: cannot read landmark pairs ({e})") from None
+    if a.size == 0 or a.shape[1] not in (2, 3):
+        raise PointFileError(f"{path}: expected 2 or 3 columns (moving index, fixed index"
+                             f"[, confidence]), got shape {a.shape}")
+    idx = a[:, :2]
+    if not np.all(idx == np.round(idx)):
+        raise PointFileError(f"{path}: the first two columns must be integer indices")
+    out = (idx[:, 0].astype(np.int64), idx[:, 1].astype(np.int64))
+    return out + ((a[:, 2],) if a.shape[1] == 3 else ())
+
+
 def _size_rule(M, N, low_rank, downsample):
     """Resolve the command line's 'auto' for --low-rank and --downsample."""
     if downsample == "auto":
@@ -218,12 +236,14 @@ def _register_files(args) -> int:
     X = io.load_points(args.fixed)
     Y = io.load_points(args.moving, dim=X.shape[1])
     low_rank, downsample = _size_rule(len(Y), len(X), args.low_rank, args.downsample)
-    if args.transform != "nonrigid":
+    if args.transform not in ("nonrigid", "rigid+nonrigid"):
         low_rank = None
     starts = None if args.starts is None else tuple(args.starts.split(","))
     opts = dict(transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
                 w=args.w, max_iter=args.max_iter, tol=args.tol, normalize=not args.no_normalize,
                 low_rank=low_rank, downsample=downsample, seed=args.seed, starts=starts)
+    if args.landmarks:
+        opts.update(landmarks=_read_landmarks(args.landmarks), landmark_alpha=args.landmark_alpha)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
     say(f"fixed {args.fixed}: {len(X)} points; moving {args.moving}: {len(Y)} points; "
         f"{args.transform}, {args.noise} noise, "
@@ -308,10 +328,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("moving", metavar="MOVING", help="moving / model point file (Y)")
     r.add_argument("-o", "--output", required=True, help="where to write the moved MOVING "
                    "points (a mesh format keeps MOVING's faces when MOVING is a mesh)")
-    r.add_argument("-t", "--transform", default="nonrigid", choices=("nonrigid", "rigid", "affine"),
-                   help="transformation model")
+    r.add_argument("-t", "--transform", default="nonrigid",
+                   choices=("nonrigid", "rigid", "affine", "rigid+nonrigid"),
+                   help="transformation model (rigid+nonrigid: a similarity and a deformation "
+                   "fitted jointly, for large rotations)")
     r.add_argument("-n", "--noise", default="anisotropic",
                    choices=("isotropic", "diagonal", "anisotropic"), help="noise model")
+    r.add_argument("--landmarks", metavar="PAIRS", help="text file of known correspondences, "
+                   "one pair per line: MOVING point index, FIXED point index (0-based), "
+                   "optionally a confidence")
+    r.add_argument("--landmark-alpha", type=float, default=1e-8, help="variance of the "
+                   "landmark residuals in FIXED's squared units (small = trusted)")
     r.add_argument("-b", "--beta", type=float, default=2.0, help="kernel width (normalised frame)")
     r.add_argument("-l", "--lam", type=float, default=2.0, help="smoothness weight lambda")
     r.add_argument("-w", "--w", type=float, default=0.0, help="outlier weight in [0, 1)")

@@ -180,12 +180,12 @@ class EMProblem(NamedTuple):
         params, Sigma = theta
         tm, nm, h = self.tmodel, self.nmodel, self.hyper
         if self.order == "cpd":
-            params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
+            params = tm.update_at(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
             T = tm.apply(params, self.aux, self.Y)
             Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, warm)
         else:  # "paper"
             Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, warm)
-            params = tm.update(params, self.aux, self.Y, self.X, st, Sigma, nm, h)
+            params = tm.update_at(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
         return params, Sigma
 
     def fixed_point_map(self, theta, warm=None):
@@ -373,8 +373,10 @@ def candidates(prob: EMProblem, objectives, snaps, select: str):
     """Scores of the 2S candidates (every start's final state, then every start's converged
     warm-up state) and the chosen index.  ``"objective"``: the lowest E among the final states.
     ``"bic"``: the final states pay ``bic_penalty`` against the warm-up (isotropic) states, so
-    an isotropic fit wins when the anisotropic one does not improve E by more than that."""
-    if snaps is None or select == "objective":
+    an isotropic fit wins when the anisotropic one does not improve E by more than that.
+    A staged transform's warm-up state (e.g. a similarity without its deformation) is not a fit
+    of the same model and is never a candidate."""
+    if snaps is None or select == "objective" or prob.tmodel.staged:
         return select_start(objectives, prob.hyper["tol"])
     snap_E = jnp.where(snaps.ok, snaps.E, jnp.inf)
     scores = jnp.concatenate([objectives + bic_penalty(prob), snap_E])

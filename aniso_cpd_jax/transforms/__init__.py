@@ -4,9 +4,11 @@ from .affine import Affine, AffineParams
 from .base import TransformModel
 from .nonrigid import Nonrigid, NonrigidFitted, NonrigidParams
 from .rigid import Rigid, RigidParams
+from .rigid_nonrigid import RigidNonrigid, RigidNonrigidFitted, RigidNonrigidParams
 
 __all__ = ["TransformModel", "Nonrigid", "NonrigidParams", "NonrigidFitted", "Rigid", "RigidParams",
-           "Affine", "AffineParams", "make_transform"]
+           "Affine", "AffineParams", "RigidNonrigid", "RigidNonrigidParams", "RigidNonrigidFitted",
+           "make_transform"]
 
 
 def make_transform(name: str, *, low_rank=None, **options) -> TransformModel:
@@ -17,4 +19,6 @@ def make_transform(name: str, *, low_rank=None, **options) -> TransformModel:
         return Rigid(scale=bool(options.get("scale", True)))
     if name == "affine":
         return Affine()
+    if name == "rigid+nonrigid":
+        return RigidNonrigid(low_rank=low_rank, scale=bool(options.get("scale", True)))
     raise ValueError(f"transform: unknown transform {name!r}")

@@ -9,7 +9,12 @@ pure methods on pytrees.  The engine never looks inside ``params`` or ``aux``:
 * ``apply(params, aux, Y) -> T``: the transformed model points;
 * ``penalty(params, aux, hyper) -> scalar``: the regulariser added to the negative log-likelihood;
 * ``update(params, aux, Y, X, stats, Sigma, noise, hyper) -> params``: the M-step for the
-  transform at fixed Sigma; it may use only the E-step statistics (P1, Pt1, PX, Np), X and Y;
+  transform at fixed Sigma; it may use only the E-step statistics (P1, Pt1, PX, Np), X, Y and
+  the fixed landmark statistics in ``hyper["lm"]`` (see :mod:`aniso_cpd_jax.landmarks`);
+* ``update_at(..., warm)``: the step the engine calls; ``warm`` (a traced bool, None without a
+  warm-up) is True during a start's warm-up phase.  Default: ``update``.  A *staged* model
+  (``staged = True``) restricts itself during the warm-up (rigid+nonrigid: the similarity
+  alone), so the state where its warm-up converged is not a candidate result;
 * ``export(params, aux, Y, hyper) -> fitted``: what ``apply_new`` needs for new points;
 * ``apply_new(fitted, Z) -> T(Z)``: apply the fitted transform to new points (normalised frame);
 * ``inverse_new(fitted, Z, iters) -> (Y, residual)``: points with T(Y) = Z (normalised frame) and
@@ -29,6 +34,8 @@ __all__ = ["TransformModel"]
 @dataclass(frozen=True)
 class TransformModel:
     name: str = "base"
+    #: the warm-up phase restricts the transform itself (see ``update_at``)
+    staged = False
 
     def prepare(self, Y, y_weights, hyper) -> Any:
         return ()
@@ -47,6 +54,9 @@ class TransformModel:
 
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
         raise NotImplementedError
+
+    def update_at(self, params, aux, Y, X, stats, Sigma, noise, hyper, warm=None):
+        return self.update(params, aux, Y, X, stats, Sigma, noise, hyper)
 
     def export(self, params, aux, Y, hyper) -> Any:
         raise NotImplementedError

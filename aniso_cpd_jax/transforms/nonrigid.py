@@ -253,6 +253,13 @@ class Nonrigid(TransformModel):
         Y = Y - newton(Y, residual(Y))
         return Y, jnp.linalg.norm(residual(Y), axis=1)
 
+    def parameters(self, fitted, frame):
+        """V, the displacement's kernel coefficients in Y's units: moved = y + v(y) (Y's frame
+        before the normalisation's change of frame) with v(y) = sum_m exp(-|y - y_m|^2 / (2 b^2))
+        V_m, b = beta * y_scale.  (V = W for the exact kernel, Q Q^T W for a rank-K one.)"""
+        V = fitted.W if fitted.Q is None else fitted.Q @ (fitted.Q.T @ fitted.W)
+        return {"V": V * frame.y_scale[..., None, None]}
+
     def apply_new(self, fitted, Z):
         """T(Z) = Z + G(Z, Y) V, streamed (``kernels.kernel_matmul``: never the |Z| x M kernel).
 

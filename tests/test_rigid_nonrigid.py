@@ -1,0 +1,178 @@
+"""The joint similarity + deformation model T(y) = s R (y + G W) + t (transform="rigid+nonrigid").
+
+* each of its two conditional M-steps zeroes the gradient of the EM surrogate Q (autodiff), for
+  isotropic, diagonal and full Sigma, with landmarks too;
+* EM is monotone; ``transform``, ``inverse_transform`` and the exported R, s, t, V reproduce
+  ``moved``; with a stiff field (huge lam) it is the rigid model;
+* it recovers a large rotation where plain non-rigid CPD fails;
+* jit / vmap / grad.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import aniso_cpd_jax as acpd
+from aniso_cpd_jax import datasets
+from aniso_cpd_jax.em import scatter
+from aniso_cpd_jax.estep import EStats
+from aniso_cpd_jax.landmarks import Landmarks, landmark_energy
+from aniso_cpd_jax.noise import NOISE_MODELS
+from aniso_cpd_jax.transforms import RigidNonrigid
+
+
+def _case(seed=1, angle=90.0, n=120):
+    rng = np.random.default_rng(1000 + seed)
+    Y = datasets.blob(n, seed) * np.array([1.0, 0.7, 0.45])
+    Y = (Y - Y.mean(0)) / np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, 1)))
+    truth = datasets.smooth_deformation(Y, amplitude=0.15, seed=seed + 1)
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    th = np.deg2rad(angle)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+    truth = 1.7 * truth @ R.T + np.array([0.3, -0.5, 2.0])
+    X = truth + datasets.anisotropic_noise(n, (0.01, 0.01, 0.03), seed=seed + 9)
+    return X, Y, truth, R
+
+
+def _rmse(a, b):
+    return float(np.sqrt(np.mean(np.sum((np.asarray(a) - b) ** 2, 1))))
+
+
+def _mstep_problem(noise, seed=0, landmarks=False):
+    rng = np.random.default_rng(seed)
+    M, N, d = 12, 15, 3
+    X = jnp.asarray(rng.standard_normal((N, d)))
+    Y = jnp.asarray(rng.standard_normal((M, d)) * 0.8)
+    P = rng.uniform(0, 1, (M, N)) ** 3
+    P = P / P.sum(0, keepdims=True) * 0.8
+    st = EStats(P1=jnp.asarray(P.sum(1)), Pt1=jnp.asarray(P.sum(0)), PX=jnp.asarray(P @ np.asarray(X)),
+                Np=jnp.asarray(P.sum()), nll=jnp.asarray(0.0))
+    A = rng.standard_normal((d, d))
+    S = {"isotropic": 0.3 * np.eye(d), "diagonal": np.diag(rng.uniform(0.1, 0.6, d)),
+         "anisotropic": A @ A.T / d + 0.1 * np.eye(d)}[noise]
+    hyper = {"beta": jnp.asarray(1.3), "lam": jnp.asarray(0.7), "scale_ratio": jnp.asarray(1.0),
+             "rms_ratio": jnp.asarray(1.1)}
+    if landmarks:
+        hyper["lm"] = Landmarks(idx=jnp.array([1, 4, 9]), x=jnp.asarray(rng.standard_normal((3, d))),
+                                w=jnp.array([2.0, 0.5, 1.0]))
+    tm = RigidNonrigid(n_inner=30)
+    aux = tm.prepare(Y, jnp.ones(M), hyper)
+    p0 = tm.init(Y, aux)._replace(W=jnp.asarray(rng.standard_normal((M, d)) * 0.1))
+    p = tm.update(p0, aux, Y, X, st, jnp.asarray(S), NOISE_MODELS[noise], hyper)
+
+    def Q(q):
+        T = tm.apply(q, aux, Y)
+        return (0.5 * jnp.trace(jnp.linalg.solve(jnp.asarray(S), scatter(X, T, st)))
+                + tm.penalty(q, aux, hyper) + landmark_energy(T, hyper.get("lm")))
+
+    return p, Q
+
+
+@pytest.mark.parametrize("noise", ["isotropic", "diagonal", "anisotropic"])
+@pytest.mark.parametrize("landmarks", [False, True])
+def test_w_step_zeroes_grad_Q(noise, landmarks):
+    p, Q = _mstep_problem(noise, landmarks=landmarks)
+    g = jax.grad(lambda W: Q(p._replace(W=W)))(p.W)
+    assert np.abs(np.asarray(g)).max() < 1e-10
+
+
+@pytest.mark.parametrize("noise", ["isotropic", "anisotropic"])
+def test_similarity_step_is_stationary_given_the_w_it_saw(noise):
+    """The similarity step minimises Q at the W it was given (before the W-step ran)."""
+    rng = np.random.default_rng(2)
+    M, N, d = 12, 15, 3
+    X = jnp.asarray(rng.standard_normal((N, d)))
+    Y = jnp.asarray(rng.standard_normal((M, d)) * 0.8)
+    P = rng.uniform(0, 1, (M, N)) ** 3
+    P = P / P.sum(0, keepdims=True) * 0.8
+    st = EStats(P1=jnp.asarray(P.sum(1)), Pt1=jnp.asarray(P.sum(0)), PX=jnp.asarray(P @ np.asarray(X)),
+                Np=jnp.asarray(P.sum()), nll=jnp.asarray(0.0))
+    A = rng.standard_normal((d, d))
+    S = jnp.asarray(0.3 * np.eye(d) if noise == "isotropic" else A @ A.T / d + 0.1 * np.eye(d))
+    hyper = {"beta": jnp.asarray(1.3), "lam": jnp.asarray(0.7), "scale_ratio": jnp.asarray(1.0),
+             "rms_ratio": jnp.asarray(1.1)}
+    tm = RigidNonrigid(n_inner=30)
+    aux = tm.prepare(Y, jnp.ones(M), hyper)
+    p0 = tm.init(Y, aux)._replace(W=jnp.asarray(rng.standard_normal((M, d)) * 0.1))
+    # warm=True: the similarity alone (the warm-up step), W unchanged
+    p = tm.update_at(p0, aux, Y, X, st, S, NOISE_MODELS[noise], hyper, warm=jnp.asarray(True))
+    np.testing.assert_array_equal(np.asarray(p.W), np.asarray(p0.W))
+
+    def Qv(v):  # (R, t) at the held scale
+        w, t = v[:3], v[3:]
+        K = jnp.array([[0, w[0], w[1]], [-w[0], 0, w[2]], [-w[1], -w[2], 0]])
+        q = p._replace(R=p.R @ jax.scipy.linalg.expm(K), t=p.t + t)
+        return 0.5 * jnp.trace(jnp.linalg.solve(S, scatter(X, tm.apply(q, aux, Y), st)))
+
+    assert np.abs(np.asarray(jax.grad(Qv)(jnp.zeros(6)))).max() < 1e-8
+    assert np.isclose(float(p.s), 1.1)
+
+
+def test_large_rotation_parameters_transform_inverse():
+    X, Y, truth, R = _case()
+    plain = acpd.register(X, Y)
+    r = acpd.register(X, Y, transform="rigid+nonrigid")
+    assert _rmse(plain.moved, truth) > 0.3  # plain non-rigid CPD fails at 90 degrees
+    assert _rmse(r.moved, truth) < 0.03  # the joint model does not
+    h = np.asarray(r.history)[: int(r.n_iter)]
+    assert np.all(np.diff(h) <= 1e-9 * np.abs(h[0]))
+    assert r.starts == ("cold", "isotropic")
+    # transform(Y) is moved; the parameters reproduce it; the inverse maps moved back to Y
+    np.testing.assert_allclose(np.asarray(r.transform(Y)), np.asarray(r.moved), atol=1e-10)
+    b = 2.0 * float(r.frame.y_scale)
+    G = np.exp(-((Y[:, None] - Y[None]) ** 2).sum(-1) / (2 * b * b))
+    v = G @ np.asarray(r.V)
+    moved = float(r.s) * (Y + v) @ np.asarray(r.R).T + np.asarray(r.t)
+    np.testing.assert_allclose(moved, np.asarray(r.moved), atol=1e-9)
+    assert np.isclose(np.linalg.det(np.asarray(r.R)), 1.0)
+    Yi, res = r.inverse_transform(np.asarray(r.moved), return_residual=True)
+    assert np.abs(np.asarray(Yi) - Y).max() < 1e-8 and float(res.max()) < 1e-8
+
+
+def test_stiff_field_is_the_rigid_model():
+    X, Y, _, _ = _case(angle=40.0)
+    kw = dict(noise="isotropic", max_iter=60, tol=0.0)
+    a = acpd.register(X, Y, transform="rigid", scale=False, **kw)
+    b = acpd.register(X, Y, transform="rigid+nonrigid", scale=False, lam=1e9, starts=("cold",),
+                      **kw)
+    np.testing.assert_allclose(np.asarray(b.moved), np.asarray(a.moved), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(b.R), np.asarray(a.R), atol=1e-6)
+
+
+def test_options_low_rank_scale_and_validation():
+    X, Y, truth, _ = _case(angle=60.0)
+    r = acpd.register(X, Y, transform="rigid+nonrigid", low_rank=40, scale=False, max_iter=80)
+    assert np.isfinite(r.objective)
+    assert np.isclose(float(r.s), 1.0)  # scale=False: s = 1 in the original units
+    r = acpd.register(X, Y, transform="rigid+nonrigid", low_rank=40)
+    assert _rmse(r.moved, truth) < 0.05
+    rms = lambda A: np.sqrt(np.mean(np.sum((A - A.mean(0)) ** 2, 1)))  # noqa: E731
+    assert np.isclose(float(r.s), rms(X) / rms(Y))  # the RMS radii's ratio
+    with pytest.raises(ValueError, match="transform"):
+        acpd.register(X, Y, transform="rigid-nonrigid")
+
+
+@pytest.mark.slow
+def test_jit_vmap_grad():
+    X, Y, _, _ = _case(angle=30.0, n=60)
+    # 40 EM iterations as a layer (the joint model's EM converges slowly along the direction
+    # where a small rotation and the deformation trade, so the FD check differentiates the
+    # iterations themselves)
+    kw = dict(transform="rigid+nonrigid", tol=0.0, max_iter=40, grad_mode="unrolled")
+    ref = acpd.register(X, Y, **kw)
+    f = jax.jit(lambda X: acpd.register(X, Y, **kw).moved)
+    np.testing.assert_allclose(np.asarray(f(jnp.asarray(X))), np.asarray(ref.moved), atol=1e-9)
+    Xs = jnp.stack([jnp.asarray(X), jnp.asarray(X) * 1.1])
+    out = jax.vmap(lambda X: acpd.register(X, Y, **kw).moved)(Xs)
+    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(acpd.register(X * 1.1, Y, **kw).moved),
+                               atol=1e-8)
+    loss = lambda X: jnp.sum(acpd.register(X, Y, **kw).moved[:4] ** 2)  # noqa: E731
+    g = jax.grad(loss)(jnp.asarray(X))
+    h = 1e-5
+    E = np.zeros_like(X)
+    E[3, 1] = 1.0
+    fd = (loss(jnp.asarray(X + h * E)) - loss(jnp.asarray(X - h * E))) / (2 * h)
+    np.testing.assert_allclose(float(g[3, 1]), float(fd), rtol=1e-4, atol=1e-8)
