@@ -32,6 +32,8 @@ nav:
       - Robust starts: guide/starts.md
       - Noise models: guide/noise.md
       - Rigid and affine: guide/rigid-affine.md
+      - Rigid + non-rigid: guide/rigid-nonrigid.md
+      - Landmarks: guide/landmarks.md
       - Inverse map: guide/inverse.md
       - Command line and files: guide/cli.md
       - Gradients: guide/gradients.md

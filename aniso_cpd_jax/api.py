@@ -598,7 +598,7 @@ def register(
         which the mixture model's likelihood is about; cost O(n) to choose.  ``res.y_index`` /
         ``res.x_index`` say which points were kept.  Independent subsamples of X and Y have no
         one-to-one correspondence any more, so Sigma also absorbs the sampling spread at the
-        reduced density (see the README's large-clouds section).
+        reduced density (see the user guide's page on large point sets).
       seed: integer seed of ``downsample``'s draw.
       callback: None, or a function ``f(iteration, objective, noise_std)`` called on the host
         once per EM iteration (``jax.debug.callback``): the iteration number (from 0; it starts

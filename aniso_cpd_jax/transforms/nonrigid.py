@@ -12,7 +12,7 @@ solve, which is then the Woodbury identity in a symmetric, well-conditioned form
 w_j = (1/s_j) [b_j - D Q L^1/2 (s_j I + L^1/2 Q^T D Q L^1/2)^-1 L^1/2 Q^T b_j]  (O(M K^2 + d K^3)).
 
 Exact M-W solve: which method (measured, M = N = 2000, 3-D, float64, 2-core Xeon; see
-the README's speed section).  The d shifted systems cost, per EM
+the documentation's benchmarks page, "Speed and scale").  The d shifted systems cost, per EM
 iteration:
 
 * d dense Cholesky factorisations (the textbook method): 3 x one factorisation -- the anisotropic
