@@ -29,7 +29,7 @@ from jaxtyping import Array, Float
 from .linalg import sym_eigh
 
 __all__ = ["gaussian_kernel", "sqdist", "low_rank_eig", "kernel_matmul", "pivoted_cholesky",
-           "factor_eig", "limit_lapack_threads"]
+           "factor_eig", "limit_lapack_threads", "rounding_floor"]
 
 _LAPACK_LIMITED = False
 
@@ -151,7 +151,18 @@ def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
 
     Returns:
       (F, err): F (M, rank) with trailing zero columns when it stopped early, and
-      err = max_i (G - F F^T)_ii >= 0 (an upper bound on ||G - F F^T||_2 / M).
+      err = max(max_i (G - F F^T)_ii, ``rounding_floor(dtype)``) >= 0 (an upper bound on
+      ||G - F F^T||_2 / M down to the rounding level).
+
+    Rounding: each new column is (G_:p - F F_p^T) / sqrt(d_p) and the residual diagonal is kept by
+    updates d_i -= F_ip^2, so both carry an absolute error of ~eps (|F_i| <= 1).  Once d_p nears
+    eps the column is rounding noise: F F^T then gains an indefinite error (the PSD bound above
+    stops holding) and the updates drive d to the clamp at 0, so the factor looked exact.
+    Measured in float32 (M = 2000-5000, beta = 2, unit-scale shape): it ran to rank 55, reported
+    err = 0, and max |G - F F^T| was 1e-5-7.5e-5; the exact solve then trusted that factor
+    (float32 RMSE 18x float64's at M = N = 2000).  So the loop stops once max d falls to
+    ``rounding_floor`` (16 eps: 1.9e-6 in float32, 3.6e-15 in float64, below the 1e-14 the exact
+    solve asks for, so float64 is unchanged) and err is never reported below it.
     """
     M, d = Y.shape
     dtype = Y.dtype
@@ -160,10 +171,12 @@ def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
     inv2b2 = 1.0 / (2.0 * beta * beta)
     F0 = jnp.zeros((M, rank), dtype)
     diag0 = v * 1.0
+    floor = rounding_floor(dtype)
+    stop = jnp.maximum(jnp.asarray(tol, dtype), floor)
 
     def cond(c):
         j, F, dg = c
-        return (j < rank) & (jnp.max(dg) > tol)
+        return (j < rank) & (jnp.max(dg) > stop)
 
     def body(c):
         j, F, dg = c
@@ -179,13 +192,27 @@ def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
         return j + 1, F, dg
 
     _, F, dg = lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), F0, diag0))
-    return F, jnp.max(dg)
+    return F, jnp.maximum(jnp.max(dg), floor)
+
+
+def rounding_floor(dtype) -> float:
+    """16 eps of ``dtype``: the level below which a residual of the unit-diagonal kernel
+    (G_ii = 1), computed by cancellation, is rounding noise (``pivoted_cholesky``)."""
+    return 16.0 * float(jnp.finfo(dtype).eps)
 
 
 def factor_eig(F: Float[Array, "M r"], K: int) -> tuple[Float[Array, "M K"], Float[Array, " K"]]:
-    """Top-K eigenpairs of F F^T (F: M x r, r >= K) via a thin QR of F; O(M r^2)."""
+    """Top-K eigenpairs of F F^T (F: M x r, r >= K) via a thin QR of F; O(M r^2).
+
+    Eigenvalues at or below the rounding level eps * lam_max are set to 0: QR + eigh resolve
+    F F^T's spectrum only to ~eps ||F||^2 absolute, so such pairs are noise (their vectors rough).
+    In float64 that is ~1e-12 at M = 5000 (pairs that carry nothing); in float32 it is 4.7e-4
+    there, where the factor had spurious pairs (lam_50 = 4.7e-5 against a true 4.3e-6) that the
+    M-step fits almost unregularised once lam * Sigma is that small.
+    """
     Qf, R = jnp.linalg.qr(F, mode="reduced")
     lam, V = sym_eigh(R @ R.T)
     lam = lam[::-1][:K]
     V = V[:, ::-1][:, :K]
-    return Qf @ V, jnp.maximum(lam, 0.0)
+    noise = jnp.finfo(F.dtype).eps * jnp.maximum(lam[0], 0.0)
+    return Qf @ V, jnp.where(lam > noise, lam, 0.0)
