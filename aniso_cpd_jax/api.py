@@ -14,6 +14,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .diff import as_grad_mode, run_em_diff
+from .em import start_limits
 from .landmarks import check_landmarks, make_landmarks, n_landmark_points
 from .noise import NOISE_MODELS, WarmUp
 from .transforms import make_transform
@@ -32,6 +33,8 @@ STARTS = ("cold", "isotropic")
 STARTS_STRATEGIES = ("auto", "map", "vmap")
 #: how ``register`` chooses among the candidates of its starts (see ``register(select=...)``)
 SELECTIONS = ("bic", "objective")
+#: where the starts begin (``register(init=...)``)
+INITS = ("identity", "pca")
 
 
 class Frame(eqx.Module):
@@ -463,8 +466,9 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
                 lm = lm._replace(idx=jnp.searchsorted(y_index, lm.idx).astype(lm.idx.dtype))
     tmodel = make_transform(transform, low_rank=low_rank, scale=scale)
     nmodel = NOISE_MODELS[noise]
-    if max(limits) > 0:  # an isotropic start: the warm-up machinery, capped per start
-        nmodel = WarmUp(main=nmodel, warm_iters=max(limits))
+    warm_caps = start_limits(limits)[0]
+    if max(warm_caps) > 0:  # an isotropic start: the warm-up machinery, capped per start
+        nmodel = WarmUp(main=nmodel, warm_iters=max(warm_caps))
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
              # RMS radius of X over Y's (normalised frame): rigid+nonrigid's scale
              "rms_ratio": _rms(Xn, x_weights) / _rms(Yn, y_weights),
@@ -539,6 +543,7 @@ def register(
     callback=None,
     landmarks=None,
     landmark_alpha: float = 1e-8,
+    init: str = "identity",
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -620,6 +625,13 @@ def register(
         alpha above about 1e-6 of X's squared scale: smaller values only ill-condition the
         M-step systems.
 
+      init: where the starts begin (static).  ``"identity"`` (default): the identity transform.
+        ``"pca"`` (rigid and rigid+nonrigid): also from each rotation that takes Y's principal
+        axes onto X's (one per choice of signs, 2^(d-1): 4 in 3-D), every start from every one
+        of them, all in the one compiled program, the best objective winning as for ``starts``
+        (names such as ``"isotropic+pca2"``).  For rotations far outside EM's basin of
+        convergence (beyond about 90 degrees), at 2^(d-1) + 1 times the cost.
+
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
       so ``jax.jit(register, static_argnames=...)`` and ``jax.vmap`` work and one compilation
@@ -633,6 +645,14 @@ def register(
     scale = _scale_option(transform, scale)
     starts, limits, starts_strategy = _starts_options(
         transform, noise, starts, iso_iters, max_iter, starts_strategy, select)
+    if init not in INITS:
+        raise ValueError(f"init: must be one of {INITS}, got {init!r}")
+    if init == "pca":
+        if transform not in ("rigid", "rigid+nonrigid"):
+            raise ValueError("init: 'pca' applies to transform='rigid' or 'rigid+nonrigid'")
+        n_cand = 1 + 2 ** (X.shape[1] - 1)
+        starts = tuple(nm if j == 0 else f"{nm}+pca{j}" for j in range(n_cand) for nm in starts)
+        limits = tuple((L, j) for j in range(n_cand) for L in limits)
     _check_scalar("beta", beta, lo=0.0)
     _check_scalar("lam", lam, lo=0.0)
     _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)

@@ -71,10 +71,12 @@ from .em import (
     choose,
     em_step,
     init_state,
+    initial_states,
     loop_status,
     make_problem,
     map_starts,
     run_starts,
+    start_limits,
 )
 
 __all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
@@ -314,11 +316,14 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, st
     start's iterations, up to its warm-up's end for a warm-up candidate; the selection itself is
     piecewise constant).  Reverse mode then pays for every start's backward pass."""
 
-    def one(limit):
+    start_theta = initial_states(prob, theta0, start_limits(limits)[1])
+
+    def one(limit, init):
         step = lambda s, _: (em_step(prob, s), None)  # noqa: E731
         if mode.remat:
             step = jax.checkpoint(step)
-        s, _ = lax.scan(step, init_state(prob, theta0, max_iter, limit), None, length=max_iter)
+        s, _ = lax.scan(step, init_state(prob, start_theta(init), max_iter, limit), None,
+                        length=max_iter)
         E = prob.e_step((s.params, s.Sigma))[2]
         return s, E
 

@@ -44,7 +44,7 @@ from .noise import NoiseModel, initial_sigma2, relative_floor
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
            "run_starts", "StartsInfo", "Snapshot", "Chosen", "choose", "select_start",
-           "candidates", "bic_penalty", "loop_status",
+           "candidates", "bic_penalty", "loop_status", "start_limits", "initial_states",
            "SELECTIONS", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
            "STATUS_NONFINITE", "warm_phase"]
 
@@ -383,16 +383,38 @@ def candidates(prob: EMProblem, objectives, snaps, select: str):
     return select_start(scores, prob.hyper["tol"])
 
 
+def start_limits(limits):
+    """(warm-up limits, initial-state indices) of a ``limits`` tuple whose entries are a warm-up
+    limit or a (limit, init) pair (``init``: which of :meth:`TransformModel.init_candidates`
+    the start begins from; 0 = the transform's own initial state)."""
+    pairs = [(int(L), 0) if isinstance(L, (int, np.integer)) else (int(L[0]), int(L[1]))
+             for L in limits]
+    return tuple(p[0] for p in pairs), tuple(p[1] for p in pairs)
+
+
+def initial_states(prob: EMProblem, theta0, inits):
+    """``start_theta(init)`` for the starts' initial-state indices: theta0 itself when every
+    start begins there, else a gather from the stacked candidates of the transform model."""
+    if max(inits) == 0:
+        return lambda i: theta0
+    params0, Sigma0 = theta0
+    cands = prob.tmodel.init_candidates(params0, prob.X, prob.Y, prob.x_weights, prob.y_weights)
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *cands)
+    return lambda i: (take_start(stacked, i), Sigma0)
+
+
 def map_starts(fn, limits, strategy: str):
-    """``fn(limit)`` for every start's warm-up limit, stacked: ``lax.map`` (one start after the
-    other, each loop stopping at its own convergence) or ``vmap`` (one loop for all starts).
-    A single start calls ``fn`` directly with its static limit."""
-    if len(limits) == 1:
-        return jax.tree_util.tree_map(lambda a: a[None], fn(limits[0]))
-    limits = jnp.asarray(limits, jnp.int32)
+    """``fn(limit, init)`` for every start (its warm-up limit and initial-state index, see
+    :func:`start_limits`), stacked: ``lax.map`` (one start after the other, each loop stopping
+    at its own convergence) or ``vmap`` (one loop for all starts).  A single start calls ``fn``
+    directly with its static values."""
+    Ls, Is = start_limits(limits)
+    if len(Ls) == 1:
+        return jax.tree_util.tree_map(lambda a: a[None], fn(Ls[0], Is[0]))
+    args = (jnp.asarray(Ls, jnp.int32), jnp.asarray(Is, jnp.int32))
     if strategy == "vmap":
-        return jax.vmap(fn)(limits)
-    return lax.map(fn, limits)
+        return jax.vmap(fn)(*args)
+    return lax.map(lambda a: fn(*a), args)
 
 
 def take_start(stacked, index):
@@ -458,8 +480,9 @@ def run_starts(prob: EMProblem, *, max_iter: int, limits: tuple, theta0=None,
     E-step statistics are the caller's to compute (``EMProblem.e_step``), once.
     """
     theta0 = prob.theta0() if theta0 is None else theta0
-    outs = map_starts(lambda L: run_problem(prob, max_iter=max_iter, theta0=theta0,
-                                            warm_limit=L), limits, strategy)
+    start_theta = initial_states(prob, theta0, start_limits(limits)[1])
+    outs = map_starts(lambda L, i: run_problem(prob, max_iter=max_iter, theta0=start_theta(i),
+                                               warm_limit=L), limits, strategy)
     runs = Chosen(params=outs.params, Sigma=outs.Sigma, history=outs.history,
                   n_iter=outs.n_iter, converged=outs.converged, status=outs.status)
     return choose(prob, runs, outs.objective, outs.snap, select)

@@ -1,5 +1,6 @@
 """Success rate against the rotation angle: plain non-rigid, rigid then non-rigid (chained), the
-joint ``transform="rigid+nonrigid"`` model, and landmarks as a rescue.
+joint ``transform="rigid+nonrigid"`` model (also started from the principal-axes alignments,
+``init="pca"``), and landmarks as a rescue.
 
     python benchmarks/large_rotations.py              # 7 angles x 12 seeds (about 20 minutes)
     python benchmarks/large_rotations.py --quick      # 4 angles x 3 seeds
@@ -53,8 +54,8 @@ def rmse(a, b):
     return float(np.sqrt(np.mean(np.sum((np.asarray(a) - b) ** 2, 1))))
 
 
-METHODS = ("nonrigid", "rigid, then nonrigid", "rigid+nonrigid", "nonrigid + 4 landmarks",
-           "rigid+nonrigid + 4 landmarks")
+METHODS = ("nonrigid", "rigid, then nonrigid", "rigid+nonrigid", "rigid+nonrigid, init='pca'",
+           "nonrigid + 4 landmarks", "rigid+nonrigid + 4 landmarks")
 
 
 def run(method, X, Y, lm):
@@ -66,6 +67,8 @@ def run(method, X, Y, lm):
         return acpd.register(X, np.asarray(r.moved)).moved
     if method == "rigid+nonrigid":
         return acpd.register(X, Y, transform="rigid+nonrigid").moved
+    if method == "rigid+nonrigid, init='pca'":
+        return acpd.register(X, Y, transform="rigid+nonrigid", init="pca").moved
     if method == "nonrigid + 4 landmarks":
         return acpd.register(X, Y, **lmk).moved
     return acpd.register(X, Y, transform="rigid+nonrigid", **lmk).moved

@@ -132,6 +132,7 @@ def test_large_rotation_parameters_transform_inverse():
     assert np.abs(np.asarray(Yi) - Y).max() < 1e-8 and float(res.max()) < 1e-8
 
 
+@pytest.mark.slow
 def test_stiff_field_is_the_rigid_model():
     X, Y, _, _ = _case(angle=40.0)
     kw = dict(noise="isotropic", max_iter=60, tol=0.0)
@@ -142,7 +143,20 @@ def test_stiff_field_is_the_rigid_model():
     np.testing.assert_allclose(np.asarray(b.R), np.asarray(a.R), atol=1e-6)
 
 
-def test_options_low_rank_scale_and_validation():
+def test_validation():
+    X, Y, _, _ = _case(angle=60.0, n=30)
+    with pytest.raises(ValueError, match="transform"):
+        acpd.register(X, Y, transform="rigid-nonrigid")
+    with pytest.raises(ValueError, match="init"):
+        acpd.register(X, Y, init="pca")  # non-rigid has no rotation to start from
+    with pytest.raises(ValueError, match="init"):
+        acpd.register(X, Y, transform="rigid", init="random")
+    with pytest.raises(ValueError, match="low_rank"):
+        acpd.register(X, Y, transform="rigid", low_rank=5)
+
+
+@pytest.mark.slow
+def test_options_low_rank_scale():
     X, Y, truth, _ = _case(angle=60.0)
     r = acpd.register(X, Y, transform="rigid+nonrigid", low_rank=40, scale=False, max_iter=80)
     assert np.isfinite(r.objective)
@@ -151,8 +165,6 @@ def test_options_low_rank_scale_and_validation():
     assert _rmse(r.moved, truth) < 0.05
     rms = lambda A: np.sqrt(np.mean(np.sum((A - A.mean(0)) ** 2, 1)))  # noqa: E731
     assert np.isclose(float(r.s), rms(X) / rms(Y))  # the RMS radii's ratio
-    with pytest.raises(ValueError, match="transform"):
-        acpd.register(X, Y, transform="rigid-nonrigid")
 
 
 @pytest.mark.slow
@@ -176,3 +188,31 @@ def test_jit_vmap_grad():
     E[3, 1] = 1.0
     fd = (loss(jnp.asarray(X + h * E)) - loss(jnp.asarray(X - h * E))) / (2 * h)
     np.testing.assert_allclose(float(g[3, 1]), float(fd), rtol=1e-4, atol=1e-8)
+
+
+def test_principal_alignments():
+    from aniso_cpd_jax.transforms.rigid import principal_alignments
+
+    rng = np.random.default_rng(0)
+    Y = rng.standard_normal((200, 3)) * np.array([3.0, 2.0, 1.0])
+    X, _, _, R0 = _case(angle=150.0)  # only for a rotation
+    Xr = Y @ R0.T + 1.0
+    w = jnp.ones(200)
+    mx, my, Rs = principal_alignments(jnp.asarray(Xr), jnp.asarray(Y), w, w)
+    assert len(Rs) == 4
+    for R in Rs:
+        R = np.asarray(R)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.isclose(np.linalg.det(R), 1.0)
+    # the true rotation is one of the sign choices (distinct principal variances)
+    assert min(np.abs(np.asarray(R) - R0).max() for R in Rs) < 1e-10
+
+
+@pytest.mark.slow
+def test_init_pca_rescues_large_rotations():
+    X, Y, truth, _ = _case(seed=1, angle=150.0)
+    r0 = acpd.register(X, Y, transform="rigid+nonrigid")
+    r = acpd.register(X, Y, transform="rigid+nonrigid", init="pca")
+    assert _rmse(r0.moved, truth) > 0.3 and _rmse(r.moved, truth) < 0.03
+    assert len(r.starts) == 10 and "+pca" in r.start_name
+    assert float(r.objective) <= float(np.min(np.asarray(r.start_objectives))) + 1e-9

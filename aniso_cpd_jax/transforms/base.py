@@ -15,6 +15,9 @@ pure methods on pytrees.  The engine never looks inside ``params`` or ``aux``:
   warm-up) is True during a start's warm-up phase.  Default: ``update``.  A *staged* model
   (``staged = True``) restricts itself during the warm-up (rigid+nonrigid: the similarity
   alone), so the state where its warm-up converged is not a candidate result;
+* ``init_candidates(params0, X, Y, x_weights, y_weights) -> [params]``: initial states a start
+  may begin from (``register(init="pca")``: principal-axes alignments for models with a
+  rotation); the first is params0;
 * ``export(params, aux, Y, hyper) -> fitted``: what ``apply_new`` needs for new points;
 * ``apply_new(fitted, Z) -> T(Z)``: apply the fitted transform to new points (normalised frame);
 * ``inverse_new(fitted, Z, iters) -> (Y, residual)``: points with T(Y) = Z (normalised frame) and
@@ -54,6 +57,10 @@ class TransformModel:
 
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
         raise NotImplementedError
+
+    def init_candidates(self, params0, X, Y, x_weights, y_weights) -> list:
+        """Initial states a start may begin from (``register(init=...)``); [params0] here."""
+        return [params0]
 
     def update_at(self, params, aux, Y, X, stats, Sigma, noise, hyper, warm=None):
         return self.update(params, aux, Y, X, stats, Sigma, noise, hyper)

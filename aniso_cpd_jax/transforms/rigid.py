@@ -37,6 +37,7 @@ when ``register`` normalises X and Y separately; 1 when it does not).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
@@ -49,7 +50,7 @@ from jax import lax
 from .base import TransformModel
 
 __all__ = ["Rigid", "RigidParams", "procrustes", "rigid_moments", "rigid_rotation_step",
-           "cayley"]
+           "cayley", "principal_alignments", "rotation_candidates"]
 
 
 class RigidParams(NamedTuple):
@@ -97,6 +98,36 @@ def skew(w, d):
 def cayley(K):
     """Cayley retraction (I - K/2)^-1 (I + K/2): skew K -> SO(d) (det +1 for every K)."""
     return jnp.eye(K.shape[0], dtype=K.dtype) + _cayley_minus_eye(K)
+
+
+def principal_alignments(X, Y, x_weights, y_weights):
+    """(mu_x, mu_y, [R]): the rotations (det +1) taking Y's principal axes onto X's, one per
+    choice of the axes' signs (2^(d-1)), and the weighted means.  Starting points for rotations
+    far outside EM's basin (``register(init="pca")``); no derivative (a start needs none)."""
+    sg = jax.lax.stop_gradient
+    d = X.shape[1]
+
+    def axes(A, w):
+        n = jnp.sum(w)
+        mu = (w @ A) / n
+        C = (A - mu).T @ ((A - mu) * w[:, None]) / n
+        return mu, jnp.linalg.eigh(0.5 * (C + C.T))[1]
+
+    mx, Ux = axes(sg(X), sg(x_weights))
+    my, Uy = axes(sg(Y), sg(y_weights))
+    dd = _det(Ux) * _det(Uy)
+    Rs = []
+    for signs in itertools.product((1.0, -1.0), repeat=d - 1):
+        last = dd * float(np.prod(signs))
+        D = jnp.concatenate([jnp.asarray(signs, X.dtype), last[None]])
+        Rs.append((Ux * D[None, :]) @ Uy.T)
+    return mx, my, Rs
+
+
+def rotation_candidates(params0, X, Y, x_weights, y_weights):
+    """params0 and params0 moved by each principal-axes alignment (R, and t matching the means)."""
+    mx, my, Rs = principal_alignments(X, Y, x_weights, y_weights)
+    return [params0] + [params0._replace(R=R, t=mx - params0.s * (R @ my)) for R in Rs]
 
 
 def _precision(Sigma):
@@ -344,6 +375,9 @@ class Rigid(TransformModel):
 
     def apply(self, params, aux, Y):
         return params.s * (Y @ params.R.T) + params.t
+
+    def init_candidates(self, params0, X, Y, x_weights, y_weights):
+        return rotation_candidates(params0, X, Y, x_weights, y_weights)
 
     def penalty(self, params, aux, hyper):
         return jnp.zeros((), params.R.dtype)

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 from ..noise import NOISE_MODELS
 from .base import TransformModel
 from .nonrigid import Nonrigid, NonrigidFitted, NonrigidParams
-from .rigid import Rigid, RigidParams
+from .rigid import Rigid, RigidParams, rotation_candidates
 
 __all__ = ["RigidNonrigid", "RigidNonrigidParams", "RigidNonrigidFitted"]
 
@@ -86,6 +86,9 @@ class RigidNonrigid(TransformModel):
     def init(self, Y, aux):
         m = self._rigid.init(Y, aux["motion"])
         return RigidNonrigidParams(R=m.R, s=m.s, t=m.t, W=jnp.zeros_like(Y))
+
+    def init_candidates(self, params0, X, Y, x_weights, y_weights):
+        return rotation_candidates(params0, X, Y, x_weights, y_weights)
 
     def _deformed(self, params, aux, Y):
         return self._field.apply(NonrigidParams(W=params.W), aux["field"], Y)
