@@ -572,7 +572,9 @@ def register(
         ``"implicit"`` (default; implicit function theorem at the EM fixed point, matrix-free
         GMRES adjoint) or ``"unrolled"`` (``lax.scan`` over ``max_iter`` iterations: the gradient
         of exactly the iterations run).  See :mod:`aniso_cpd_jax.diff`.
-      scale: rigid and rigid+nonrigid: estimate the scale s (default, as CPD) or keep s = 1.
+      scale: rigid: estimate the scale s (default, as CPD) or keep s = 1.  rigid+nonrigid: s
+        is the ratio of the sets' RMS radii (default; a free s trades with the deformation and
+        EM does not converge) or s = 1 (``scale=False``), in the original units.
       starts: tuple of start names (static), each a full EM run from the same initial state;
         the result is the run with the lowest final objective E (``res.start``,
         ``res.start_objectives`` say which won and by how much).  ``"cold"``: ``noise``'s model
@@ -581,7 +583,9 @@ def register(
         ``iso_iters`` iterations have run, then with ``noise``'s model.  None (default):
         ``("cold", "isotropic")`` for non-rigid with a non-isotropic noise model,
         ``("isotropic",)`` for rigid and affine, ``("cold",)`` for isotropic noise (all starts are the same
-        run there).  ``("cold",)`` is the single-start run of earlier versions.
+        run there), and ``("cold", "isotropic")`` for rigid+nonrigid with any noise model (its
+        ``"isotropic"`` start also holds the deformation at zero during the warm-up: rigid CPD
+        first, then the joint model).  ``("cold",)`` is the single-start run of earlier versions.
       iso_iters: cap on the isotropic start's warm-up phase (static); None: ``max_iter // 2``.
         ``iso_iters=0`` with ``starts=None`` runs the cold start alone.
       starts_strategy: how several starts run inside the compiled program: ``"map"`` (one after
