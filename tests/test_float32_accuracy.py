@@ -63,12 +63,9 @@ def test_float32_exact_kernel_within_1_2x_of_float64(case):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "needs the float32 fix of the low-rank M-W solve in transforms/nonrigid.py "
-    "(Nonrigid._solve_low_rank): the Woodbury form w = (b - D Qs z) / s, then T = Y + Qs Qs^T w, "
-    "cancels ~eps ||C|| / s ~ 1 in float32; W = Q (z / sqrt(lam)) gives T = Y + Qs z without "
-    "cancellation (measured at M = N = 1000: float32/float64 RMSE 1.86x -> 1.006x)"))
 def test_float32_low_rank_within_1_2x_of_float64(case):
+    """The low-rank M-W solve in its z-form (W = Q L^-1/2 z): the Woodbury form cancelled to
+    ~eps |C| / s ~ 1 in float32 (measured at M = N = 1000: 1.86x float64's RMSE, z-form 1.006x)."""
     r64, r32 = _pair(case, low_rank=100)
     a, b = _rmse(r64.moved, case.X_clean), _rmse(r32.moved, case.X_clean)
     assert a < 0.01

@@ -249,8 +249,8 @@ def test_validation_errors():
 
 
 def test_empty_duplicates_and_zero_confidence():
-    X, Y, _, _ = _pair(n=40)
-    kw = dict(noise="anisotropic", max_iter=8, tol=0.0)
+    X, Y, _, _ = _pair(n=30)
+    kw = dict(noise="anisotropic", max_iter=5, tol=0.0, starts=("cold",))
     r0 = acpd.register(X, Y, **kw)
     re = acpd.register(X, Y, landmarks=(np.array([], int), np.array([], int)), **kw)
     np.testing.assert_array_equal(np.asarray(r0.moved), np.asarray(re.moved))
@@ -325,6 +325,7 @@ def test_jit_vmap_batch_and_grad():
     np.testing.assert_allclose(float(gX[2, 0]), float(fdx), rtol=1e-4, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_float32_runs():
     X, Y, _, _ = _pair(n=40)
     r = acpd.register(X.astype(np.float32), Y.astype(np.float32), landmarks=([2, 9], [2, 9]),
