@@ -258,7 +258,7 @@ def test_empty_duplicates_and_zero_confidence():
     b = acpd.register(X, Y, landmarks=([2, 9, 2, 9, 9], [2, 9, 2, 9, 9]), landmark_alpha=1e-4, **kw)
     np.testing.assert_allclose(np.asarray(a.moved), np.asarray(b.moved), atol=1e-12)
     # pair order does not matter; a confidence-0 pair is no pair
-    c = acpd.register(X, Y, landmarks=([9, 2, 30], [9, 2, 31], [1.0, 1.0, 0.0]),
+    c = acpd.register(X, Y, landmarks=([9, 2, 25], [9, 2, 26], [1.0, 1.0, 0.0]),
                       landmark_alpha=1e-4, **kw)
     np.testing.assert_allclose(np.asarray(a.moved), np.asarray(c.moved), atol=1e-12)
 
