@@ -147,6 +147,34 @@ def synthetic_case(n: int = 500, stds=(0.01, 0.01, 0.05), seed: int = 0, shape: 
     return SyntheticCase(X=X[perm], Y=Y, X_clean=Xc, cov=R @ np.diag(stds**2) @ R.T, rotation=R)
 
 
+class RotatedCase(NamedTuple):
+    X: np.ndarray  # (n, 3) observation: rotated, deformed, noisy; rows in Y's order
+    Y: np.ndarray  # (n, 3) model
+    truth: np.ndarray  # (n, 3) noise-free position of every model point in X
+    rotation: np.ndarray  # (3, 3) the rotation applied
+
+
+def rotated_case(seed: int = 0, angle: float = 90.0, n: int = 300, amplitude: float = 0.15,
+                 stds=(0.01, 0.01, 0.03), scale: float = 1.0, shift=(0.0, 0.0, 0.0)) -> RotatedCase:
+    """A 3-D case for large rotations: a bumpy blob stretched to axes 1 : 0.7 : 0.45 (so that no
+    rotation maps it onto itself), a smooth deformation (``amplitude`` of its RMS radius), a
+    rotation by ``angle`` degrees about a random axis, then ``scale`` and ``shift``, plus
+    anisotropic noise.  X's rows stay in Y's order, so landmark pairs are (i, i)."""
+    rng = np.random.default_rng(1000 + seed)
+    Y = blob(n, seed) * np.array([1.0, 0.7, 0.45])
+    Y = Y - Y.mean(0)
+    Y = Y / np.sqrt(np.mean(np.sum(Y**2, 1)))
+    truth = smooth_deformation(Y, amplitude=amplitude, seed=seed + 1)
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    th = np.deg2rad(angle)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+    truth = scale * truth @ R.T + np.asarray(shift, float)
+    X = truth + anisotropic_noise(n, stds, seed=seed + 9)
+    return RotatedCase(X=X, Y=Y, truth=truth, rotation=R)
+
+
 class ShapeFamily(NamedTuple):
     template: np.ndarray  # (M, d) the mean shape the family varies around
     shapes: list  # S point sets (n_i, d): deformed, noisy, rigidly moved, shuffled, resampled

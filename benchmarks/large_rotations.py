@@ -34,20 +34,11 @@ THRESH = 0.05
 
 
 def case(seed: int, angle: float, n: int = 300):
+    c = datasets.rotated_case(seed, angle, n)
     rng = np.random.default_rng(1000 + seed)
-    Y = datasets.blob(n, seed) * np.array([1.0, 0.7, 0.45])
-    Y = Y - Y.mean(0)
-    Y = Y / np.sqrt(np.mean(np.sum(Y**2, 1)))
-    truth = datasets.smooth_deformation(Y, amplitude=0.15, seed=seed + 1)
-    axis = rng.standard_normal(3)
-    axis /= np.linalg.norm(axis)
-    th = np.deg2rad(angle)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
-    truth = truth @ R.T
-    X = truth + datasets.anisotropic_noise(n, (0.01, 0.01, 0.03), seed=seed + 9)
+    rng.standard_normal(3)  # the draw of the rotation axis inside rotated_case
     lm = np.sort(rng.choice(n, 4, replace=False))
-    return X, Y, truth, lm
+    return c.X, c.Y, c.truth, lm
 
 
 def rmse(a, b):

@@ -118,6 +118,15 @@ def _lm(rng, M, d, K=4):
                      w=jnp.asarray(rng.uniform(0.5, 3.0, K)))
 
 
+def _small_problem(noise, seed, M=14, N=16, d=3):
+    """Random X, Y, posterior statistics, Sigma and landmarks for the rigid / affine M-steps."""
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((N, d))
+    Y = rng.standard_normal((M, d)) * 0.8 + 0.3
+    st = _stats(rng, M, N, X)
+    return X, Y, st, _sigma(noise, rng, d), _lm(rng, M, d)
+
+
 def _Qlm(X, Y, Sigma, stats, lm, T_of, penalty=lambda p: 0.0):
     X, Y, Sigma = jnp.asarray(X), jnp.asarray(Y), jnp.asarray(Sigma)
 
@@ -182,13 +191,8 @@ def test_factored_solve_with_landmarks_equals_dense(shared):
 @pytest.mark.parametrize("noise", ["isotropic", "anisotropic"])
 @pytest.mark.parametrize("scale", [True, False])
 def test_rigid_mstep_zeroes_grad_Q(noise, scale):
-    rng = np.random.default_rng(5)
-    M, N, d = 14, 16, 3
-    X = rng.standard_normal((N, d))
-    Y = rng.standard_normal((M, d)) * 0.8 + 0.3
-    st = _stats(rng, M, N, X)
-    Sigma = _sigma(noise, rng, d)
-    lm = _lm(rng, M, d)
+    X, Y, st, Sigma, lm = _small_problem(noise, 5)
+    M = Y.shape[0]
     hyper = {"lm": lm, "scale_ratio": jnp.asarray(1.2)}
     tm = Rigid(scale=scale, n_inner=30)
     aux = tm.prepare(jnp.asarray(Y), jnp.ones(M), hyper)
@@ -211,13 +215,7 @@ def test_rigid_mstep_zeroes_grad_Q(noise, scale):
 
 @pytest.mark.parametrize("noise", ["isotropic", "anisotropic"])
 def test_affine_mstep_zeroes_grad_Q(noise):
-    rng = np.random.default_rng(6)
-    M, N, d = 14, 16, 3
-    X = rng.standard_normal((N, d))
-    Y = rng.standard_normal((M, d)) * 0.8 + 0.3
-    st = _stats(rng, M, N, X)
-    Sigma = _sigma(noise, rng, d)
-    lm = _lm(rng, M, d)
+    X, Y, st, Sigma, lm = _small_problem(noise, 6)
     hyper = {"lm": lm}
     tm = Affine()
     p = tm.update(tm.init(jnp.asarray(Y), ()), (), jnp.asarray(Y), jnp.asarray(X), st,

@@ -23,27 +23,17 @@ from aniso_cpd_jax.transforms import RigidNonrigid
 
 
 def _case(seed=1, angle=90.0, n=120):
-    rng = np.random.default_rng(1000 + seed)
-    Y = datasets.blob(n, seed) * np.array([1.0, 0.7, 0.45])
-    Y = (Y - Y.mean(0)) / np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, 1)))
-    truth = datasets.smooth_deformation(Y, amplitude=0.15, seed=seed + 1)
-    axis = rng.standard_normal(3)
-    axis /= np.linalg.norm(axis)
-    th = np.deg2rad(angle)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
-    truth = 1.7 * truth @ R.T + np.array([0.3, -0.5, 2.0])
-    X = truth + datasets.anisotropic_noise(n, (0.01, 0.01, 0.03), seed=seed + 9)
-    return X, Y, truth, R
+    c = datasets.rotated_case(seed, angle, n, scale=1.7, shift=(0.3, -0.5, 2.0))
+    return c.X, c.Y, c.truth, c.rotation
 
 
 def _rmse(a, b):
     return float(np.sqrt(np.mean(np.sum((np.asarray(a) - b) ** 2, 1))))
 
 
-def _mstep_problem(noise, seed=0, landmarks=False):
-    rng = np.random.default_rng(seed)
-    M, N, d = 12, 15, 3
+def _random_problem(noise, rng, M=12, N=15, d=3):
+    """Random points, sub-stochastic posteriors (their statistics), a Sigma of the noise
+    model's family and the hyper-parameters of a joint-model M-step."""
     X = jnp.asarray(rng.standard_normal((N, d)))
     Y = jnp.asarray(rng.standard_normal((M, d)) * 0.8)
     P = rng.uniform(0, 1, (M, N)) ** 3
@@ -55,6 +45,13 @@ def _mstep_problem(noise, seed=0, landmarks=False):
          "anisotropic": A @ A.T / d + 0.1 * np.eye(d)}[noise]
     hyper = {"beta": jnp.asarray(1.3), "lam": jnp.asarray(0.7), "scale_ratio": jnp.asarray(1.0),
              "rms_ratio": jnp.asarray(1.1)}
+    return X, Y, st, jnp.asarray(S), hyper
+
+
+def _mstep_problem(noise, seed=0, landmarks=False):
+    rng = np.random.default_rng(seed)
+    M, d = 12, 3
+    X, Y, st, S, hyper = _random_problem(noise, rng)
     if landmarks:
         hyper["lm"] = Landmarks(idx=jnp.array([1, 4, 9]), x=jnp.asarray(rng.standard_normal((3, d))),
                                 w=jnp.array([2.0, 0.5, 1.0]))
@@ -83,17 +80,8 @@ def test_w_step_zeroes_grad_Q(noise, landmarks):
 def test_similarity_step_is_stationary_given_the_w_it_saw(noise):
     """The similarity step minimises Q at the W it was given (before the W-step ran)."""
     rng = np.random.default_rng(2)
-    M, N, d = 12, 15, 3
-    X = jnp.asarray(rng.standard_normal((N, d)))
-    Y = jnp.asarray(rng.standard_normal((M, d)) * 0.8)
-    P = rng.uniform(0, 1, (M, N)) ** 3
-    P = P / P.sum(0, keepdims=True) * 0.8
-    st = EStats(P1=jnp.asarray(P.sum(1)), Pt1=jnp.asarray(P.sum(0)), PX=jnp.asarray(P @ np.asarray(X)),
-                Np=jnp.asarray(P.sum()), nll=jnp.asarray(0.0))
-    A = rng.standard_normal((d, d))
-    S = jnp.asarray(0.3 * np.eye(d) if noise == "isotropic" else A @ A.T / d + 0.1 * np.eye(d))
-    hyper = {"beta": jnp.asarray(1.3), "lam": jnp.asarray(0.7), "scale_ratio": jnp.asarray(1.0),
-             "rms_ratio": jnp.asarray(1.1)}
+    M, d = 12, 3
+    X, Y, st, S, hyper = _random_problem(noise, rng)
     tm = RigidNonrigid(n_inner=30)
     aux = tm.prepare(Y, jnp.ones(M), hyper)
     p0 = tm.init(Y, aux)._replace(W=jnp.asarray(rng.standard_normal((M, d)) * 0.1))
