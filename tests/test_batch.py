@@ -26,6 +26,7 @@ def _cases(sizes, seed=0):
     return out
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop():
     cases = _cases([40, 40, 40])
     Xs = jnp.stack([c[0] for c in cases])

@@ -52,6 +52,7 @@ def test_subsample_skips_weight_zero_points():
     assert set(range(50, 80)) <= set(idx.tolist())
 
 
+@pytest.mark.slow
 def test_downsample_under_jit_vmap_and_rigid(case):
     Xs = jnp.stack([jnp.asarray(case.X), jnp.asarray(case.X[::-1])])
     f = jax.jit(jax.vmap(lambda X: acpd.register(X, case.Y, downsample=100, max_iter=20).moved))

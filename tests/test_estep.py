@@ -187,6 +187,7 @@ def test_em_objective_nonincreasing(noise, low_rank):
                                    rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_em_objective_nonincreasing_paper_order_and_blocks():
     c = datasets.synthetic_case(n=60, seed=2, amplitude=0.08)
     r_paper = acpd.register(c.X, c.Y, order="paper", max_iter=30, tol=0.0)

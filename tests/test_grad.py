@@ -86,6 +86,7 @@ def test_jit_grad_compiles_once(problem, implicit):
     assert vg._cache_size() == 1
 
 
+@pytest.mark.slow
 def test_forward_mode_equals_reverse(problem, implicit):
     X, Y, V, C, dirs = problem
     loss, vg = implicit
@@ -107,6 +108,7 @@ def test_vjp_rule_equals_default(problem, implicit):
         assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a)) < 1e-5
 
 
+@pytest.mark.slow
 def test_unrolled_K_steps_and_agreement(problem, implicit):
     """K-step unrolled gradient matches FD of exactly K iterations, and approaches the implicit
     gradient as K grows.  One compilation: the scan has 120 steps; ``tol`` (traced) freezes the

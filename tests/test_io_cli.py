@@ -87,6 +87,7 @@ def test_saved_result_transforms_like_the_original(tmp_path, case, opts):
         acpd.load_result(tmp_path / "missing.npz")
 
 
+@pytest.mark.slow
 def test_progress_callback(case):
     calls = []
 

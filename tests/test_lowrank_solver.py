@@ -158,6 +158,7 @@ def test_register_factored_path_matches_cholesky_path():
     np.testing.assert_allclose(np.asarray(a.history), np.asarray(b.history), rtol=1e-11)
 
 
+@pytest.mark.slow
 def test_low_rank_matrix_free_switch(monkeypatch):
     """Above DENSE_EIG_MAX_M, low_rank=K never forms G (pivoted Cholesky + QR) and gives the same
     registration as the dense eigh path (to the accuracy of the top-K eigenpairs)."""

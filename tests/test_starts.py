@@ -113,6 +113,7 @@ def test_history_is_the_chosen_starts(trap):
     assert float(res.objective) <= h[n - 1] + 1e-9 * abs(h[n - 1])
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop_and_register_batch(trap, small):
     """Batches of multi-start registrations: vmap, and register_batch's two strategies, equal a
     loop over register (the trap item picks the isotropic start, the others the cold one)."""
