@@ -20,7 +20,8 @@ good.  A limit of 0 is a cold start.  Convergence is declared only after an M-st
 model.  ``fixed_point_map`` (``warm=None``) always uses the final model.
 
 Several starts (:func:`run_starts`): the same problem run once per warm-up limit (``lax.map`` or
-``vmap`` over the limits), sharing the prepared transform (kernel factorisation included); the
+``vmap`` over the limits) and, optionally, per initial state (:func:`start_limits`,
+:func:`initial_states`), sharing the prepared transform (kernel factorisation included); the
 run with the lowest final objective is returned (:func:`select_start`).
 
 Numerics inside jit: Sigma's eigenvalues are floored at a fixed fraction of sigma_0^2, the E-step
