@@ -66,6 +66,7 @@ def implicit(problem):
     return loss, vg
 
 
+@pytest.mark.slow
 def test_implicit_matches_finite_differences(problem, implicit):
     X, Y, V, C, dirs = problem
     loss, vg = implicit

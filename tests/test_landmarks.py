@@ -261,6 +261,7 @@ def test_empty_duplicates_and_zero_confidence():
     np.testing.assert_allclose(np.asarray(a.moved), np.asarray(c.moved), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_alpha_is_in_x_units():
     """Scaling the data by k with alpha scaled by k^2 gives the same registration (normalised)."""
     X, Y, _, _ = _pair(n=40)
@@ -271,6 +272,7 @@ def test_alpha_is_in_x_units():
     np.testing.assert_allclose(10.0 * np.asarray(a.moved), np.asarray(b.moved), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_downsample_keeps_landmark_points():
     X, Y, _, _ = _pair(n=200)
     yi = np.array([3, 50, 120, 199])
