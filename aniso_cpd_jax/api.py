@@ -78,7 +78,10 @@ class RegistrationResult(eqx.Module):
         ``moved = s * Y @ R.T + t``.  B, t: (affine) ``moved = Y @ B.T + t``.  (rigid+nonrigid)
         R, s, t and V: ``moved = s * (Y + v(Y)) @ R.T + t``.
       V: (nonrigid, rigid+nonrigid) the displacement's kernel coefficients in Y's units,
-        v(y) = sum_m exp(-|y - y_m|^2 / (2 (beta y_scale)^2)) V_m.
+        v(y) = sum_m exp(-|y - y_m|^2 / (2 (beta y_scale)^2)) V_m, centred on the (kept) model
+        points (``Y[res.y_index]`` with ``downsample``, so V then has K rows).  rigid+nonrigid:
+        ``moved = s * (Y + v(Y)) @ R.T + t``; nonrigid: ``moved = x_mean + (x_scale / y_scale)
+        * (Y - y_mean + v(Y))`` with ``res.frame`` (the same when ``normalize=False``).
     """
 
     moved: Float[Array, "M d"]
@@ -141,12 +144,13 @@ class RegistrationResult(eqx.Module):
 
     @property
     def t(self) -> Float[Array, " d"]:
-        """Rigid / affine: translation in X's frame."""
+        """Rigid, affine, rigid+nonrigid: translation in X's frame."""
         return self._parameter("t")
 
     @property
     def V(self) -> Float[Array, "M d"]:
-        """Non-rigid: the displacement's kernel coefficients in Y's units (see the class doc)."""
+        """Non-rigid and rigid+nonrigid: the displacement's kernel coefficients in Y's units
+        (see the class doc)."""
         return self._parameter("V")
 
     @property
@@ -282,8 +286,9 @@ def default_starts(transform: str, noise: str) -> tuple:
     """
     if transform == "rigid+nonrigid":
         # the "isotropic" start runs the similarity alone (rigid CPD) first, then the joint
-        # model; the cold start fits both from the first iteration.  Measured
-        # (benchmarks/large_rotations.py): each wins cases the other loses
+        # model; the cold start fits both from the first iteration.  Measured on the stretched
+        # blob of benchmarks/large_rotations.py (seed 0, 0 degrees): the isotropic start alone
+        # RMSE 0.116, both starts 0.0089; both starts were never worse in 10 such cases
         return ("cold", "isotropic")
     if noise == "isotropic":
         return ("cold",)
@@ -452,18 +457,25 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
     if landmarks is not None:  # (y index, x index, confidence): targets from the full X
         lm_y, lm_x, lm_c = landmarks
         # alpha is a variance in X's units: alpha / x_scale^2 in the normalised frame
-        lm = make_landmarks(lm_y, lm_x, lm_c, Xn, landmark_alpha / frame.x_scale**2)
+        lm = make_landmarks(lm_y, lm_x, lm_c, Xn, landmark_alpha / frame.x_scale**2,
+                            Y.shape[0])
     if downsample is not None:  # register K kept points of each set, then map all of Y
         kx, ky = jax.random.split(jax.random.PRNGKey(seed))
         if X.shape[0] > downsample:
             x_index = subsample_indices(kx, x_weights, downsample)
             Xn, x_weights = Xn[x_index], x_weights[x_index]
         if Y.shape[0] > downsample:
-            keep = None if lm is None else jnp.zeros((Y.shape[0],), bool).at[lm.idx].set(True)
+            # the model points of (weighted) landmark pairs are always kept
+            keep = None if lm is None else \
+                jnp.zeros((Y.shape[0],), bool).at[lm.idx].max(lm.w > 0)
             y_index = subsample_indices(ky, y_weights, downsample, keep)
             Yn, y_weights = Yn[y_index], y_weights[y_index]
-            if lm is not None:  # the landmarks' model points are kept: their new positions
-                lm = lm._replace(idx=jnp.searchsorted(y_index, lm.idx).astype(lm.idx.dtype))
+            if lm is not None:  # their positions among the kept points; a pair whose point
+                # could not be kept (more landmark points than K, possible only under jit,
+                # where the boundary check cannot count them) is dropped
+                pos = jnp.clip(jnp.searchsorted(y_index, lm.idx), 0, downsample - 1)
+                lm = lm._replace(idx=pos.astype(lm.idx.dtype),
+                                 w=jnp.where(y_index[pos] == lm.idx, lm.w, 0.0))
     tmodel = make_transform(transform, low_rank=low_rank, scale=scale)
     nmodel = NOISE_MODELS[noise]
     warm_caps = start_limits(limits)[0]
@@ -623,11 +635,14 @@ def register(
         pair (0 drops a pair).  Each pair adds 1/2 confidence |x - T(y)|^2 / landmark_alpha to
         the objective (the Extended CPD of Golyanik et al.); every transform and noise model
         accepts them.  Duplicate pairs count once; K = 0 is the same as None.  With
-        ``downsample`` the landmarks' model points are always among the kept points.
+        ``downsample`` the landmarks' model points are always among the kept points.  Traced
+        indices (under jit / vmap) are not range-checked: a pair with an index out of range or a
+        negative confidence is dropped (weight 0).
       landmark_alpha: the landmark residuals' variance alpha, in X's squared units (small =
-        trusted; ECPD's ``e_alpha``, default 1e-8).  Traced (differentiable).  In float32 keep
-        alpha above about 1e-6 of X's squared scale: smaller values only ill-condition the
-        M-step systems.
+        trusted; ECPD's ``e_alpha``, default 1e-8).  Traced (differentiable).  In float32 prefer
+        alpha >= 1e-6 of X's squared scale: smaller values (the default included) ill-condition
+        the M-step systems (measured: float32 results matched float64, but E rose slightly in
+        a few iterations).
 
       init: where the starts begin (static).  ``"identity"`` (default): the identity transform.
         ``"pca"`` (rigid and rigid+nonrigid): also from each rotation that takes Y's principal

@@ -242,6 +242,8 @@ def _register_files(args) -> int:
     opts = dict(transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
                 w=args.w, max_iter=args.max_iter, tol=args.tol, normalize=not args.no_normalize,
                 low_rank=low_rank, downsample=downsample, seed=args.seed, starts=starts)
+    if args.init != "identity":
+        opts["init"] = args.init
     if args.landmarks:
         opts.update(landmarks=_read_landmarks(args.landmarks), landmark_alpha=args.landmark_alpha)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
@@ -334,6 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "fitted jointly, for large rotations)")
     r.add_argument("-n", "--noise", default="anisotropic",
                    choices=("isotropic", "diagonal", "anisotropic"), help="noise model")
+    r.add_argument("--init", default="identity", choices=("identity", "pca"),
+                   help="rigid, rigid+nonrigid: 'pca' also starts from the principal-axes "
+                   "alignments (large rotations; about 5x the cost in 3-D)")
     r.add_argument("--landmarks", metavar="PAIRS", help="text file of known correspondences, "
                    "one pair per line: MOVING point index, FIXED point index (0-based), "
                    "optionally a confidence")

@@ -259,6 +259,12 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
         theta, info = fp(dyn_, theta0_)
         fb = info[7] > 0  # the chosen candidate is a converged warm-up state
         _, rhs = jax.jvp(lambda d: F(theta, d, fb), (dyn_,), (ddyn,))  # dF/dp dp
+        # a leaf of theta the map holds constant (e.g. rigid+nonrigid's scale) has a zero
+        # tangent that does not depend on ddyn, which custom_linear_solve cannot transpose:
+        # make every leaf (trivially) linear in ddyn
+        lin0 = sum((0.0 * jnp.sum(t)).astype(dt) for t in jax.tree_util.tree_leaves(ddyn)
+                   if jnp.issubdtype(jnp.result_type(t), jnp.inexact))
+        rhs = jax.tree_util.tree_map(lambda r: r + lin0.astype(r.dtype), rhs)
         _, J = jax.linearize(lambda th: F(th, dyn_, fb), theta)
 
         def matvec(v):  # (I - J) v

@@ -24,7 +24,8 @@ system per principal axis j, with the landmark weight scaled by that axis' varia
 A noisy axis (large l_j) leans on the landmarks more, a precise one on the data.
 
 Duplicate pairs (the same (y, x) index pair twice) count once, as in ECPD's binary
-correspondence matrix; a model point may have several different landmark targets.
+correspondence matrix, with the confidence of their first entry of positive confidence; a model
+point may have several different landmark targets.
 """
 
 from __future__ import annotations
@@ -62,20 +63,28 @@ def landmark_stats(lm: Landmarks, M: int):
     return P1, PX
 
 
-def _first_occurrence(y_idx, x_idx):
-    """(K,) bool: pair k is not a repeat of an earlier pair (O(K^2), jittable)."""
+def _first_occurrence(y_idx, x_idx, conf):
+    """(K,) bool: pair k is not a repeat of an earlier pair of positive confidence (O(K^2),
+    jittable); so a repeated pair counts once, with the confidence of its first such entry."""
     K = y_idx.shape[0]
     same = (y_idx[:, None] == y_idx[None, :]) & (x_idx[:, None] == x_idx[None, :])
-    earlier = jnp.tril(jnp.ones((K, K), bool), k=-1)
+    earlier = jnp.tril(jnp.ones((K, K), bool), k=-1) & (conf[None, :] > 0)
     return ~jnp.any(same & earlier, axis=1)
 
 
-def make_landmarks(y_idx, x_idx, conf, Xn, alpha_n) -> Landmarks:
+def make_landmarks(y_idx, x_idx, conf, Xn, alpha_n, M: int) -> Landmarks:
     """Landmarks in the normalised frame: targets gathered from the (normalised) X, weights
-    conf / alpha_n with duplicate pairs counted once."""
-    keep = _first_occurrence(y_idx, x_idx)
-    w = jnp.where(keep, conf, 0.0) / alpha_n
-    return Landmarks(idx=y_idx, x=Xn[x_idx], w=w.astype(Xn.dtype))
+    conf / alpha_n with duplicate pairs counted once.  Under jit the indices and confidences are
+    not checked at the boundary: a pair with an index out of range or a negative confidence gets
+    weight 0 (it is dropped, never wrapped or clamped onto another point)."""
+    N = Xn.shape[0]
+    ok = (y_idx >= 0) & (y_idx < M) & (x_idx >= 0) & (x_idx < N) & (conf > 0)
+    conf = jnp.where(ok, conf, 0.0)
+    keep = _first_occurrence(y_idx, x_idx, conf)
+    w = jnp.where(keep & ok, conf, 0.0) / alpha_n
+    yi = jnp.clip(y_idx, 0, M - 1)
+    xi = jnp.clip(x_idx, 0, N - 1)
+    return Landmarks(idx=yi, x=Xn[xi], w=w.astype(Xn.dtype))
 
 
 def _index_array(name, a, n):

@@ -333,3 +333,27 @@ def test_float32_runs():
     assert r.moved.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(r.moved)))
     r64 = acpd.register(X, Y, landmarks=([2, 9], [2, 9]), landmark_alpha=1e-3, max_iter=30)
     assert np.abs(np.asarray(r.moved) - np.asarray(r64.moved)).max() < 1e-3
+
+
+def test_traced_bad_pairs_are_dropped():
+    """Under jit the boundary cannot check indices: out-of-range pairs and negative confidences
+    get weight 0 (never wrapped or clamped onto another point)."""
+    X, Y, _, _ = _pair(n=30)
+    kw = dict(noise="anisotropic", max_iter=6, tol=0.0, starts=("cold",), landmark_alpha=1e-3)
+    ref = acpd.register(X, Y, landmarks=([2, 9], [2, 9]), **kw)
+    f = jax.jit(lambda yi, xi, c: acpd.register(X, Y, landmarks=(yi, xi, c), **kw).moved)
+    out = f(jnp.array([2, 9, 100, -1, 5]), jnp.array([2, 9, 3, 4, 5]),
+            jnp.array([1.0, 1.0, 1.0, 1.0, -5.0]))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref.moved), atol=1e-12)
+
+
+@pytest.mark.slow
+def test_batch_downsample_with_landmarks_equals_single():
+    X, Y, _, _ = _pair(n=60)
+    kw = dict(max_iter=15, tol=0.0, downsample=30, landmark_alpha=1e-3)
+    lms = [([2, 9, 40], [2, 9, 40]), ([5], [5])]
+    res = acpd.register_batch([X, X], [Y, Y], landmarks=lms, **kw)
+    for b in range(2):
+        one = acpd.register(X, Y, landmarks=lms[b], **kw)
+        np.testing.assert_array_equal(np.asarray(res[b].y_index), np.asarray(one.y_index))
+        np.testing.assert_allclose(np.asarray(res[b].moved), np.asarray(one.moved), atol=1e-9)

@@ -204,3 +204,18 @@ def test_init_pca_rescues_large_rotations():
     assert _rmse(r0.moved, truth) > 0.3 and _rmse(r.moved, truth) < 0.03
     assert len(r.starts) == 10 and "+pca" in r.start_name
     assert float(r.objective) <= float(np.min(np.asarray(r.start_objectives))) + 1e-9
+
+
+def test_default_gradient_with_a_held_parameter():
+    """The implicit (jvp-rule) gradient with respect to a hyper-parameter works when the EM map
+    holds a parameter constant (rigid+nonrigid's scale; rigid with scale=False): it used to fail
+    to transpose.  Rigid with scale=False converges, so it is checked against FD too."""
+    X, Y, _, _ = _case(angle=30.0, n=40)
+    f = lambda b: jnp.sum(acpd.register(X, Y, transform="rigid+nonrigid", beta=b,  # noqa: E731
+                                        max_iter=20).moved[:3] ** 2)
+    assert np.isfinite(float(jax.grad(f)(2.0)))
+    g = lambda w: jnp.sum(acpd.register(X, Y, transform="rigid", scale=False, w=w,  # noqa: E731
+                                        tol=1e-12, max_iter=500).moved[:3] ** 2)
+    h = 1e-5
+    fd = (g(0.1 + h) - g(0.1 - h)) / (2 * h)
+    np.testing.assert_allclose(float(jax.grad(g)(0.1)), float(fd), rtol=1e-3, atol=1e-8)
