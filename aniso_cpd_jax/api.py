@@ -397,33 +397,24 @@ def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strate
 # the jitted core
 # --------------------------------------------------------------------------------------------
 
+def _mean_scale(A, wts):
+    """Weighted mean and RMS distance from it (1 for a single repeated point: nothing to scale)."""
+    n = jnp.sum(wts)
+    mu = jnp.sum(A * wts[:, None], axis=0) / n
+    Ac = A - mu
+    scale = jnp.sqrt(jnp.sum(wts * jnp.sum(Ac * Ac, axis=1)) / n)
+    return mu, jnp.where(scale > 0, scale, 1.0)
+
+
 def _normalize_frame(X, Y, x_weights, y_weights, normalize: bool) -> Frame:
     d = X.shape[1]
     if not normalize:
         z = jnp.zeros((d,), X.dtype)
         one = jnp.ones((), X.dtype)
         return Frame(x_mean=z, x_scale=one, y_mean=z, y_scale=one)
-
-    def stats(A, wts):
-        n = jnp.sum(wts)
-        mu = jnp.sum(A * wts[:, None], axis=0) / n
-        Ac = A - mu
-        scale = jnp.sqrt(jnp.sum(wts * jnp.sum(Ac * Ac, axis=1)) / n)
-        # a single repeated point has scale 0: fall back to 1 (nothing to scale)
-        scale = jnp.where(scale > 0, scale, 1.0)
-        return mu, scale
-
-    xm, xs = stats(X, x_weights)
-    ym, ys = stats(Y, y_weights)
+    xm, xs = _mean_scale(X, x_weights)
+    ym, ys = _mean_scale(Y, y_weights)
     return Frame(x_mean=xm, x_scale=xs, y_mean=ym, y_scale=ys)
-
-
-def _rms(A, wts):
-    """Weighted RMS distance of the points from their weighted mean."""
-    n = jnp.sum(wts)
-    Ac = A - jnp.sum(A * wts[:, None], axis=0) / n
-    r = jnp.sqrt(jnp.sum(wts * jnp.sum(Ac * Ac, axis=1)) / n)
-    return jnp.where(r > 0, r, 1.0)
 
 
 def subsample_indices(key, weights, K: int, keep=None):
@@ -483,7 +474,7 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
         nmodel = WarmUp(main=nmodel, warm_iters=max(warm_caps))
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
              # RMS radius of X over Y's (normalised frame): rigid+nonrigid's scale
-             "rms_ratio": _rms(Xn, x_weights) / _rms(Yn, y_weights),
+             "rms_ratio": _mean_scale(Xn, x_weights)[1] / _mean_scale(Yn, y_weights)[1],
              "scale_ratio": frame.y_scale / frame.x_scale,  # s of a scale-free rigid motion
              "x_scale": frame.x_scale}  # for the progress hook's noise std in X's frame
     if lm is not None:

@@ -29,6 +29,7 @@ from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .api import RegistrationResult, register
+from .landmarks import check_landmarks
 
 __all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result"]
 
@@ -205,23 +206,20 @@ def _pad_landmarks(landmarks, B, n_x, n_y, dt):
         raise ValueError(f"landmarks: expected one entry per item ({B}), got {len(landmarks)}")
     items = []
     for i, lm in enumerate(landmarks):
-        if lm is None:
+        if lm is not None and (not isinstance(lm, (tuple, list)) or len(lm) not in (2, 3)):
+            raise ValueError(f"landmarks {i}: expected (y_index, x_index[, confidence])")
+        # register's own validation, against this item's real sizes
+        try:
+            chk = None if lm is None or np.size(lm[0]) == 0 else \
+                check_landmarks(tuple(lm), int(n_y[i]), int(n_x[i]), 1.0)
+        except ValueError as e:
+            raise ValueError(f"landmarks {i}: {e}") from None
+        if chk is None:
             items.append((np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0)))
             continue
-        if not isinstance(lm, (tuple, list)) or len(lm) not in (2, 3):
-            raise ValueError(f"landmarks {i}: expected (y_index, x_index[, confidence])")
-        yi, xi = np.asarray(lm[0]), np.asarray(lm[1])
-        for name, a, n in (("y_index", yi, n_y[i]), ("x_index", xi, n_x[i])):
-            if a.ndim != 1 or not (np.issubdtype(a.dtype, np.integer) or a.size == 0):
-                raise ValueError(f"landmarks {i}: {name} must be a 1-D array of integer indices")
-            if a.size and (a.min() < 0 or a.max() >= n):
-                raise ValueError(f"landmarks {i}: {name} must hold indices in [0, {n})")
-        if yi.shape != xi.shape:
-            raise ValueError(f"landmarks {i}: y_index and x_index must have the same length")
-        c = np.ones(yi.shape) if len(lm) == 2 or lm[2] is None else np.asarray(lm[2], float)
-        if c.shape != yi.shape or not np.all(np.isfinite(c)) or np.any(c < 0):
-            raise ValueError(f"landmarks {i}: confidence must be finite, non-negative, one per pair")
-        items.append((yi.astype(np.int32), xi.astype(np.int32), c))
+        yi, xi, c = (np.asarray(v) for v in (chk[0], chk[1],
+                                             np.ones(len(chk[0])) if chk[2] is None else chk[2]))
+        items.append((yi, xi, c))
     K = max(len(t[0]) for t in items)
     if K == 0:
         return None

@@ -25,7 +25,9 @@ es = importlib.import_module("aniso_cpd_jax.estep")
 gemm = es._block_stats
 
 
-def mixed(A, logc, Xb, Xwb, xb_w):
+def _mixed(A, logc, Xb, Xwb, xb_w, gemm32):
+    """The GEMM E-step block with the exponentials in float32 (and, with ``gemm32``, the second
+    product in float32 too); sums and results in float64."""
     B, d = Xwb.shape
     half_x2 = 0.5 * jnp.sum(Xwb * Xwb, axis=1)
     Xa = jnp.concatenate([Xwb, jnp.ones_like(Xwb[:, :1])], axis=1)
@@ -33,32 +35,24 @@ def mixed(A, logc, Xb, Xwb, xb_w):
     lc = logc + half_x2
     mx = jnp.maximum(jnp.max(g, axis=0), lc)
     ek = jnp.exp((g - mx[None, :]).astype(jnp.float32))
+    if not gemm32:
+        ek = ek.astype(jnp.float64)
     s = jnp.sum(ek, axis=0, dtype=jnp.float64)
-    den = s + jnp.exp(lc - mx)
-    den = jnp.where(xb_w > 0, den, 1.0)
-    lse = mx - half_x2 + jnp.log(den)
-    c = xb_w / den
-    V = jnp.concatenate([Xb * c[:, None], c[:, None]], axis=1)
-    R = (ek @ V.astype(jnp.float32)).astype(jnp.float64)
-    ll = jnp.sum(jnp.where(xb_w > 0, xb_w * lse, 0.0))
-    return R[:, d], s * c, R[:, :d], ll
-
-
-def mixed_exp(A, logc, Xb, Xwb, xb_w):
-    B, d = Xwb.shape
-    half_x2 = 0.5 * jnp.sum(Xwb * Xwb, axis=1)
-    Xa = jnp.concatenate([Xwb, jnp.ones_like(Xwb[:, :1])], axis=1)
-    g = A @ Xa.T
-    lc = logc + half_x2
-    mx = jnp.maximum(jnp.max(g, axis=0), lc)
-    ek = jnp.exp((g - mx[None, :]).astype(jnp.float32)).astype(jnp.float64)
-    s = jnp.sum(ek, axis=0)
     den = jnp.where(xb_w > 0, s + jnp.exp(lc - mx), 1.0)
     lse = mx - half_x2 + jnp.log(den)
     c = xb_w / den
-    R = ek @ jnp.concatenate([Xb * c[:, None], c[:, None]], axis=1)
+    V = jnp.concatenate([Xb * c[:, None], c[:, None]], axis=1)
+    R = (ek @ V.astype(ek.dtype)).astype(jnp.float64)
     ll = jnp.sum(jnp.where(xb_w > 0, xb_w * lse, 0.0))
     return R[:, d], s * c, R[:, :d], ll
+
+
+def mixed(A, logc, Xb, Xwb, xb_w):
+    return _mixed(A, logc, Xb, Xwb, xb_w, gemm32=True)
+
+
+def mixed_exp(A, logc, Xb, Xwb, xb_w):
+    return _mixed(A, logc, Xb, Xwb, xb_w, gemm32=False)
 
 
 def direct(A, logc, Xb, Xwb, xb_w):

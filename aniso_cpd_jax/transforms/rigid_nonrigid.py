@@ -99,11 +99,15 @@ class RigidNonrigid(TransformModel):
     def penalty(self, params, aux, hyper):
         return self._field.penalty(NonrigidParams(W=params.W), aux["field"], hyper)
 
+    def _motion_step(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        """The similarity's M-step on the deformed model points Y + G W."""
+        return self._rigid.update(RigidParams(R=params.R, s=params.s, t=params.t),
+                                  aux["motion"], self._deformed(params, aux, Y), X, stats,
+                                  Sigma, noise, hyper)
+
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
         # 1. the similarity, on the deformed model points
-        Yv = self._deformed(params, aux, Y)
-        m = self._rigid.update(RigidParams(R=params.R, s=params.s, t=params.t), aux["motion"],
-                               Yv, X, stats, Sigma, noise, hyper)
+        m = self._motion_step(params, aux, Y, X, stats, Sigma, noise, hyper)
         # 2. the deformation, in the model's frame: x^ = R^T (x - t) / s
         s_safe = jnp.where(m.s > 0, m.s, 1.0)
         PXh = ((stats.PX - stats.P1[:, None] * m.t[None, :]) @ m.R) / s_safe
@@ -128,9 +132,7 @@ class RigidNonrigid(TransformModel):
             return self.update(params, aux, Y, X, stats, Sigma, noise, hyper)
 
         def motion_only():
-            m = self._rigid.update(RigidParams(R=params.R, s=params.s, t=params.t),
-                                   aux["motion"], self._deformed(params, aux, Y), X, stats,
-                                   Sigma, noise, hyper)
+            m = self._motion_step(params, aux, Y, X, stats, Sigma, noise, hyper)
             return RigidNonrigidParams(R=m.R, s=m.s, t=m.t, W=params.W)
 
         return jax.lax.cond(warm, motion_only,
