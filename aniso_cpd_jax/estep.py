@@ -39,6 +39,11 @@ class EStats(NamedTuple):
     PX: Float[Array, "M d"]
     Np: Float[Array, ""]
     nll: Float[Array, ""]
+    #: with per-point covariances (``register(x_cov=...)``, :mod:`aniso_cpd_jax.percov`) the
+    #: transform M-steps consume these instead of (P1, PX, Sigma): PA_m = sum_n p_mn A_n and
+    #: PAX_m = sum_n p_mn A_n x_n with A_n = (Sigma + C_n)^-1; None otherwise
+    PA: Float[Array, "M d d"] | None = None
+    PAX: Float[Array, "M d"] | None = None
 
 
 def choose_block(M: int, N: int) -> int:

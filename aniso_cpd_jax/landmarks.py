@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Landmarks", "landmark_energy", "landmark_stats", "make_landmarks",
+__all__ = ["Landmarks", "landmark_energy", "landmark_stats", "make_landmarks", "fold_landmarks",
            "check_landmarks"]
 
 
@@ -150,3 +150,15 @@ def n_landmark_points(y_index) -> int | None:
         return None
     return int(np.unique(np.asarray(y_index)).size)
 
+
+
+def fold_landmarks(PA, PAX, lm: Landmarks | None):
+    """The per-point-metric form of the transform M-step's data (see :class:`~.estep.EStats`'s
+    PA, PAX) with the landmark term folded in: the step minimises
+    1/2 sum_m t_m^T PA_m t_m - t_m^T PAX_m, and each pair adds w_k I to PA at its model point
+    and w_k x_k to PAX (1/2 w_k |x_k - t_m|^2 up to a constant)."""
+    if lm is None:
+        return PA, PAX
+    Pl, PXl = landmark_stats(lm, PA.shape[0])
+    d = PA.shape[-1]
+    return PA + Pl[:, None, None] * jnp.eye(d, dtype=PA.dtype), PAX + PXl
