@@ -435,7 +435,7 @@ def subsample_indices(key, weights, K: int, keep=None):
                                    "limits", "starts_strategy", "select", "downsample",
                                    "callback"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None,
-                   landmark_alpha=None, *, transform, noise, max_iter,
+                   landmark_alpha=None, x_cov=None, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
                    starts=("cold",), limits=(0,), starts_strategy="map",
                    select="bic", downsample=None, seed=None, callback=None):
@@ -450,11 +450,13 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
         # alpha is a variance in X's units: alpha / x_scale^2 in the normalised frame
         lm = make_landmarks(lm_y, lm_x, lm_c, Xn, landmark_alpha / frame.x_scale**2,
                             Y.shape[0])
+    Cn = None if x_cov is None else x_cov / frame.x_scale**2  # a covariance in X's units
     if downsample is not None:  # register K kept points of each set, then map all of Y
         kx, ky = jax.random.split(jax.random.PRNGKey(seed))
         if X.shape[0] > downsample:
             x_index = subsample_indices(kx, x_weights, downsample)
             Xn, x_weights = Xn[x_index], x_weights[x_index]
+            Cn = None if Cn is None else Cn[x_index]
         if Y.shape[0] > downsample:
             # the model points of (weighted) landmark pairs are always kept
             keep = None if lm is None else \
@@ -479,6 +481,8 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
              "x_scale": frame.x_scale}  # for the progress hook's noise std in X's frame
     if lm is not None:
         hyper["lm"] = lm
+    if Cn is not None:
+        hyper["x_cov"] = Cn
     out, sinfo = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper,
                              max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
                              limits=limits, strategy=starts_strategy, select=select,
@@ -547,6 +551,7 @@ def register(
     landmarks=None,
     landmark_alpha: float = 1e-8,
     init: str = "identity",
+    x_cov=None,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -641,6 +646,15 @@ def register(
         of them, all in the one compiled program, the best objective winning as for ``starts``
         (names such as ``"isotropic+pca2"``).  For rotations far outside EM's basin of
         convergence (beyond about 90 degrees), at 2^(d-1) + 1 times the cost.
+      x_cov: None, or the known localisation error of each observed point, in X's squared
+        units: (N, d, d) symmetric PSD covariances C_n, (N, d) per-axis variances or (N,)
+        isotropic variances.  The component density of x_n becomes N(x_n; T(y_m), Sigma + C_n):
+        ``noise`` is then the model of the *additional* error Sigma shared by all points (learned
+        as usual; ``cov`` reports it, without the C_n).  Works with every transform, noise
+        model, landmarks, low rank, downsample, jit, vmap and grad (also with respect to
+        x_cov).  An EM iteration costs two passes over the M x N pairs instead of one (see the
+        user guide's page on per-point uncertainty).  With every C_n = 0 the result equals
+        x_cov=None up to rounding.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -690,13 +704,14 @@ def register(
         raise ValueError(f"low_rank: must be <= the number of (kept) model points {M_fit}, "
                          f"got {low_rank}")
     _check_memory(transform, low_rank, M_fit, dt)
+    x_cov = check_cov("x_cov", x_cov, X.shape[0], X.shape[1], dt)
     X = jnp.asarray(X, dt)
     Y = jnp.asarray(Y, dt)
     x_weights = _check_weights("x_weights", x_weights, X.shape[0], dt)
     y_weights = _check_weights("y_weights", y_weights, Y.shape[0], dt)
     scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
     return _register_impl(X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
-                          lms, None if lms is None else scal(landmark_alpha),
+                          lms, None if lms is None else scal(landmark_alpha), x_cov,
                           transform=transform, noise=noise, max_iter=int(max_iter),
                           normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
                           order=order, block=None if block is None else int(block),
@@ -704,6 +719,47 @@ def register(
                           starts=starts, limits=limits, starts_strategy=starts_strategy,
                           select=select, downsample=None if downsample is None else int(downsample),
                           seed=None if downsample is None else int(seed), callback=callback)
+
+
+def check_cov(name, C, n, d, dt):
+    """Validate per-point covariances at the Python boundary and return them as (n, d, d):
+    (n,) isotropic variances, (n, d) per-axis variances or (n, d, d) symmetric PSD matrices;
+    finite, non-negative (values are not checked when traced)."""
+    if C is None:
+        return None
+    if isinstance(C, (list, tuple)):
+        C = np.asarray(C, float)
+    shape = tuple(jnp.shape(C))
+    if shape not in ((n,), (n, d), (n, d, d)):
+        raise ValueError(f"{name}: expected shape ({n},), ({n}, {d}) or ({n}, {d}, {d}) "
+                         f"(one variance, d per-axis variances or a d x d covariance per "
+                         f"point), got {shape}")
+    if not jnp.issubdtype(jnp.result_type(C), jnp.number) or \
+            jnp.issubdtype(jnp.result_type(C), jnp.complexfloating):
+        raise ValueError(f"{name}: expected real numbers, got dtype {jnp.result_type(C)}")
+    if _is_concrete(C):
+        a = np.asarray(C, float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: contains NaN or inf")
+        if a.ndim < 3 and np.any(a < 0):
+            raise ValueError(f"{name}: variances must be non-negative, min {a.min():.3g}")
+        if a.ndim == 3 and n:
+            scale = max(float(np.max(np.abs(a))), 1e-300)
+            asym = float(np.max(np.abs(a - np.swapaxes(a, 1, 2))))
+            if asym > 1e-8 * scale:
+                raise ValueError(f"{name}: covariances must be symmetric (max |C - C^T| = "
+                                 f"{asym:.3g})")
+            lo = float(np.min(np.linalg.eigvalsh(0.5 * (a + np.swapaxes(a, 1, 2)))))
+            if lo < -1e-8 * scale:
+                raise ValueError(f"{name}: covariances must be positive semi-definite "
+                                 f"(smallest eigenvalue {lo:.3g})")
+    C = jnp.asarray(C, dt)
+    eye = jnp.eye(d, dtype=dt)
+    if C.ndim == 1:
+        return C[:, None, None] * eye
+    if C.ndim == 2:
+        return C[:, :, None] * eye
+    return 0.5 * (C + jnp.swapaxes(C, 1, 2))
 
 
 def _check_weights(name, wts, n, dt):

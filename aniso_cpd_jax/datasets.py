@@ -21,6 +21,10 @@ __all__ = [
     "anisotropic_noise",
     "SyntheticCase",
     "synthetic_case",
+    "HeteroscedasticCase",
+    "heteroscedastic_case",
+    "random_ellipsoids",
+    "depth_sensor_covariances",
     "ShapeFamily",
     "shape_family",
 ]
@@ -145,6 +149,64 @@ def synthetic_case(n: int = 500, stds=(0.01, 0.01, 0.05), seed: int = 0, shape: 
     X = Xc + anisotropic_noise(len(Y), stds, R, seed=seed + 2)
     perm = rng.permutation(len(X))
     return SyntheticCase(X=X[perm], Y=Y, X_clean=Xc, cov=R @ np.diag(stds**2) @ R.T, rotation=R)
+
+
+class HeteroscedasticCase(NamedTuple):
+    X: np.ndarray  # (n, d) observation, rows shuffled
+    Y: np.ndarray  # (n, d) model
+    truth: np.ndarray  # (n, d) noise-free position of every model point (Y's order)
+    x_cov: np.ndarray  # (n, d, d) each observed point's error covariance (X's order)
+
+
+def random_ellipsoids(n: int, d: int, std_range=(0.005, 0.08), ratio: float = 4.0,
+                      seed: int = 0) -> np.ndarray:
+    """n error covariances varying in size and direction: for each, a random orientation, a
+    size s drawn log-uniformly in ``std_range`` and axis standard deviations s, s / ratio, ...
+    (one long axis, the others ``ratio`` times shorter)."""
+    rng = np.random.default_rng(seed)
+    s = np.exp(rng.uniform(np.log(std_range[0]), np.log(std_range[1]), n))
+    stds = np.ones((n, d)) / ratio
+    stds[:, 0] = 1.0
+    stds = stds * s[:, None]
+    R = np.stack([random_rotation(d, rng) for _ in range(n)])
+    return np.einsum("nij,nj,nkj->nik", R, stds**2, R)
+
+
+def depth_sensor_covariances(P: np.ndarray, camera, sigma_ray: float = 0.002,
+                             sigma_lateral: float = 0.001, d0: float = 1.0) -> np.ndarray:
+    """Error covariances of points P (n, 3) seen by a depth sensor at ``camera``: along the
+    viewing ray the standard deviation grows with the square of the range r (stereo and
+    time-of-flight depth error, sigma_ray (r / d0)^2), across it linearly (the pixel's footprint,
+    sigma_lateral (r / d0))."""
+    v = P - np.asarray(camera, float)[None, :]
+    r = np.linalg.norm(v, axis=1)
+    u = v / r[:, None]
+    s_ray = sigma_ray * (r / d0) ** 2
+    s_lat = sigma_lateral * (r / d0)
+    eye = np.eye(P.shape[1])[None]
+    uu = u[:, :, None] * u[:, None, :]
+    return s_ray[:, None, None] ** 2 * uu + s_lat[:, None, None] ** 2 * (eye - uu)
+
+
+def heteroscedastic_case(n: int = 400, seed: int = 0, shape: str = "blob",
+                         amplitude: float = 0.06, std_range=(0.005, 0.08),
+                         ratio: float = 4.0, x_cov=None) -> HeteroscedasticCase:
+    """A model Y, its smooth deformation (the truth) and an observation whose every point has
+    its own error ellipsoid (:func:`random_ellipsoids`, sizes in units of the shape's RMS
+    radius; or the given (n, d, d) ``x_cov``, in Y's order), drawn from exactly that
+    covariance.  The rows of X (and of the returned x_cov) are then shuffled."""
+    rng = np.random.default_rng(5000 + seed)
+    Y = make_shape(shape, n, seed=seed)
+    Y = Y - Y.mean(0)
+    Y = Y / np.sqrt(np.mean(np.sum(Y**2, 1)))
+    d = Y.shape[1]
+    truth = smooth_deformation(Y, amplitude=amplitude, seed=seed + 1)
+    C = random_ellipsoids(n, d, std_range, ratio, seed=seed + 3) if x_cov is None \
+        else np.asarray(x_cov, float)
+    Lc = np.linalg.cholesky(C + 1e-300 * np.eye(d)[None])
+    X = truth + np.einsum("nij,nj->ni", Lc, rng.standard_normal((n, d)))
+    perm = rng.permutation(n)
+    return HeteroscedasticCase(X=X[perm], Y=Y, truth=truth, x_cov=C[perm])
 
 
 class RotatedCase(NamedTuple):

@@ -42,6 +42,7 @@ from jax import lax
 from .estep import EStats, estep
 from .landmarks import landmark_energy
 from .noise import NoiseModel, initial_sigma2, relative_floor
+from .percov import estep_cov
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
            "run_starts", "StartsInfo", "Snapshot", "Chosen", "choose", "select_start",
@@ -168,11 +169,19 @@ class EMProblem(NamedTuple):
         return params0, Sigma0
 
     def e_step(self, theta):
-        """Returns (T, stats, E) at theta."""
+        """Returns (T, stats, E) at theta.  With per-point covariances the statistics are those
+        the iteration's first M-step consumes (the transform's with ``order="cpd"``, the
+        noise model's with ``"paper"``)."""
         params, Sigma = theta
         T = self.tmodel.apply(params, self.aux, self.Y)
-        st = estep(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights, self.y_weights,
-                   self.block)
+        C = self.hyper.get("x_cov")
+        if C is None:
+            st = estep(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights,
+                       self.y_weights, self.block)
+        else:
+            st = estep_cov(self.X, T, Sigma, C, self.hyper["w"], self.x_weights,
+                           self.y_weights, self.block, rows=self.order == "cpd",
+                           cols=self.order != "cpd")
         E = st.nll + self.tmodel.penalty(params, self.aux, self.hyper)
         return T, st, E + landmark_energy(T, self.hyper.get("lm"))
 
@@ -180,6 +189,8 @@ class EMProblem(NamedTuple):
         """The M-steps of one iteration; ``warm`` (see :func:`warm_phase`) goes to the noise model."""
         params, Sigma = theta
         tm, nm, h = self.tmodel, self.nmodel, self.hyper
+        if h.get("x_cov") is not None:
+            return self._m_step_percov(theta, T, st, warm)
         if self.order == "cpd":
             params = tm.update_at(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
             T = tm.apply(params, self.aux, self.Y)
@@ -187,6 +198,31 @@ class EMProblem(NamedTuple):
         else:  # "paper"
             Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, warm)
             params = tm.update_at(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
+        return params, Sigma
+
+    def _m_step_percov(self, theta, T, st, warm):
+        """The ECM sweep with per-point covariances C_n: no statistic of the E-step serves both
+        conditional steps any more (the transform step needs sum_n p_mn (Sigma + C_n)^-1, which
+        depends on Sigma, the noise step the per-point scatter about T, which depends on the
+        transform), so the second step's statistics come from a second pass over the M x N
+        pairs: the same posteriors (at theta, this iteration's E-step), with the first step's
+        result in the statistics.  Each step exactly minimises (transform) or decreases (noise,
+        :meth:`~aniso_cpd_jax.noise.NoiseModel.update_percov`) the same surrogate, so E never
+        increases.  With every C_n = 0 both steps equal the one-Sigma ones."""
+        params, Sigma = theta
+        tm, nm, h = self.tmodel, self.nmodel, self.hyper
+        C = h["x_cov"]
+        args = (self.X, T, Sigma, C, h["w"], self.x_weights, self.y_weights, self.block)
+        if self.order == "cpd":
+            params = tm.update_at(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
+            Tn = tm.apply(params, self.aux, self.Y)
+            sc = estep_cov(*args, rows=False, cols=True, T_stats=Tn)
+            Sigma = nm.update_percov_at(Sigma, sc.Sn, sc.Pt1, C, sc.Np, self.floor, warm)
+        else:  # "paper": the noise first (from this E-step's scatter), then the transform
+            Sigma_n = nm.update_percov_at(Sigma, st.Sn, st.Pt1, C, st.Np, self.floor, warm)
+            sr = estep_cov(*args, rows=True, cols=False, Sigma_rows=Sigma_n)
+            params = tm.update_at(params, self.aux, self.Y, self.X, sr, Sigma_n, nm, h, warm)
+            Sigma = Sigma_n
         return params, Sigma
 
     def fixed_point_map(self, theta, warm=None):

@@ -44,6 +44,9 @@ class EStats(NamedTuple):
     #: PAX_m = sum_n p_mn A_n x_n with A_n = (Sigma + C_n)^-1; None otherwise
     PA: Float[Array, "M d d"] | None = None
     PAX: Float[Array, "M d"] | None = None
+    #: per-point scatter S_n = sum_m p_mn (x_n - t_m)(x_n - t_m)^T (per-point covariances, the
+    #: noise M-step's input); None otherwise
+    Sn: Float[Array, "N d d"] | None = None
 
 
 def choose_block(M: int, N: int) -> int:

@@ -28,6 +28,10 @@ __all__ = [
 ]
 
 
+#: inner iterations of the noise M-step with per-point covariances (:meth:`NoiseModel.update_percov`)
+N_INNER_PERCOV = 4
+
+
 def relative_floor(dtype) -> float:
     """Eigenvalue floor of Sigma relative to the initial sigma_0^2 (fixed per registration).
 
@@ -84,6 +88,70 @@ class NoiseModel:
         """The update the engine calls; ``warm``: bool, True during a warm-up phase (None: none)."""
         return self.update(S, Np, floor)
 
+    # --- per-point covariances (register(x_cov=...)) -----------------------------------------
+    def to_params(self, Sigma):
+        """The free parameters of Sigma in this family (a vector)."""
+        raise NotImplementedError
+
+    def from_params(self, p, d):
+        raise NotImplementedError
+
+    def update_percov(self, Sigma, Sn, Pt1, C, Np, floor, n_inner: int = N_INNER_PERCOV):
+        """Noise M-step with known per-point covariances C_n: decrease (to its minimum, in
+        practice) f(Sigma) = 1/2 sum_n [tr((Sigma + C_n)^-1 S_n) + Pt1_n log|Sigma + C_n|] over
+        this family, Sigma >= floor; there is no closed form.
+
+        ``n_inner`` iterations, each the best (by f, evaluated exactly) of these candidates:
+
+        * the errors-in-variables EM step: with a latent noise-free point s_n = t_m + e_n,
+          e_n ~ N(0, Sigma), x_n = s_n + u_n, u_n ~ N(0, C_n), EM for f alone is
+          Sigma' = M-step of S^ = sum_n [Sigma A_n S_n A_n Sigma + Pt1_n (Sigma - Sigma A_n Sigma)]
+          (the family's closed form with the floor, :meth:`update`): never increases f, but its
+          rate is slow where C_n dominates Sigma;
+        * the same step over-relaxed (2x, 4x: Sigma + k (Sigma' - Sigma), projected);
+        * a Newton step in the family's parameters (Hessian made positive definite by absolute
+          eigenvalues; full and half step, projected), quadratically convergent near the minimum.
+
+        So f never increases (the EM candidate alone guarantees it, up to rounding) and each
+        iteration is at least an EM step.  With every C_n = 0 the EM step is the closed form
+        S / Np in one iteration.  Derivatives follow the chosen candidates (at a fixed point of
+        the registration any of them has the fixed point, so the implicit derivative is right).
+        """
+        from .percov import inv_logdet_small, percov_objective
+
+        dt = Sigma.dtype
+        d = Sigma.shape[0]
+        f = lambda S: percov_objective(S, Sn, Pt1, C)  # noqa: E731
+        fp = lambda p: f(self.from_params(p, d))  # noqa: E731
+        proj = lambda S: self.update(Np * (0.5 * (S + S.T)), Np, floor)  # noqa: E731
+
+        def step(_, S):
+            An, _ = inv_logdet_small(S[None] + C)
+            SA = jnp.einsum("ij,njk->nik", S, An)
+            Shat = (jnp.einsum("nij,njk,nlk->il", SA, Sn, SA)
+                    + jnp.einsum("n,nij->ij", Pt1, S[None] - jnp.einsum("nij,jk->nik", SA, S)))
+            S1 = self.update(0.5 * (Shat + Shat.T), Np, floor)
+            D = S1 - S
+            p0 = self.to_params(S)
+            g = jax.grad(fp)(p0)
+            H = jax.hessian(fp)(p0)
+            h, V = jnp.linalg.eigh(0.5 * (H + H.T))
+            ha = jnp.abs(h)
+            ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(dt).tiny)
+            delta = -V @ ((V.T @ g) / ha)
+            cands = [proj(self.from_params(p0 + delta, d)), proj(self.from_params(p0 + 0.5 * delta, d)),
+                     S1, proj(S + 2.0 * D), proj(S + 4.0 * D)]
+            vals = jnp.stack([f(c) for c in cands])
+            vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
+            i = jnp.argmin(vals)
+            return jnp.stack(cands)[i]
+
+        return jax.lax.fori_loop(0, n_inner, step, Sigma)
+
+    def update_percov_at(self, Sigma, Sn, Pt1, C, Np, floor, warm=None):
+        """The per-point-covariance update the engine calls (``warm`` as in :meth:`update_at`)."""
+        return self.update_percov(Sigma, Sn, Pt1, C, Np, floor)
+
 
 @dataclass(frozen=True)
 class Isotropic(NoiseModel):
@@ -104,6 +172,12 @@ class Isotropic(NoiseModel):
         d = Sigma.shape[0]
         return jnp.full((d,), Sigma[0, 0]), jnp.eye(d, dtype=Sigma.dtype)
 
+    def to_params(self, Sigma):
+        return jnp.trace(Sigma)[None] / Sigma.shape[0]
+
+    def from_params(self, p, d):
+        return p[0] * jnp.eye(d, dtype=p.dtype)
+
 
 @dataclass(frozen=True)
 class Diagonal(NoiseModel):
@@ -120,6 +194,12 @@ class Diagonal(NoiseModel):
     def eig(self, Sigma):
         d = Sigma.shape[0]
         return jnp.diag(Sigma), jnp.eye(d, dtype=Sigma.dtype)
+
+    def to_params(self, Sigma):
+        return jnp.diag(Sigma)
+
+    def from_params(self, p, d):
+        return jnp.diag(p)
 
 
 @dataclass(frozen=True)
@@ -146,6 +226,17 @@ class Anisotropic(NoiseModel):
     def eig(self, Sigma):
         lam, U = eigh_split(0.5 * (Sigma + Sigma.T))
         return lam, U
+
+    def to_params(self, Sigma):
+        from .percov import vech_pairs
+        return jnp.stack([Sigma[i, j] for i, j in vech_pairs(Sigma.shape[0])])
+
+    def from_params(self, p, d):
+        from .percov import vech_pairs
+        S = jnp.zeros((d, d), p.dtype)
+        for k, (i, j) in enumerate(vech_pairs(d)):
+            S = S.at[i, j].set(p[k]).at[j, i].set(p[k])
+        return S
 
 
 @jax.custom_jvp
@@ -218,6 +309,21 @@ class WarmUp(NoiseModel):
         if warm is None or self.warm_iters == 0:
             return Sigma
         return jnp.where(warm, self.warm.update(S, Np, floor), Sigma)
+
+    def to_params(self, Sigma):
+        return self.main.to_params(Sigma)
+
+    def from_params(self, p, d):
+        return self.main.from_params(p, d)
+
+    def update_percov(self, Sigma, Sn, Pt1, C, Np, floor, n_inner: int = 0):
+        return self.main.update_percov(Sigma, Sn, Pt1, C, Np, floor)
+
+    def update_percov_at(self, Sigma, Sn, Pt1, C, Np, floor, warm=None):
+        Sig = self.main.update_percov(Sigma, Sn, Pt1, C, Np, floor)
+        if warm is None or self.warm_iters == 0:
+            return Sig
+        return jnp.where(warm, self.warm.update_percov(Sigma, Sn, Pt1, C, Np, floor), Sig)
 
 
 NOISE_MODELS = {

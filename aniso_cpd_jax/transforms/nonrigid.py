@@ -53,7 +53,7 @@ from ..kernels import (
     low_rank_eig,
     pivoted_cholesky,
 )
-from ..landmarks import landmark_stats
+from ..landmarks import fold_landmarks, landmark_stats
 from ..linalg import batch_all, spd_solve
 from .base import TransformModel
 
@@ -136,6 +136,8 @@ class Nonrigid(TransformModel):
 
     # --- M-W step ----------------------------------------------------------------------------
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        if stats.PA is not None:
+            return self._update_percov(aux, Y, stats, hyper)
         P1 = stats.P1
         lamS, U = noise.eig(Sigma)
         shifts = hyper["lam"] * lamS  # (d,)
@@ -198,6 +200,29 @@ class Nonrigid(TransformModel):
             z = spd_solve(Cj + shifts[j] * eye, QtB[:, j])
             cols.append(Q @ (inv_rl * z))
         return jnp.stack(cols, axis=1)
+
+    def _update_percov(self, aux, Y, stats, hyper):
+        """The M-W step with per-point metrics (known per-point covariances): minimise
+        1/2 sum_m t_m^T PA_m t_m - t_m^T PAX_m + lam/2 tr(W^T G W) over W, t = Y + G W (landmarks
+        folded into PA, PAX).  Stationarity: PA (G W) + lam W = r, r = PAX - PA Y (PA block
+        diagonal, one d x d block per model point), an M d system that no longer splits into d
+        axes.  Low rank (G = F F^T, F = Q L^1/2): z-form, (F^T PA F + lam I) z = F^T r, a K d
+        system, W = Q L^-1/2 z.  Exact kernel: the same K d form with the kernel's factor F by
+        Woodbury, W = (r - PA (F z)) / lam, when F resolves G; else the dense symmetric form
+        (see :func:`_percov_dense`)."""
+        PA, PAX = fold_landmarks(stats.PA, stats.PAX, hyper.get("lm"))
+        PA = 0.5 * (PA + jnp.swapaxes(PA, 1, 2))
+        r = PAX - jnp.einsum("mij,mj->mi", PA, Y)
+        lam = hyper["lam"]
+        if self.low_rank is not None:
+            rl = jnp.sqrt(aux["lam"])
+            F = aux["Q"] * rl[None, :]
+            z = _percov_woodbury_z(F, PA, r, lam)
+            inv_rl = jnp.where(rl > 0, 1.0 / jnp.where(rl > 0, rl, 1.0), 0.0)
+            return NonrigidParams(W=aux["Q"] @ (inv_rl[:, None] * z))
+        if "F" in aux:
+            return NonrigidParams(W=_percov_exact(aux["G"], aux["F"], aux["F_ok"], PA, r, lam))
+        return NonrigidParams(W=_percov_dense(aux["G"], PA, r, lam))
 
     # --- new points --------------------------------------------------------------------------
     def export(self, params, aux, Y, hyper):
@@ -342,6 +367,62 @@ def _solve_exact_jvp(shared, primals, tangents):
     rhs = dB - dDm * GW - Dm * dGW - W * dshifts[None, :]
     dW = _solve_exact_primal(G, F, ok, D, rhs, shifts, shared)
     return W, dW
+
+
+def _percov_woodbury_z(F, PA, r, lam):
+    """z (r, d) of (F^T PA F + lam I) z = F^T r; F^T PA F assembled from d(d+1)/2 Grams."""
+    M, k = F.shape
+    d = r.shape[1]
+    H = jnp.zeros((k, d, k, d), F.dtype)
+    for i in range(d):
+        for j in range(i, d):
+            Gij = F.T @ (PA[:, i, j][:, None] * F)
+            H = H.at[:, i, :, j].set(Gij)
+            if i != j:
+                H = H.at[:, j, :, i].set(Gij.T)
+    H = H.reshape(k * d, k * d)
+    H = 0.5 * (H + H.T) + lam * jnp.eye(k * d, dtype=F.dtype)
+    return spd_solve(H, (F.T @ r).reshape(k * d)).reshape(k, d)
+
+
+def _percov_dense(G, PA, r, lam):
+    """W of PA (G W) + lam W = r by the SPD form: with PA_m = L_m L_m^T and W = L u (L block
+    diagonal), (L^T G L + lam I) u = L^-1 r, an M d system with eigenvalues >= lam (Cholesky-
+    safe; PA_m = 0 for a point without posterior mass gives W_m = 0 exactly)."""
+    from ..percov import chol_inv_small
+    M, d = r.shape
+    L, Li, _ = chol_inv_small(PA)
+    live = (jnp.trace(PA, axis1=1, axis2=2) > 0)[:, None]
+    L = jnp.where(live[:, :, None], L, 0.0)
+    rhs = jnp.where(live, jnp.einsum("mij,mj->mi", Li, r), 0.0)
+    K = jnp.einsum("mai,ml,laj->milj", L, G, L).reshape(M * d, M * d)
+    K = 0.5 * (K + K.T) + lam * jnp.eye(M * d, dtype=G.dtype)
+    u = spd_solve(K, rhs.reshape(M * d)).reshape(M, d)
+    return jnp.einsum("mij,mj->mi", L, u)
+
+
+def _percov_exact_primal(G, F, ok, PA, r, lam):
+    def factored():
+        z = _percov_woodbury_z(F, PA, r, lam)
+        return (r - jnp.einsum("mij,mj->mi", PA, F @ z)) / lam
+    return jax.lax.cond(batch_all(ok), factored, lambda: _percov_dense(G, PA, r, lam))
+
+
+@jax.custom_jvp
+def _percov_exact(G, F, ok, PA, r, lam):
+    """Exact solve of PA (G W) + lam W = r (factored when F resolves G, else dense)."""
+    return _percov_exact_primal(G, F, ok, PA, r, lam)
+
+
+@_percov_exact.defjvp
+def _percov_exact_jvp(primals, tangents):
+    G, F, ok, PA, r, lam = primals
+    dG, _, _, dPA, dr, dlam = tangents
+    W = _percov_exact_primal(G, F, ok, PA, r, lam)
+    # the exact system's tangent: (PA G + lam) dW = dr - dPA (G W) - PA (dG W) - dlam W
+    rhs = (dr - jnp.einsum("mij,mj->mi", dPA, G @ W) - jnp.einsum("mij,mj->mi", PA, dG @ W)
+           - dlam * W)
+    return W, _percov_exact_primal(G, F, ok, PA, rhs, lam)
 
 
 def _dcol(D, dD, j):
