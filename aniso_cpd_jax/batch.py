@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .api import RegistrationResult, register
+from .api import RegistrationResult, check_cov, register
 from .landmarks import check_landmarks
 
 __all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result"]
@@ -74,8 +74,8 @@ STRATEGIES = ("auto", "vmap", "map")
 
 
 @partial(jax.jit, static_argnames=("opts", "shared_y", "hyper_axes", "strategy", "n_dev"))
-def _batched(X, Y, xw, yw, beta, lam, w, tol, lmy=None, lmx=None, lmc=None, la=None, *, opts,
-             shared_y, hyper_axes, strategy="vmap", n_dev=1):
+def _batched(X, Y, xw, yw, beta, lam, w, tol, lmy=None, lmx=None, lmc=None, la=None, xc=None,
+             *, opts, shared_y, hyper_axes, strategy="vmap", n_dev=1):
     kw = dict(opts)
     ya = None if shared_y else 0
     has_lm = lmy is not None
@@ -84,12 +84,17 @@ def _batched(X, Y, xw, yw, beta, lam, w, tol, lmy=None, lmx=None, lmc=None, la=N
     if has_lm:  # per-item landmark lists, padded with confidence-0 pairs
         in_axes = in_axes + (0, 0, 0, hyper_axes[4])
         args = args + (lmy, lmx, lmc, la)
+    if xc is not None:  # per-point covariances, padded with zeros (padded points weigh 0)
+        in_axes = in_axes + (0,)
+        args = args + (xc,)
 
-    def one(X, Y, xw, yw, beta, lam, w, tol, *lm):
-        if lm:
-            kw_lm = dict(landmarks=lm[:3], landmark_alpha=lm[3])
-        else:
-            kw_lm = {}
+    def one(X, Y, xw, yw, beta, lam, w, tol, *rest):
+        kw_lm = {}
+        if has_lm:
+            kw_lm = dict(landmarks=rest[:3], landmark_alpha=rest[3])
+            rest = rest[4:]
+        if rest:
+            kw_lm["x_cov"] = rest[0]
         return register(X, Y, x_weights=xw, y_weights=yw, beta=beta, lam=lam, w=w, tol=tol,
                         **kw_lm, **kw)
 
@@ -229,6 +234,26 @@ def _pad_landmarks(landmarks, B, n_x, n_y, dt):
     return jnp.asarray(ys), jnp.asarray(xs), jnp.asarray(cs, dt)
 
 
+def _pad_covariances(x_cov, B, n_x, N, d, dt):
+    """Per-item per-point covariances -> (B, N, d, d), validated against each item's size
+    (``register``'s checks); padding rows are zero.  None without covariances."""
+    if x_cov is None:
+        return None
+    if hasattr(x_cov, "ndim") and x_cov.ndim == 4:
+        if x_cov.shape[:2] != (B, N) or x_cov.shape[2:] != (d, d):
+            raise ValueError(f"x_cov: expected shape ({B}, {N}, {d}, {d}), got {x_cov.shape}")
+        return check_cov("x_cov", x_cov.reshape(B * N, d, d), B * N, d, dt).reshape(B, N, d, d)
+    if len(x_cov) != B:
+        raise ValueError(f"x_cov: expected one entry per item ({B}), got {len(x_cov)}")
+    out = np.zeros((B, N, d, d))
+    for i, c in enumerate(x_cov):
+        try:
+            out[i, :int(n_x[i])] = np.asarray(check_cov("x_cov", c, int(n_x[i]), d, dt))
+        except ValueError as e:
+            raise ValueError(f"x_cov {i}: {e}") from None
+    return jnp.asarray(out, dt)
+
+
 def register_batch(
     Xs: Sequence | Any,
     Ys: Sequence | Any,
@@ -244,6 +269,7 @@ def register_batch(
     strategy: str = "auto",
     landmarks=None,
     landmark_alpha=1e-8,
+    x_cov=None,
     **options,
 ) -> BatchResult:
     """Register B pairs (X_i, Y_i) in one compiled call: pad, vmap or map, and shard.
@@ -268,6 +294,9 @@ def register_batch(
         of B such tuples (or None entries) of any lengths: padded to the longest with
         confidence-0 pairs, which change nothing (see ``register(landmarks=...)``).
       landmark_alpha: a scalar or (B,) per-item values.
+      x_cov: None, or per-point covariances of every X_i (see ``register(x_cov=...)``): a list
+        of B arrays ((N_i,), (N_i, d) or (N_i, d, d)) or a stacked (B, N, d, d) array; padded
+        points get zero covariance (they weigh 0).
       **options: ``register``'s static options (transform, noise, max_iter, normalize, low_rank,
         order, block, grad_mode, ...).
 
@@ -311,6 +340,12 @@ def register_batch(
         haxes = haxes + (la_ax,)
         hvals = hvals + list(lm_args) + [la]
 
+    xc = _pad_covariances(x_cov, B, n_x, X.shape[1], X.shape[2], dt)
+    if xc is not None:
+        if lm_args is None:  # keep the positional layout of _batched
+            hvals = hvals + [None, None, None, None]
+        hvals = hvals + [xc]
+
     devs = list(jax.devices() if devices is None else devices)
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy: must be one of {STRATEGIES}, got {strategy!r}")
@@ -324,6 +359,10 @@ def register_batch(
     batched = [True, not shared_y, True, not shared_y] + [a == 0 for a in haxes[:4]]
     if lm_args is not None:
         batched = batched + [True, True, True, haxes[4] == 0]
+    elif xc is not None:
+        batched = batched + [False] * 4
+    if xc is not None:
+        batched = batched + [True]
     if Bp != B:  # pad the batch with copies of item 0 (finite, cheap, dropped below)
         args = [jnp.concatenate([a, jnp.broadcast_to(a[:1], (Bp - B,) + a.shape[1:])]) if b else a
                 for a, b in zip(args, batched)]
