@@ -89,12 +89,16 @@ class NoiseModel:
         return self.update(S, Np, floor)
 
     # --- per-point covariances (register(x_cov=...)) -----------------------------------------
+    def basis(self, d: int, dtype):
+        """(K, d, d) symmetric matrices B_k with Sigma = sum_k p_k B_k over this family."""
+        raise NotImplementedError
+
     def to_params(self, Sigma):
-        """The free parameters of Sigma in this family (a vector)."""
+        """The coordinates p of Sigma in :meth:`basis` (Sigma in the family)."""
         raise NotImplementedError
 
     def from_params(self, p, d):
-        raise NotImplementedError
+        return jnp.einsum("k,kij->ij", p, self.basis(d, p.dtype))
 
     def update_percov(self, Sigma, Sn, Pt1, C, Np, floor, n_inner: int = N_INNER_PERCOV):
         """Noise M-step with known per-point covariances C_n: decrease (to its minimum, in
@@ -121,8 +125,8 @@ class NoiseModel:
 
         dt = Sigma.dtype
         d = Sigma.shape[0]
+        Bs = self.basis(d, dt)  # (K, d, d): Sigma = sum_k p_k B_k
         f = lambda S: percov_objective(S, Sn, Pt1, C)  # noqa: E731
-        fp = lambda p: f(self.from_params(p, d))  # noqa: E731
         proj = lambda S: self.update(Np * (0.5 * (S + S.T)), Np, floor)  # noqa: E731
 
         def step(_, S):
@@ -132,19 +136,25 @@ class NoiseModel:
                     + jnp.einsum("n,nij->ij", Pt1, S[None] - jnp.einsum("nij,jk->nik", SA, S)))
             S1 = self.update(0.5 * (Shat + Shat.T), Np, floor)
             D = S1 - S
-            p0 = self.to_params(S)
-            g = jax.grad(fp)(p0)
-            H = jax.hessian(fp)(p0)
+            # gradient and Hessian of f in the family's parameters, in closed form: with
+            # Q_n = A_n S_n A_n, df = 1/2 sum_n tr(dSigma (Pt1_n A_n - Q_n)) and
+            # d2f = 1/2 sum_n [2 tr(dS A dS Q) - Pt1 tr(dS A dS A)]
+            Q = jnp.einsum("nab,nbc,ncd->nad", An, Sn, An)
+            g = 0.5 * jnp.einsum("kij,nji->k", Bs, Pt1[:, None, None] * An - Q)
+            ABQ = jnp.einsum("nab,lbc,ncd->nlad", An, Bs, Q)
+            ABA = jnp.einsum("nab,lbc,ncd->nlad", An, Bs, An)
+            T1 = jnp.einsum("kda,nlad->kl", Bs, ABQ)
+            T2 = jnp.einsum("n,kda,nlad->kl", Pt1, Bs, ABA)
+            H = 0.5 * (T1 + T1.T - T2)
             h, V = jnp.linalg.eigh(0.5 * (H + H.T))
             ha = jnp.abs(h)
             ha = jnp.maximum(ha, 1e-12 * jnp.max(ha) + jnp.finfo(dt).tiny)
-            delta = -V @ ((V.T @ g) / ha)
-            cands = [proj(self.from_params(p0 + delta, d)), proj(self.from_params(p0 + 0.5 * delta, d)),
-                     S1, proj(S + 2.0 * D), proj(S + 4.0 * D)]
+            delta = jnp.einsum("k,kij->ij", -V @ ((V.T @ g) / ha), Bs)
+            cands = [proj(S + delta), proj(S + 0.5 * delta), S1, proj(S + 2.0 * D),
+                     proj(S + 4.0 * D)]
             vals = jnp.stack([f(c) for c in cands])
             vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
-            i = jnp.argmin(vals)
-            return jnp.stack(cands)[i]
+            return jnp.stack(cands)[jnp.argmin(vals)]
 
         return jax.lax.fori_loop(0, n_inner, step, Sigma)
 
@@ -172,11 +182,11 @@ class Isotropic(NoiseModel):
         d = Sigma.shape[0]
         return jnp.full((d,), Sigma[0, 0]), jnp.eye(d, dtype=Sigma.dtype)
 
+    def basis(self, d, dtype):
+        return jnp.eye(d, dtype=dtype)[None]
+
     def to_params(self, Sigma):
         return jnp.trace(Sigma)[None] / Sigma.shape[0]
-
-    def from_params(self, p, d):
-        return p[0] * jnp.eye(d, dtype=p.dtype)
 
 
 @dataclass(frozen=True)
@@ -195,11 +205,11 @@ class Diagonal(NoiseModel):
         d = Sigma.shape[0]
         return jnp.diag(Sigma), jnp.eye(d, dtype=Sigma.dtype)
 
+    def basis(self, d, dtype):
+        return jnp.stack([jnp.zeros((d, d), dtype).at[i, i].set(1.0) for i in range(d)])
+
     def to_params(self, Sigma):
         return jnp.diag(Sigma)
-
-    def from_params(self, p, d):
-        return jnp.diag(p)
 
 
 @dataclass(frozen=True)
@@ -227,16 +237,14 @@ class Anisotropic(NoiseModel):
         lam, U = eigh_split(0.5 * (Sigma + Sigma.T))
         return lam, U
 
+    def basis(self, d, dtype):
+        from .percov import vech_pairs
+        return jnp.stack([jnp.zeros((d, d), dtype).at[i, j].set(1.0).at[j, i].set(1.0)
+                          for i, j in vech_pairs(d)])
+
     def to_params(self, Sigma):
         from .percov import vech_pairs
         return jnp.stack([Sigma[i, j] for i, j in vech_pairs(Sigma.shape[0])])
-
-    def from_params(self, p, d):
-        from .percov import vech_pairs
-        S = jnp.zeros((d, d), p.dtype)
-        for k, (i, j) in enumerate(vech_pairs(d)):
-            S = S.at[i, j].set(p[k]).at[j, i].set(p[k])
-        return S
 
 
 @jax.custom_jvp
