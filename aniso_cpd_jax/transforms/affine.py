@@ -8,6 +8,9 @@ Syy = sum_m P1_m (y_m - mu_y)(y_m - mu_y)^T (centred, see ``rigid_moments``),
 so for every SPD Sigma the minimiser is B = A Syy^-1, t = mu_x - B mu_y: Sigma drops out of the
 (B, t) update (it still matters through the E-step and its own update).  With isotropic noise this
 is CPD's affine step (pycpd's AffineRegistration, B_pycpd = B^T).
+
+With per-point metrics (``stats.PA`` / ``stats.PAX``: known per-point covariances) the step solves
+sum_m PA_m [B, t'] y~_m y~_m^T = sum_m PAX_m y~_m^T exactly (:func:`_metric_solve`).
 """
 
 from __future__ import annotations
@@ -18,8 +21,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..landmarks import fold_landmarks
 from .base import TransformModel
-from .rigid import _precision, rigid_moments
+from .rigid import _precision, _sym, _trace_mean, rigid_moments
 
 __all__ = ["Affine", "AffineParams"]
 
@@ -53,6 +57,25 @@ def _landmark_solve(Y, Np, Om, lm, mux, muy, A, Syy):
     return theta[:, :d], theta[:, d]
 
 
+def _metric_solve(PA, PAX, Y):
+    """(B, t) minimising 1/2 sum_m t_m^T PA_m t_m - t_m^T PAX_m, t_m = B y_m + t (per-point
+    metrics PA_m).  With y~_m = [y_m - c; 1] (c: the tr(PA_m)-weighted mean of Y, for
+    conditioning) and theta = [B, B c + t] (d x (d+1)), stationarity is
+    sum_m PA_m theta y~_m y~_m^T = sum_m PAX_m y~_m^T, i.e. in row-major vec
+    (sum_m PA_m (x) y~_m y~_m^T) vec(theta) = vec(sum_m PAX_m y~_m^T): a d(d+1)-square SPD
+    system, solved exactly."""
+    M, d = Y.shape
+    PA = _sym(PA)
+    c = _trace_mean(PA, Y)
+    Yt = jnp.concatenate([Y - c, jnp.ones((M, 1), Y.dtype)], axis=1)
+    n = d * (d + 1)
+    K = jnp.einsum("mij,mk,ml->ikjl", PA, Yt, Yt).reshape(n, n)
+    rhs = (PAX.T @ Yt).reshape(-1)
+    theta = jnp.linalg.solve(_sym(K), rhs).reshape(d, d + 1)
+    B = theta[:, :d]
+    return B, theta[:, d] - B @ c
+
+
 @dataclass(frozen=True)
 class Affine(TransformModel):
     name: str = "affine"
@@ -68,6 +91,9 @@ class Affine(TransformModel):
         return jnp.zeros((), params.B.dtype)
 
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        if stats.PA is not None:  # per-point metrics (per-point covariances): Sigma is in PA
+            PA, PAX = fold_landmarks(stats.PA, stats.PAX, hyper.get("lm"))
+            return AffineParams(*_metric_solve(PA, PAX, Y))
         mux, muy, A, Syy, _ = rigid_moments(X, Y, stats)
         lm = hyper.get("lm")
         if lm is not None:

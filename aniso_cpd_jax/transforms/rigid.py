@@ -31,6 +31,13 @@ a = tr(R^T Omega A), b = tr(R^T Omega R Syy), and t = mu_x - s R mu_y for any Om
   argmin by the implicit function theorem (a ``custom_jvp``: one Newton step's tangent at the
   solution), not of the iterations.
 
+Per-point metrics (known per-point covariances: ``stats.PA`` / ``stats.PAX`` set, landmarks folded
+in): the step minimises Q = 1/2 sum_m t_m^T PA_m t_m - t_m^T PAX_m exactly.  The translation is
+eliminated in closed form, leaving the same q(R, s) with b(R) = vec(R)^T H vec(R) for a general
+d^2 x d^2 PSD H (:func:`_metric_quad`); the rotation solver works on that form throughout (the
+single-Sigma problem is H = Omega (x) Syy), and on this path it is always used, as b depends on R
+even for isotropic Sigma.
+
 ``scale=False`` fixes s to ``hyper["scale_ratio"]`` (y_scale / x_scale: 1 in the original frames
 when ``register`` normalises X and Y separately; 1 when it does not).
 """
@@ -47,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ..landmarks import fold_landmarks
 from .base import TransformModel
 
 __all__ = ["Rigid", "RigidParams", "procrustes", "rigid_moments", "rigid_rotation_step",
@@ -153,21 +161,97 @@ def rigid_moments(X, Y, stats):
 
 class _Quad(NamedTuple):
     """The rotation subproblem's data: q(R, s) = -s a(R) + s^2 b(R) / 2 with
-    a(R) = tr(R^T At) and b(R) = sum_p tr(R^T Om_p R S_p) + c (Om_p, S_p symmetric PSD).
+    a(R) = <R, At> and b(R) = v^T H v + c, v = vec(R) (row-major), H symmetric PSD (d^2 x d^2).
 
-    Without landmarks there is one pair (Omega, Syy), At = Omega A and c = 0; landmarks add a
-    second pair and a constant (see :meth:`Rigid.update`)."""
+    ``G`` (d^2 x d^2, no derivative) is the majorise-minimise step's bound: G - H is PSD and
+    v^T G v is constant on SO(d) (e.g. G = lam I, or G = I (x) S, as v^T (I (x) S) v =
+    tr(R^T R S) = tr S), so b(R) <= const - v^T (G - H) v, whose concave part is majorised by its
+    tangent.  Built by :func:`_pair_quad` (sums of tr(R^T Om_p R S_p): a single Sigma, landmarks)
+    or :func:`_metric_quad` (per-point metrics PA_m)."""
 
     At: jax.Array  # (d, d)
-    Om: jax.Array  # (P, d, d)
-    S: jax.Array  # (P, d, d)
+    H: jax.Array  # (d^2, d^2)
+    G: jax.Array  # (d^2, d^2)
     c: jax.Array  # ()
 
 
+def _pair_quad(At, Oms, Ss, c):
+    """:class:`_Quad` with b(R) = sum_p tr(R^T Om_p R S_p) + c (Om_p, S_p symmetric PSD):
+    tr(R^T Om R S) = v^T (Om (x) S) v in row-major vec, and Om (x) S <= lam_max(Om) I (x) S."""
+    d = At.shape[0]
+    eye = jnp.eye(d, dtype=At.dtype)
+    H = sum(jnp.kron(Om, S) for Om, S in zip(Oms, Ss))
+    sg = lax.stop_gradient
+    G = sum(jnp.linalg.eigvalsh(sg(Om))[-1] * jnp.kron(eye, sg(S)) for Om, S in zip(Oms, Ss))
+    return _Quad(At=At, H=0.5 * (H + H.T), G=G, c=jnp.asarray(c, At.dtype))
+
+
+def _sym(A):
+    return 0.5 * (A + jnp.swapaxes(A, -1, -2))
+
+
+def _trace_mean(PA, Y):
+    """The mean of Y weighted by tr(PA_m) (the centre of the per-point-metric M-steps)."""
+    w = jnp.trace(PA, axis1=1, axis2=2)
+    W = jnp.sum(w)
+    return (w @ Y) / jnp.where(W > 0, W, 1.0)
+
+
+class _MetricData(NamedTuple):
+    """The rigid per-point-metric problem with the translation eliminated (:func:`_metric_quad`):
+    t(R, s) = tb - s mat(Jt) vec(R) - s R c."""
+
+    q: _Quad
+    c: jax.Array  # (d,) the centre of Y
+    tb: jax.Array  # (d,) Abar^-1 bbar
+    Jt: jax.Array  # (d, d^2) Abar^-1 J
+    A_iso: jax.Array  # (d, d) cross-moment of the per-point targets (a starting rotation)
+
+
+def _metric_quad(PA, PAX, Y):
+    """The rotation subproblem of  Q = 1/2 sum_m t_m^T PA_m t_m - t_m^T PAX_m,  t_m = s R y_m + t.
+
+    With y'_m = y_m - c, t' = t + s R c, Abar = sum_m PA_m, bbar = sum_m PAX_m and
+    J = sum_m PA_m (x) y'_m^T (so sum_m PA_m R y'_m = J v, v = vec(R) row-major), Q is minimised
+    over t' by t' = Abar^-1 (bbar - s J v), leaving Q = q(R, s) + const with
+    At = mat(vec(sum_m PAX_m y'_m^T) - J^T Abar^-1 bbar) and
+    H = sum_m PA_m (x) y'_m y'_m^T - J^T Abar^-1 J (a Schur complement of a PSD matrix: PSD).
+    The MM bound is G = I (x) sum_m lam_max(PA_m) y'_m y'_m^T (>= the first term of H, so
+    G - H >= 0); for PA_m = P1_m Omega it is the single-Sigma bound lam_max(Omega) I (x) Syy.
+    """
+    M, d = Y.shape
+    dt = Y.dtype
+    PA = _sym(PA)
+    c = _trace_mean(PA, Y)
+    Yc = Y - c
+    Abar = _sym(jnp.sum(PA, axis=0))
+    bbar = jnp.sum(PAX, axis=0)
+    J = jnp.einsum("mij,mk->ijk", PA, Yc).reshape(d, d * d)
+    H0 = jnp.einsum("mij,mk,ml->ikjl", PA, Yc, Yc).reshape(d * d, d * d)
+    cf = jax.scipy.linalg.cho_factor(Abar, lower=True)
+    Jt = jax.scipy.linalg.cho_solve(cf, J)
+    tb = jax.scipy.linalg.cho_solve(cf, bbar)
+    H = _sym(H0 - J.T @ Jt)
+    At = (PAX.T @ Yc).reshape(-1) - J.T @ tb
+    sg = lax.stop_gradient
+    lam = jnp.linalg.eigvalsh(sg(PA))[:, -1]
+    G = jnp.kron(jnp.eye(d, dtype=dt), sg(Yc).T @ (lam[:, None] * sg(Yc)))
+    # starting rotation: Procrustes of the cross-moment of the per-point targets
+    # x^_m = PA_m^-1 PAX_m weighted by tr(PA_m) / d (for PA_m = P1_m Omega: prop. to A, the
+    # single-Sigma M-step's start); no derivative; the ridge keeps a point with PA_m = 0
+    # (and so PAX_m = 0) at weight 0 instead of 0/0
+    w = jnp.trace(sg(PA), axis1=1, axis2=2) / d
+    ridge = (1e-12 * w + jnp.finfo(dt).tiny)[:, None, None] * jnp.eye(d, dtype=dt)
+    xh = jnp.linalg.solve(sg(PA) + ridge, sg(PAX)[:, :, None])[:, :, 0]
+    A_iso = sg((w[:, None] * xh).T @ Yc)
+    q = _Quad(At=At.reshape(d, d), H=H, G=G, c=jnp.zeros((), dt))
+    return _MetricData(q=q, c=c, tb=tb, Jt=Jt, A_iso=A_iso)
+
+
 def _ab(R, q: _Quad):
-    """a = tr(R^T At), b = sum_p tr(R^T Om_p R S_p) + c."""
-    b = sum(jnp.sum((q.Om[p] @ R) * (R @ q.S[p])) for p in range(q.Om.shape[0]))
-    return jnp.sum(R * q.At), b + q.c
+    """a = <R, At>, b = v^T H v + c."""
+    v = R.reshape(-1)
+    return jnp.sum(R * q.At), v @ (q.H @ v) + q.c
 
 
 def _s_of(a, b, scale, s_fixed):
@@ -186,9 +270,9 @@ def _q_of(a, b, scale, s_fixed):
 def _dq(R, dR, q: _Quad, scale, s_fixed):
     """q(R + dR) - q(R), evaluated from dR without cancellation (accurate for tiny steps)."""
     a, b = _ab(R, q)
+    v, dv = R.reshape(-1), dR.reshape(-1)
     da = jnp.sum(dR * q.At)
-    db = sum(2.0 * jnp.sum(dR * (q.Om[p] @ R @ q.S[p])) + jnp.sum((q.Om[p] @ dR) * (dR @ q.S[p]))
-             for p in range(q.Om.shape[0]))
+    db = (2.0 * v + dv) @ (q.H @ dv)
     if not scale:
         return -s_fixed * da + 0.5 * s_fixed * s_fixed * db
     a1, b1 = a + da, b + db
@@ -202,10 +286,10 @@ def _grad_hess(R, q: _Quad, scale, s_fixed):
     """Gradient and Hessian at w = 0 of w -> q(R J(w)), J = I + K + K^2/2, K = sum_k w_k E_k.
 
     (Those of any second-order retraction, i.e. the Riemannian gradient and Hessian of q on SO(d)
-    in the body frame.)  With Ma = R^T At, Op_p = R^T Om_p R, P = sum_p Op_p S_p:
+    in the body frame.)  With Ma = R^T At, P = R^T mat(H v) and F_k = vec(R E_k):
     a_k = <E_k, Ma>, a_kl = <E_k E_l + E_l E_k, Ma> / 2, b_k = 2 <E_k, P>,
-    b_kl = sum_p <E_k, Op_p E_l S_p> + <E_l, Op_p E_k S_p> + <E_k E_l + E_l E_k, P>, composed
-    with q = -s a + s^2 b / 2 (s fixed) or q = -a^2 / (2 b) (s = a / b).
+    b_kl = 2 F_k^T H F_l + <E_k E_l + E_l E_k, P>, composed with q = -s a + s^2 b / 2 (s fixed)
+    or q = -a^2 / (2 b) (s = a / b).
     """
     d = R.shape[0]
     E = _skew_basis(d)
@@ -215,17 +299,12 @@ def _grad_hess(R, q: _Quad, scale, s_fixed):
     EE = np.einsum("kij,ljm->klim", E, E)
     EEs = jnp.asarray((EE + EE.transpose(1, 0, 2, 3)).reshape(k * k, d * d), dt)
     Ma = R.T @ q.At
-    P = jnp.zeros((d, d), dt)
-    C = jnp.zeros((k, k), dt)
-    for p in range(q.Om.shape[0]):
-        Op = R.T @ q.Om[p] @ R
-        P = P + Op @ q.S[p]
-        # <E_k, Op E_l S>: vec(Op X S) = (Op (x) S^T) vec X (row-major vec)
-        C = C + Ef @ jnp.kron(Op, q.S[p].T) @ Ef.T
+    P = R.T @ (q.H @ R.reshape(-1)).reshape(d, d)
+    F = jnp.kron(R, jnp.eye(d, dtype=dt)) @ Ef.T  # (d^2, k): vec(R X) = (R (x) I) vec(X)
     a1 = Ef @ Ma.reshape(-1)
     a2 = 0.5 * (EEs @ Ma.reshape(-1)).reshape(k, k)
     b1 = 2.0 * (Ef @ P.reshape(-1))
-    b2 = C + C.T + (EEs @ P.reshape(-1)).reshape(k, k)
+    b2 = 2.0 * (F.T @ q.H @ F) + (EEs @ P.reshape(-1)).reshape(k, k)
     a0, b0 = jnp.trace(Ma), jnp.trace(P) + q.c
     if scale:
         ok = (a0 > 0) & (b0 > 0)
@@ -274,8 +353,7 @@ def _cayley_minus_eye(K):
 def _solve_rotation(R0, q: _Quad, scale, s_fixed, n_inner, starts):
     d = R0.shape[0]
     k = d * (d - 1) // 2
-    eye = jnp.eye(d, dtype=R0.dtype)
-    lam_max = [jnp.linalg.eigvalsh(q.Om[p])[-1] for p in range(q.Om.shape[0])]
+    L = q.G - q.H  # PSD
     qR = lambda R: _q_of(*_ab(R, q), scale, s_fixed)  # noqa: E731
 
     def best(R, steps):
@@ -296,10 +374,10 @@ def _solve_rotation(R0, q: _Quad, scale, s_fixed, n_inner, starts):
     def body(i, carry):
         R, qv, trace = carry
         s = _s_of(*_ab(R, q), scale, s_fixed)
-        # majorise-minimise step: tr(R^T Om R S) <= lam_max tr(S) - tr(R^T L R S) (L = lam_max
-        # I - Om >= 0) and the concave part is majorised by its tangent at the current R
-        lin = s * q.At + s * s * sum((lam_max[p] * eye - q.Om[p]) @ R @ q.S[p]
-                                     for p in range(q.Om.shape[0]))
+        # majorise-minimise step: b(R) = v^T G v - v^T L v + c with v^T G v constant on SO(d)
+        # and L = G - H >= 0; the concave part -v^T L v is majorised by its tangent at the
+        # current R, leaving a function linear in R
+        lin = s * q.At + s * s * (L @ R.reshape(-1)).reshape(d, d)
         R_mm = procrustes(lin)
         dR_nt = _newton_step(R, q, scale, s_fixed)
         R, dq = best(R, [R_mm - R, dR_nt])
@@ -325,7 +403,7 @@ def rigid_rotation_step(R0, Om, A, Syy, *, scale: bool, s_fixed, n_inner: int = 
     the implicit-function derivative of the argmin, dR = R K(-H^-1 dg); R0 gets no derivative.
     """
     Om = 0.5 * (Om + Om.T)
-    q = _Quad(At=Om @ A, Om=Om[None], S=Syy[None], c=jnp.zeros((), A.dtype))
+    q = _pair_quad(Om @ A, [Om], [Syy], 0.0)
     return _rotation_step(R0, q, [procrustes(A), procrustes(Om @ A)], scale=scale,
                           s_fixed=s_fixed, n_inner=n_inner)
 
@@ -383,6 +461,9 @@ class Rigid(TransformModel):
         return jnp.zeros((), params.R.dtype)
 
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        if stats.PA is not None:
+            PA, PAX = fold_landmarks(stats.PA, stats.PAX, hyper.get("lm"))
+            return self._update_metric(params, aux, Y, PA, PAX)
         mux, muy, A, Syy, _ = rigid_moments(X, Y, stats)
         lm = hyper.get("lm")
         if lm is not None:
@@ -432,8 +513,8 @@ class Rigid(TransformModel):
         H = Np * Om + Wt * eye
         Mm = Wt * jnp.linalg.solve(H, Np * Om)
         Mm = 0.5 * (Mm + Mm.T)
-        q = _Quad(At=Om @ A + AL + Mm @ jnp.outer(xb, yb), Om=jnp.stack([Om, Mm]),
-                  S=jnp.stack([Syy, jnp.outer(yb, yb)]), c=jnp.trace(SL))
+        q = _pair_quad(Om @ A + AL + Mm @ jnp.outer(xb, yb), [Om, Mm], [Syy, jnp.outer(yb, yb)],
+                       jnp.trace(SL))
         if noise.shared_shift:
             R = procrustes(q.At)
             a, b = _ab(R, q)
@@ -444,6 +525,18 @@ class Rigid(TransformModel):
                                      n_inner=self.n_inner)
         tp = Wt * jnp.linalg.solve(H, xb - s * (R @ yb))
         return RigidParams(R=R, s=s, t=mux - s * (R @ muy) + tp)
+
+    def _update_metric(self, params, aux, Y, PA, PAX):
+        """The M-step with per-point metrics (per-point covariances, landmarks folded in):
+        minimise 1/2 sum_m t_m^T PA_m t_m - t_m^T PAX_m over (R, s, t) (:func:`_metric_quad`).
+        b(R) depends on R even for isotropic Sigma (the metrics differ between points), so the
+        iterative solver is always used."""
+        md = _metric_quad(PA, PAX, Y)
+        starts = [procrustes(md.q.At), procrustes(md.A_iso)]
+        R, s, _ = _rotation_step(params.R, md.q, starts, scale=self.scale,
+                                 s_fixed=aux["s_fixed"], n_inner=self.n_inner)
+        t = md.tb - s * (md.Jt @ R.reshape(-1)) - s * (R @ md.c)
+        return RigidParams(R=R, s=s, t=t)
 
     def export(self, params, aux, Y, hyper):
         return params
