@@ -32,6 +32,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..landmarks import fold_landmarks
 from ..noise import NOISE_MODELS
 from .base import TransformModel
 from .nonrigid import Nonrigid, NonrigidFitted, NonrigidParams
@@ -106,6 +107,8 @@ class RigidNonrigid(TransformModel):
                                   Sigma, noise, hyper)
 
     def update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        if stats.PA is not None:
+            return self._update_percov(params, aux, Y, X, stats, Sigma, noise, hyper)
         # 1. the similarity, on the deformed model points
         m = self._motion_step(params, aux, Y, X, stats, Sigma, noise, hyper)
         # 2. the deformation, in the model's frame: x^ = R^T (x - t) / s
@@ -120,6 +123,21 @@ class RigidNonrigid(TransformModel):
         wnoise = noise if noise.shared_shift else NOISE_MODELS["anisotropic"]
         f = self._field.update(NonrigidParams(W=params.W), aux["field"], Y, X,
                                stats._replace(PX=PXh), 0.5 * (Sh + Sh.T), wnoise, hyper_h)
+        return RigidNonrigidParams(R=m.R, s=m.s, t=m.t, W=f.W)
+
+    def _update_percov(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        """The same ECM sweep with per-point metrics (known per-point covariances, landmarks
+        folded in): the similarity step on Y + G W, then the W-step in the model's frame, where
+        t_m = s R u_m + t turns 1/2 t^T PA t - t^T PAX into 1/2 u^T (s^2 R^T PA R) u
+        - u^T s R^T (PAX - PA t) + const: the non-rigid per-point step for those metrics."""
+        PA, PAX = fold_landmarks(stats.PA, stats.PAX, hyper.get("lm"))
+        st = stats._replace(PA=PA, PAX=PAX)
+        h = {k: v for k, v in hyper.items() if k != "lm"}
+        m = self._motion_step(params, aux, Y, X, st, Sigma, noise, h)
+        PAh = m.s * m.s * jnp.einsum("ai,mab,bj->mij", m.R, PA, m.R)
+        PAXh = m.s * ((PAX - jnp.einsum("mij,j->mi", PA, m.t)) @ m.R)
+        f = self._field.update(NonrigidParams(W=params.W), aux["field"], Y, X,
+                               st._replace(PA=PAh, PAX=PAXh), Sigma, noise, h)
         return RigidNonrigidParams(R=m.R, s=m.s, t=m.t, W=f.W)
 
     def update_at(self, params, aux, Y, X, stats, Sigma, noise, hyper, warm=None):
