@@ -72,8 +72,8 @@ def test_order_and_rigid_invariance():
 
 
 def test_knn_matches_numpy_and_blocks():
-    P = np.random.default_rng(5).standard_normal((97, 3))
-    idx, dist = (np.asarray(a) for a in surface.knn(P, 5, block=16))
+    P = np.random.default_rng(5).standard_normal((707, 3))  # 12 column chunks, one padded
+    idx, dist = (np.asarray(a) for a in surface.knn(P, 5, block=100))
     D = np.linalg.norm(P[:, None] - P[None], axis=-1)
     np.fill_diagonal(D, np.inf)
     ref = np.argsort(D, axis=1)[:, :5]
