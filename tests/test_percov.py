@@ -305,3 +305,40 @@ def test_jit_vmap_grad_with_x_cov():
     h = 1e-4
     fd = (loss(h) - loss(-h)) / (2 * h)
     assert abs(float(g - fd)) < 2e-3 * (abs(float(fd)) + 1e-3)
+
+
+@pytest.mark.parametrize("transform", ["rigid", pytest.param("affine", marks=pytest.mark.slow),
+                                       pytest.param("rigid+nonrigid", marks=pytest.mark.slow)])
+def test_zero_covariance_equals_the_plain_model_for_every_transform(transform):
+    c = datasets.rotated_case(seed=0, angle=40, n=120)
+    kw = dict(transform=transform, noise="anisotropic", tol=1e-9, max_iter=80, starts=("cold",))
+    r0 = ac.register(c.X, c.Y, **kw)
+    r1 = ac.register(c.X, c.Y, x_cov=np.zeros((len(c.X), 3)), **kw)
+    assert int(r0.n_iter) == int(r1.n_iter)
+    np.testing.assert_allclose(r1.moved, r0.moved, atol=1e-9)
+    h0 = np.asarray(r0.history)
+    np.testing.assert_allclose(r1.history, h0, atol=1e-10 * np.nanmax(np.abs(h0)))
+
+
+@pytest.mark.slow
+def test_rigid_heteroscedastic_rotation_is_better_and_monotone():
+    """A rigidly moved observation with per-point error ellipsoids: the known covariances give a
+    more accurate rotation than CPD on most seeds, and E never increases."""
+    wins = 0
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        Y = datasets.blob(150, seed=seed)
+        R = datasets.random_rotation(3, rng)
+        if np.degrees(np.arccos((np.trace(R) - 1) / 2)) > 60:
+            R = datasets.rotation_from_euler(0.3, -0.2, 0.4)
+        C = datasets.random_ellipsoids(150, 3, (0.01, 0.15), 6.0, seed=seed)
+        X = Y @ R.T + np.einsum("nij,nj->ni", np.linalg.cholesky(C), rng.standard_normal((150, 3)))
+        ang = lambda r: np.degrees(np.arccos(np.clip((np.trace(np.asarray(r.R).T @ R) - 1) / 2,
+                                                     -1, 1)))
+        r0 = ac.register(X, Y, transform="rigid", noise="isotropic")
+        r1 = ac.register(X, Y, transform="rigid", noise="isotropic", x_cov=C)
+        h = np.asarray(r1.history)
+        h = h[np.isfinite(h)]
+        assert np.all(np.diff(h) <= 1e-10 * np.abs(h[:-1]))
+        wins += ang(r1) < ang(r0)
+    assert wins >= 4

@@ -10,6 +10,7 @@
 * jit, vmap, and the custom_jvp tangent against central differences.
 """
 
+import itertools
 from functools import partial
 
 import jax
@@ -23,6 +24,14 @@ from aniso_cpd_jax.landmarks import Landmarks, landmark_energy
 from aniso_cpd_jax.noise import Anisotropic, Isotropic
 from aniso_cpd_jax.transforms import Affine, Rigid
 from aniso_cpd_jax.transforms import rigid as rg
+
+
+def _cases(quick, *axes):
+    """The product of the parameter axes; the combinations not in ``quick`` run with the slow
+    tests (the quick suite keeps one representative per test, d = 3)."""
+    one = len(axes) == 1  # a single parameter name takes bare values, not 1-tuples
+    return [(c[0] if one else c) if c in quick else pytest.param(*c, marks=pytest.mark.slow)
+            for c in itertools.product(*axes)]
 
 
 def spd(d, rng, spread=2.0):
@@ -139,10 +148,9 @@ def _far_start(tm, Y, aux, d, rng):
 # 1. the single-Sigma special case reproduces the existing M-steps
 # --------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("d", [2, 3])
-@pytest.mark.parametrize("tm", [Rigid(scale=True), Rigid(scale=False), Affine()],
-                         ids=["rigid-scale", "rigid-noscale", "affine"])
-@pytest.mark.parametrize("with_lm", [False, True])
+@pytest.mark.parametrize("d,tm,with_lm", _cases(
+    [(3, Rigid(scale=True), True), (3, Affine(), False)],
+    [2, 3], [Rigid(scale=True), Rigid(scale=False), Affine()], [False, True]))
 def test_single_sigma_reproduces_existing_mstep(d, tm, with_lm):
     for seed, iso in [(0, False), (1, False), (2, True)]:
         X, Y, st, st_pc, Sigma, rng = _single_sigma_problem(d, seed, iso)
@@ -167,8 +175,7 @@ def test_single_sigma_reproduces_existing_mstep(d, tm, with_lm):
 # 2. general per-point metrics: stationarity and a global-ish check
 # --------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("d", [2, 3])
-@pytest.mark.parametrize("with_lm", [False, True])
+@pytest.mark.parametrize("d,with_lm", _cases([(3, True)], [2, 3], [False, True]))
 def test_affine_metric_mstep_zeroes_grad_Q(d, with_lm):
     for seed in range(3):
         X, Y, st, Sigma, rng = _percov_problem(d, seed)
@@ -189,9 +196,8 @@ def test_affine_metric_mstep_zeroes_grad_Q(d, with_lm):
             assert float(Qf(p.B + dB, p.t + dt)) > q0
 
 
-@pytest.mark.parametrize("d", [2, 3])
-@pytest.mark.parametrize("scale", [True, False])
-@pytest.mark.parametrize("with_lm", [False, True])
+@pytest.mark.parametrize("d,scale,with_lm", _cases([(3, True, True)], [2, 3], [True, False],
+                                                   [False, True]))
 def test_rigid_metric_mstep_zeroes_grad_Q(d, scale, with_lm):
     k = d * (d - 1) // 2
     for seed in range(3):
@@ -238,7 +244,7 @@ def _random_R(d, rng):
     return jnp.asarray(datasets.random_rotation(d, rng))
 
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
 def test_metric_quad_is_Q_up_to_a_constant(d):
     """q(R, s) + const = Q(R, s, t(R, s)) = min_t Q(R, s, t): the translation elimination and
     the row-major vec conventions of J, H, At."""
@@ -291,7 +297,7 @@ def _quad_checks(scale, q, R, R1):
             jax.grad(f)(z), jax.hessian(f)(z))
 
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", _cases([], [2, 3]))
 def test_mm_bound_and_derivatives_general_H(d):
     rng = np.random.default_rng(11 + d)
     for q in _general_quads(d, rng):
@@ -320,7 +326,7 @@ def _q_rot_local(scale, q, R, w):
     return f(w), jax.grad(f)(w), jax.hessian(f)(w)
 
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
 def test_rotation_solver_monotone_and_converged_general_H(d):
     rng = np.random.default_rng(5 + d)
     k = d * (d - 1) // 2
@@ -350,6 +356,7 @@ def test_rotation_solver_monotone_and_converged_general_H(d):
 # 4. jit, vmap, derivatives
 # --------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_rigid_metric_update_vmaps():
     d = 3
     tm = Rigid()
@@ -377,7 +384,7 @@ def test_rigid_metric_update_vmaps():
             np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=0, atol=1e-11)
 
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", _cases([], [2, 3]))
 def test_rigid_metric_jvp_matches_finite_differences(d):
     X, Y, st, Sigma, rng = _percov_problem(d, 4)
     tm = Rigid(n_inner=20)
