@@ -211,6 +211,27 @@ def _read_landmarks(path):
     return out + ((a[:, 2],) if a.shape[1] == 3 else ())
 
 
+def _read_covariances(path, N, d):
+    """Per-point covariances of the fixed points: a .npy file of shape (N,), (N, d) or
+    (N, d, d), or a text file of 1, d or d*d columns (one row per point; d*d: the row-major
+    matrix)."""
+    from .io import PointFileError
+
+    try:
+        a = np.load(path) if str(path).endswith(".npy") else \
+            np.loadtxt(path, ndmin=2, delimiter=None, comments="#")
+    except (OSError, ValueError) as e:
+        raise PointFileError(f"{path}: cannot read per-point covariances ({e})") from None
+    if a.ndim == 2 and a.shape[1] == 1:
+        a = a[:, 0]
+    elif a.ndim == 2 and a.shape[1] == d * d and d > 1:
+        a = a.reshape(-1, d, d)
+    if a.shape[0] != N:
+        raise PointFileError(f"{path}: expected one covariance per fixed point ({N} rows), "
+                             f"got {a.shape[0]}")
+    return a
+
+
 def _size_rule(M, N, low_rank, downsample):
     """Resolve the command line's 'auto' for --low-rank and --downsample."""
     if downsample == "auto":
@@ -246,6 +267,8 @@ def _register_files(args) -> int:
         opts["init"] = args.init
     if args.landmarks:
         opts.update(landmarks=_read_landmarks(args.landmarks), landmark_alpha=args.landmark_alpha)
+    if args.x_cov:
+        opts["x_cov"] = _read_covariances(args.x_cov, len(X), X.shape[1])
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
     say(f"fixed {args.fixed}: {len(X)} points; moving {args.moving}: {len(Y)} points; "
         f"{args.transform}, {args.noise} noise, "
@@ -344,6 +367,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "optionally a confidence")
     r.add_argument("--landmark-alpha", type=float, default=1e-8, help="variance of the "
                    "landmark residuals in FIXED's squared units (small = trusted)")
+    r.add_argument("--x-cov", metavar="COV", help="known error covariance of every FIXED point "
+                   "(FIXED's squared units): .npy of shape (N,), (N, d) or (N, d, d), or a text "
+                   "file of 1, d or d*d columns (variance, per-axis variances or the row-major "
+                   "matrix); --noise then models the extra error shared by all points")
     r.add_argument("-b", "--beta", type=float, default=2.0, help="kernel width (normalised frame)")
     r.add_argument("-l", "--lam", type=float, default=2.0, help="smoothness weight lambda")
     r.add_argument("-w", "--w", type=float, default=0.0, help="outlier weight in [0, 1)")

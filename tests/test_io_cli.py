@@ -161,3 +161,26 @@ def test_cli_size_rule():
     assert cli._size_rule(100_000, 50_000, "exact", "none") == (None, None)
     assert cli._size_rule(2000, 30_000, 40, 1500) == (40, 1500)
     assert cli.cache_dir() is None or os.path.isabs(cli.cache_dir())
+
+
+def test_cli_x_cov_file(tmp_path, capsys, monkeypatch):
+    """--x-cov reads per-point covariances (.npy (N, d, d) or text of d*d columns) and gives
+    register(x_cov=...)'s result; a wrong row count is a one-line error."""
+    monkeypatch.setenv("ACPD_CACHE_DIR", "off")
+    c = datasets.heteroscedastic_case(n=50, seed=2)
+    X, Y = tmp_path / "X.txt", tmp_path / "Y.txt"
+    save_points(X, c.X)
+    save_points(Y, c.Y)
+    np.save(tmp_path / "C.npy", c.x_cov)
+    np.savetxt(tmp_path / "C.txt", c.x_cov.reshape(len(c.X), 9))
+    ref = np.asarray(acpd.register(c.X, c.Y, x_cov=c.x_cov, max_iter=20).moved)
+    for cov in ("C.npy", "C.txt"):
+        out = tmp_path / f"moved_{cov}.txt"
+        assert cli.main(["register", str(X), str(Y), "-o", str(out), "--x-cov",
+                         str(tmp_path / cov), "--max-iter", "20", "-q"]) == 0
+        np.testing.assert_allclose(load_points(out), ref, atol=1e-8)
+    np.savetxt(tmp_path / "short.txt", np.ones(10))
+    assert cli.main(["register", str(X), str(Y), "-o", str(tmp_path / "m.txt"), "--x-cov",
+                     str(tmp_path / "short.txt"), "-q"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("aniso-cpd: error:") and "50 rows" in err
