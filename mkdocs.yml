@@ -34,6 +34,7 @@ nav:
       - Rigid and affine: guide/rigid-affine.md
       - Rigid + non-rigid: guide/rigid-nonrigid.md
       - Landmarks: guide/landmarks.md
+      - Per-point uncertainty: guide/per-point-uncertainty.md
       - Inverse map: guide/inverse.md
       - Command line and files: guide/cli.md
       - Gradients: guide/gradients.md
@@ -51,6 +52,7 @@ nav:
       - aniso_cpd_jax.transforms: api/transforms.md
       - aniso_cpd_jax.noise: api/noise.md
       - aniso_cpd_jax.em: api/em.md
+      - aniso_cpd_jax.percov: api/percov.md
 
 markdown_extensions:
   - admonition

@@ -324,14 +324,21 @@ def exact_kernel_bytes(M: int, itemsize: int) -> int:
     return int(1.1 * M * M * itemsize)
 
 
-def _check_memory(transform, low_rank, M, dtype):
+def _check_memory(transform, low_rank, M, dtype, percov_d=None):
+    """``percov_d``: d when per-point covariances are given: the exact kernel's M-step then
+    compiles a dense fallback for its M d x M d system (the matrix, its factor and the product
+    that builds it, 3 (M d)^2 numbers), used when the kernel's factor does not resolve G."""
     if transform not in KERNEL_TRANSFORMS or low_rank is not None:
         return
-    need = exact_kernel_bytes(M, jnp.dtype(dtype).itemsize)
+    isz = jnp.dtype(dtype).itemsize
+    need = exact_kernel_bytes(M, isz)
+    if percov_d is not None:
+        need += 3 * (M * percov_d) ** 2 * isz
     budget = memory_budget()
     if need > budget:
+        with_cov = "" if percov_d is None else " with per-point covariances (x_cov)"
         raise ValueError(
-            f"low_rank: the exact kernel (low_rank=None) for M = {M} model points needs about "
+            f"low_rank: the exact kernel (low_rank=None){with_cov} for M = {M} model points needs about "
             f"{need / 2**30:.1f} GiB, more than the {budget / 2**30:.1f} GiB budget (3/4 of "
             f"this device's memory; ACPD_MEMORY_BUDGET_GB overrides it); pass low_rank=K "
             f"(K = 100-300 keeps O(M K) memory) or register a subsample of the points")
@@ -703,7 +710,7 @@ def register(
     if low_rank is not None and low_rank > M_fit:
         raise ValueError(f"low_rank: must be <= the number of (kept) model points {M_fit}, "
                          f"got {low_rank}")
-    _check_memory(transform, low_rank, M_fit, dt)
+    _check_memory(transform, low_rank, M_fit, dt, None if x_cov is None else X.shape[1])
     x_cov = check_cov("x_cov", x_cov, X.shape[0], X.shape[1], dt)
     X = jnp.asarray(X, dt)
     Y = jnp.asarray(Y, dt)

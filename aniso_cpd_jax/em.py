@@ -169,9 +169,9 @@ class EMProblem(NamedTuple):
         return params0, Sigma0
 
     def e_step(self, theta):
-        """Returns (T, stats, E) at theta.  With per-point covariances the statistics are those
-        the iteration's first M-step consumes (the transform's with ``order="cpd"``, the
-        noise model's with ``"paper"``)."""
+        """Returns (T, stats, E) at theta.  With per-point covariances the statistics include
+        those of the iteration's first M-step (the transform's PA, PAX with ``order="cpd"``, the
+        noise model's S_n with ``"paper"``)."""
         params, Sigma = theta
         T = self.tmodel.apply(params, self.aux, self.Y)
         C = self.hyper.get("x_cov")
@@ -179,9 +179,10 @@ class EMProblem(NamedTuple):
             st = estep(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights,
                        self.y_weights, self.block)
         else:
+            # rows always (the transform step of "cpd", and P1 / PX for the result), the
+            # per-point scatter too where the noise step comes first ("paper")
             st = estep_cov(self.X, T, Sigma, C, self.hyper["w"], self.x_weights,
-                           self.y_weights, self.block, rows=self.order == "cpd",
-                           cols=self.order != "cpd")
+                           self.y_weights, self.block, rows=True, cols=self.order != "cpd")
         E = st.nll + self.tmodel.penalty(params, self.aux, self.hyper)
         return T, st, E + landmark_energy(T, self.hyper.get("lm"))
 

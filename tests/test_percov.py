@@ -235,6 +235,10 @@ def test_heteroscedastic_registration_is_monotone_and_better(noise, order):
     h = np.asarray(r.history)
     h = h[np.isfinite(h)]
     assert np.all(np.diff(h) <= 1e-10 * np.abs(h[:-1]))
+    # the result's statistics are the final E-step's (w = 0: every point's posterior sums to 1)
+    np.testing.assert_allclose(float(jnp.sum(r.P1)), len(c.X), rtol=1e-9)
+    np.testing.assert_allclose(r.Pt1, np.ones(len(c.X)), rtol=1e-9)
+    assert float(jnp.max(jnp.abs(r.PX))) > 0.1
     r0 = ac.register(c.X, c.Y, noise="isotropic")
     rmse = lambda m: float(np.sqrt(np.mean(np.sum((np.asarray(m) - c.truth) ** 2, 1))))
     assert rmse(r.moved) < 0.6 * rmse(r0.moved)

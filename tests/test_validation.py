@@ -184,3 +184,15 @@ def test_exact_kernel_that_does_not_fit_is_refused(monkeypatch):
     with pytest.raises(ValueError, match="ACPD_MEMORY_BUDGET_GB"):
         acpd.register(X[:5], Y[:400])
     acpd.register(X[:5], Y[:400], low_rank=10, max_iter=2)  # low rank is not limited by it
+
+
+def test_exact_kernel_with_x_cov_counts_its_dense_fallback(monkeypatch):
+    """With per-point covariances the exact kernel's M-step compiles an (M d)^2 fallback: at
+    M = 20 000 (3-D) that is ~26 GB more than the kernel itself -- refused with low_rank named,
+    before anything is allocated; low rank is accepted."""
+    monkeypatch.setenv("ACPD_MEMORY_BUDGET_GB", "16")
+    Y = np.zeros((20_000, 3)) + np.arange(20_000)[:, None] * 1e-4
+    X = Y[:10] + 0.1
+    acpd.api._check_memory("nonrigid", None, 20_000, np.float64)  # the kernel alone fits
+    with pytest.raises(ValueError, match="x_cov.*low_rank|low_rank.*x_cov"):
+        acpd.register(X, Y, x_cov=np.full(10, 0.01))
