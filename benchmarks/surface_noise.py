@@ -4,6 +4,7 @@ independent samplings of one surface (no one-to-one correspondence)?
     python benchmarks/surface_noise.py                        # tuning (5 seeds) + 20 seeds
     python benchmarks/surface_noise.py --transforms nonrigid --sources blob
     python benchmarks/surface_noise.py --quick                # 2 tuning + 3 seeds, n = 300
+    python benchmarks/surface_noise.py --pairing same --chosen-ts 1   # one-to-one control
 
 Sources (every set normalised to RMS radius 1 about its centroid):
 
@@ -16,7 +17,9 @@ Sources (every set normalised to RMS radius 1 about its centroid):
 * ``face``: 2 n of the 23728 points of a face scan (../shared/data/probreg/face-x.txt) split
   into halves; reference: 12000 of the others.
 
-Skipped (with a note) where ../shared/data is absent.
+Skipped (with a note) where ../shared/data is absent.  ``--pairing same`` is a control: X's
+points are Y's own (one-to-one correspondence, as in the usual synthetic benchmarks), where the
+tangential covariances have no sampling offset to explain.
 
 Problems (per seed):
 
@@ -128,7 +131,7 @@ class Field:
         return np.eye(P.shape[1])[None] - np.einsum("nj,ja,njb->nab", K, self.v, D) / self.w2
 
 
-def make_problem(source, transform, n, seed, data_dir, noise):
+def make_problem(source, transform, n, seed, data_dir, noise, pairing="independent"):
     got = load_source(source, n, seed, data_dir)
     if got is None:
         return None
@@ -137,6 +140,8 @@ def make_problem(source, transform, n, seed, data_dir, noise):
     perm = rng.permutation(len(P))
     h = len(P) // 2
     Ys, Xs = P[perm[:h]], P[perm[h:2 * h]]
+    if pairing == "same":  # control: X samples the same points as Y (one-to-one)
+        Xs = Ys
     out = dict(Y=Ys)
     if transform == "rigid":
         R = axis_rotation(rng, rng.uniform(20.0, 40.0))
@@ -198,14 +203,14 @@ def metrics(res, prob, transform):
 PRIMARY = {"rigid": "rotation error (deg)", "nonrigid": "RMSE"}
 
 
-def collect(sources, transform, n, seeds, ms, data_dir, noise, label):
+def collect(sources, transform, n, seeds, ms, data_dir, noise, label, pairing="independent"):
     """rows[source][method] = list of metric dicts (one per seed)."""
     rows = {}
     t0 = time.perf_counter()
     secs = {m: 0.0 for m in ms}
     for src in sources:
         for s in seeds:
-            prob = make_problem(src, transform, n, s, data_dir, noise)
+            prob = make_problem(src, transform, n, s, data_dir, noise, pairing)
             if prob is None:
                 break
             for m in ms:
@@ -286,11 +291,15 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--tune-seeds", type=int, default=5)
     ap.add_argument("--n", type=int, default=500, help="points per set")
-    ap.add_argument("--ts", default="0.1,0.3,1.0", help="tangent_scale values, comma-separated")
+    ap.add_argument("--ts", default="0.1,0.3,1,3", help="tangent_scale values, comma-separated")
     ap.add_argument("--sources", default="blob,bunny,face")
     ap.add_argument("--transforms", default="rigid,nonrigid")
     ap.add_argument("--noise", type=float, default=NOISE)
     ap.add_argument("--data", default=str(DATA))
+    ap.add_argument("--pairing", choices=("independent", "same"), default="independent",
+                    help="same: a control where X's points are Y's (one-to-one correspondence)")
+    ap.add_argument("--chosen-ts", type=float, default=None,
+                    help="skip the tuning seeds and test this tangent_scale")
     a = ap.parse_args(argv)
     n = 300 if a.quick else a.n
     seeds = range(3 if a.quick else a.seeds)
@@ -300,20 +309,28 @@ def main(argv=None):
     sources = a.sources.split(",")
     if not data_dir.exists():
         print(f"note: {data_dir} absent: the bunny and face sources are skipped", file=sys.stderr)
+    if a.chosen_ts is not None and a.chosen_ts not in ts_list:
+        ts_list.append(a.chosen_ts)
     ms = methods(ts_list)
     lines = [f"`python benchmarks/surface_noise.py {' '.join(sys.argv[1:] if argv is None else argv)}`"
              f" (n = {n} points per set, noise {a.noise})"]
     t0 = time.perf_counter()
     for transform in a.transforms.split(","):
-        trows, _ = collect(sources, transform, n, tune, ["CPD (isotropic)"]
-                           + [f"x_cov surface ts={ts:g}" for ts in ts_list], data_dir, a.noise,
-                           "tuning")
-        chosen, score = choose_ts(trows, transform, ts_list)
-        lines += ["", f"## {transform}", "", f"Tuning seeds {tune.start}-{tune.stop - 1} "
-                  f"({', '.join(trows)}): median ratio of {PRIMARY[transform]} to CPD's: "
-                  + ", ".join(f"ts={ts:g}: {v:.3f}" for ts, v in score.items())
-                  + f" -> ts = {chosen:g}"]
-        rows, secs = collect(sources, transform, n, seeds, ms, data_dir, a.noise, "reported")
+        if a.chosen_ts is None:
+            trows, _ = collect(sources, transform, n, tune, ["CPD (isotropic)"]
+                               + [f"x_cov surface ts={ts:g}" for ts in ts_list], data_dir,
+                               a.noise, "tuning", a.pairing)
+            chosen, score = choose_ts(trows, transform, ts_list)
+            tuned = (f"Tuning seeds {tune.start}-{tune.stop - 1} ({', '.join(trows)}): median "
+                     f"ratio of {PRIMARY[transform]} to CPD's: "
+                     + ", ".join(f"ts={ts:g}: {v:.3f}" for ts, v in score.items())
+                     + f" -> ts = {chosen:g}")
+        else:
+            chosen, tuned = a.chosen_ts, f"ts = {a.chosen_ts:g} given (no tuning)"
+        lines += ["", f"## {transform}" + (", pairing: same points" if a.pairing == "same" else ""),
+                  "", tuned]
+        rows, secs = collect(sources, transform, n, seeds, ms, data_dir, a.noise, "reported",
+                             a.pairing)
         n_reg = sum(len(rows[s][ms[0]]) for s in rows)
         lines += report(rows, secs, transform, ms, chosen, n_reg)
         print("\n".join(lines), file=sys.stderr)
