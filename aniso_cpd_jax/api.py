@@ -15,6 +15,7 @@ from jaxtyping import Array, Float
 
 from .diff import as_grad_mode, run_em_diff
 from .em import start_limits
+from .estep_local import ESTEPS
 from .landmarks import check_landmarks, make_landmarks, n_landmark_points
 from .noise import NOISE_MODELS, WarmUp
 from .transforms import make_transform
@@ -440,12 +441,12 @@ def subsample_indices(key, weights, K: int, keep=None):
 @partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
                                    "order", "block", "grad_mode", "scale", "starts",
                                    "limits", "starts_strategy", "select", "downsample",
-                                   "callback"))
+                                   "callback", "estep"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None,
                    landmark_alpha=None, x_cov=None, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
                    starts=("cold",), limits=(0,), starts_strategy="map",
-                   select="bic", downsample=None, seed=None, callback=None):
+                   select="bic", downsample=None, seed=None, callback=None, estep="dense"):
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
@@ -493,7 +494,7 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
     out, sinfo = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper,
                              max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
                              limits=limits, strategy=starts_strategy, select=select,
-                             callback=callback)
+                             callback=callback, estep_mode=estep)
     fitted = tmodel.export(out.params, out.aux, Yn, hyper)
     T_all = out.T if y_index is None else tmodel.apply_new(fitted, Yn_all)
     return RegistrationResult(
@@ -559,6 +560,7 @@ def register(
     landmark_alpha: float = 1e-8,
     init: str = "identity",
     x_cov=None,
+    estep: str = "dense",
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -662,6 +664,16 @@ def register(
         x_cov).  An EM iteration costs two passes over the M x N pairs instead of one (see the
         user guide's page on per-point uncertainty).  With every C_n = 0 the result equals
         x_cov=None up to rounding.
+      estep: how the E-step is computed (static).  ``"dense"`` (default): every M x N pair,
+        streamed (:mod:`aniso_cpd_jax.estep`).  ``"local"``: only the pairs in neighbouring
+        cells of a grid of side 8 in Sigma-whitened units (:mod:`aniso_cpd_jax.estep_local`);
+        an iteration falls back to the dense E-step inside the compiled loop while Sigma is
+        large (a cell column holds more points than the largest static capacity) or when the
+        bound on the neglected mass exceeds 1e-7 nats per observed point, so every recorded
+        objective is within 1e-7 N of the exact one and EM stays monotone to within that.
+        ``"auto"``: "local" when both sets have >= 2000 points and d <= 3, else "dense".
+        Per-point covariances (``x_cov``) always use their dense E-step.  See the user guide's
+        page on large point sets.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -673,6 +685,8 @@ def register(
     if X.shape[1] != Y.shape[1]:
         raise ValueError(f"X and Y: dimension mismatch, X has d={X.shape[1]} and Y has d={Y.shape[1]}")
     _check_options(transform, noise, max_iter, low_rank, order, block)
+    if estep not in ESTEPS:
+        raise ValueError(f"estep: must be one of {ESTEPS}, got {estep!r}")
     scale = _scale_option(transform, scale)
     starts, limits, starts_strategy = _starts_options(
         transform, noise, starts, iso_iters, max_iter, starts_strategy, select)
@@ -725,7 +739,8 @@ def register(
                           grad_mode=as_grad_mode(grad_mode), scale=scale,
                           starts=starts, limits=limits, starts_strategy=starts_strategy,
                           select=select, downsample=None if downsample is None else int(downsample),
-                          seed=None if downsample is None else int(seed), callback=callback)
+                          seed=None if downsample is None else int(seed), callback=callback,
+                          estep=estep)
 
 
 def check_cov(name, C, n, d, dt):

@@ -377,9 +377,11 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
 def run_em_diff(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, *, max_iter: int,
                 order: str = "cpd", block: int | None = None, grad_mode="implicit",
                 limits: tuple = (0,), strategy: str = "map",
-                select: str = "bic", callback=None) -> tuple[EMOutput, StartsInfo]:
-    """:func:`aniso_cpd_jax.em.run_em` with starts and a differentiation rule (``grad_mode``)."""
+                select: str = "bic", callback=None,
+                estep_mode: str = "dense") -> tuple[EMOutput, StartsInfo]:
+    """:func:`aniso_cpd_jax.em.run_em` with starts and a differentiation rule (``grad_mode``);
+    ``estep_mode``: see :func:`aniso_cpd_jax.em.make_problem`."""
     prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
-                        block=block, callback=callback)
+                        block=block, callback=callback, estep_mode=estep_mode)
     return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode, limits=limits,
                          strategy=strategy, select=select)

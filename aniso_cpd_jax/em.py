@@ -40,6 +40,7 @@ import numpy as np
 from jax import lax
 
 from .estep import EStats, estep
+from .estep_local import estep_local, resolve_estep
 from .landmarks import landmark_energy
 from .noise import NoiseModel, initial_sigma2, relative_floor
 from .percov import estep_cov
@@ -162,6 +163,9 @@ class EMProblem(NamedTuple):
     order: str
     block: Any
     callback: Any = None  # progress hook f(iteration, objective, noise_std) or None
+    # --- E-step choice (issue 10 item 3): "dense" (estep.estep) or "local" (estep_local:
+    # neighbouring grid cells, dense fallback inside jit); "auto" is resolved in make_problem
+    estep_mode: str = "dense"
 
     def theta0(self):
         params0 = self.tmodel.init(self.Y, self.aux)
@@ -175,7 +179,10 @@ class EMProblem(NamedTuple):
         params, Sigma = theta
         T = self.tmodel.apply(params, self.aux, self.Y)
         C = self.hyper.get("x_cov")
-        if C is None:
+        if C is None and self.estep_mode == "local":  # per-point covariances stay dense
+            st, _ = estep_local(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights,
+                                self.y_weights, self.block)
+        elif C is None:
             st = estep(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights,
                        self.y_weights, self.block)
         else:
@@ -233,13 +240,15 @@ class EMProblem(NamedTuple):
 
 
 def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *,
-                 order: str = "cpd", block: int | None = None, callback=None) -> EMProblem:
+                 order: str = "cpd", block: int | None = None, callback=None,
+                 estep_mode: str = "dense") -> EMProblem:
     aux = tmodel.prepare(Y, y_weights, hyper)
     s2 = initial_sigma2(X, Y, x_weights, y_weights)
     floor = s2 * relative_floor(X.dtype)
     return EMProblem(X=X, Y=Y, x_weights=x_weights, y_weights=y_weights, hyper=hyper, aux=aux,
                      floor=floor, sigma2_init=s2, tmodel=tmodel, nmodel=nmodel, order=order,
-                     block=block, callback=callback)
+                     block=block, callback=callback,
+                     estep_mode=resolve_estep(estep_mode, Y.shape[0], X.shape[0], X.shape[1]))
 
 
 def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max_iter: int,

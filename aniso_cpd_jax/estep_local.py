@@ -1,0 +1,375 @@
+"""A local E-step: only the pairs in neighbouring cells of a grid in whitened space.
+
+Once Sigma is small relative to the shape, almost every posterior p_mn is zero to rounding:
+the kernel exp(-d2_mn / 2) of a pair at whitened distance d_mn >= r is at most exp(-r^2 / 2)
+(r = 8: 1.3e-14).  This module computes the E-step statistics of :mod:`aniso_cpd_jax.estep`
+(P1, Pt1, PX, Np, nll) from the pairs that are close, with static shapes under ``jit``:
+
+1. **Grid.**  Both sets are whitened as in the dense E-step (x~ = L^-1 (x - c), c the weighted
+   mean of X) and binned into cubic cells of side h >= r (h = r unless the grid would have more
+   than 2^31 cells; one empty margin cell on every side).  Cell ids are linear, the last axis
+   fastest, so the 3 cells (i, j, k-1..k+1) of one column are contiguous in id order: the
+   3^d neighbouring cells of a point are 3^(d-1) *ranges* of the points sorted by cell id
+   (two ``searchsorted`` per range).  Indices, counts and the grid are computed under
+   ``stop_gradient``.
+2. **Pass 1 (columns).**  For every observed point, each of its ranges of sorted model points is
+   read as one contiguous slice of fixed capacity C (a gather whose slices are memcpys);
+   entries past the range's count are masked.  This gives s_n = sum over the candidates of
+   exp(-d2_mn / 2) (differences taken directly, no GEMM form: exact for far-from-centre
+   points), hence den_n = s_n + exp(log c), Pt1, the log-likelihood and c_n = w_n / den_n.
+3. **Pass 2 (rows).**  The same for every model point over its ranges of sorted observed points:
+   P1_m = sum k_mn c_n, PX_m = sum k_mn c_n x_n.  The neighbourhood relation of cells is
+   symmetric, so both passes sum over the same set of pairs: the statistics are exactly those
+   of the truncated posterior q (p restricted to the pairs in neighbouring cells and
+   renormalised per observed point, outlier term included).
+
+**The neglected mass.**  A model point outside the 3^d cells around x_n lies at whitened
+distance >= g_n = h (1 + min_a min(f_a, 1 - f_a)) from it (f: x_n's fractional position in its
+cell), so the omitted part of the sum is at most omit_n exp(-g_n^2 / 2), omit_n the number of
+valid model points not among the candidates.  With delta_n = omit_n exp(-g_n^2/2) / den_n:
+
+* the local objective exceeds the exact one by at most B = sum_n w_n log(1 + delta_n)
+  (0 <= nll_local - nll_exact <= B), and the omitted posterior mass of x_n is at most
+  delta_n / (1 + delta_n) <= log(1 + delta_n), so B also bounds the neglected posterior mass;
+* q is a valid distribution, so an M-step on its statistics increases EM's lower bound
+  F(q, theta): E_exact(theta_k+1) <= E_local(theta_k), hence
+  E_local(theta_k+1) <= E_local(theta_k) + B_k+1.  The recorded history is monotone to within
+  the bound of each iteration.
+
+**When the dense E-step runs instead** (inside ``jit``, ``lax.switch`` / ``lax.cond``, decided for a
+whole batch under ``vmap``): when some range holds more points than the largest capacity level
+(overflow; always the case while Sigma is large and every pair is within reach), or when
+B > ``bound`` * (number of observed points), default 1e-7 nats per point (a point with no
+candidate at all and w = 0 has delta_n = inf).  So every iteration's objective is within
+1e-7 N of the exact one, far below the stopping test's resolution tol |E|.  The capacities are
+a few static levels (``levels``), the smallest that holds every range is used.
+
+Gradients: the gathered computation is differentiable in X, T and L (hence Sigma); only the
+integer indices are constant.  jit, vmap, float32 and float64 work.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .estep import EStats, estep, whiten
+from .linalg import batch_all
+
+__all__ = ["LocalInfo", "estep_local", "local_levels", "resolve_estep", "ESTEPS", "RADIUS",
+           "BOUND", "AUTO_MIN_POINTS"]
+
+#: the E-step choices of ``register(estep=...)``
+ESTEPS = ("dense", "local", "auto")
+#: ``"auto"`` uses the local E-step when both sets have at least this many points and d <= 3
+AUTO_MIN_POINTS = 2000
+
+#: truncation radius in whitened units: an omitted pair's kernel is <= exp(-RADIUS^2 / 2)
+RADIUS = 8.0
+#: largest accepted bound on the objective's error, nats per observed point (else: dense)
+BOUND = 1e-7
+_SENTINEL = 2**31 - 1  # cell id of invalid points: sorts after every real cell
+#: diagnostics: None, or a host function f(info: LocalInfo of NumPy values) called (through
+#: ``jax.debug.callback``) by every local E-step traced while it is set (benchmarks count the
+#: local and dense iterations with it); None adds nothing to the program
+PROBE = None
+
+
+class LocalInfo(NamedTuple):
+    """What the local E-step did (all traced scalars)."""
+
+    local: jax.Array  # bool: the local statistics were used (False: the dense fallback)
+    bound: jax.Array  # bound B on nll_local - nll_exact (0 when dense); inf if not computed
+    level: jax.Array  # int: capacity level used (-1: none fits, dense)
+    max_count: jax.Array  # int: the largest range count of either pass
+    capacity: jax.Array  # int: the capacity (C) of the level used, 0 when dense
+
+
+@jax.custom_batching.custom_vmap
+def _batch_max(i):
+    """``i`` itself; under ``vmap`` the unbatched max over the batch (a real switch for all)."""
+    return i
+
+
+@_batch_max.def_vmap
+def _batch_max_vmap(axis_size, in_batched, i):
+    (b,) = in_batched
+    return (jnp.max(i, axis=0) if b else i), False
+
+
+# --------------------------------------------------------------------------------------------
+# grid
+# --------------------------------------------------------------------------------------------
+
+def _axis_cap(d: int) -> int:
+    """Most cells per axis (margins excluded) so that the grid has < 2^31 cells."""
+    return max(1, int(math.floor(2.0 ** (30.9 / d))) - 3)
+
+
+def _grid(Xw, Tw, xv, tv, radius):
+    """(lo, h, dims, strides) of the cell grid covering the valid points of both sets."""
+    d = Xw.shape[1]
+    big = jnp.asarray(jnp.finfo(Xw.dtype).max, Xw.dtype)
+    lo = jnp.minimum(jnp.min(jnp.where(xv[:, None], Xw, big), axis=0),
+                     jnp.min(jnp.where(tv[:, None], Tw, big), axis=0))
+    hi = jnp.maximum(jnp.max(jnp.where(xv[:, None], Xw, -big), axis=0),
+                     jnp.max(jnp.where(tv[:, None], Tw, -big), axis=0))
+    ext = hi - lo
+    h = jnp.maximum(jnp.asarray(radius, Xw.dtype), jnp.max(ext) / _axis_cap(d) * 1.0001)
+    dims = jnp.floor(ext / h).astype(jnp.int32) + 3
+    st = [jnp.ones((), jnp.int32)]
+    for a in range(d - 1, 0, -1):  # last axis fastest
+        st.insert(0, st[0] * dims[a])
+    return lo, h, dims, jnp.stack(st)
+
+
+def _cells(Z, valid, lo, h, dims, strides):
+    """Integer cell coordinates (K, d) (margin 1), linear ids (K,) (sentinel if invalid) and
+    the gap g (K,): the whitened distance beyond which no point lies outside the 3^d block."""
+    u = (Z - lo) / h
+    fl = jnp.floor(u)
+    coord = jnp.clip(fl.astype(jnp.int32) + 1, 1, dims - 2)
+    f = u - fl
+    gap = h * (1.0 + jnp.min(jnp.minimum(f, 1.0 - f), axis=1))
+    ids = jnp.where(valid, jnp.sum(coord * strides, axis=1), _SENTINEL)
+    return coord, ids, gap
+
+
+def _offsets(d: int):
+    """The 3^(d-1) offsets of the columns on the leading d-1 axes (the last axis is a range)."""
+    offs = [[]]
+    for _ in range(d - 1):
+        offs = [o + [k] for o in offs for k in (-1, 0, 1)]
+    return jnp.asarray(offs, jnp.int32).reshape(len(offs), d - 1)
+
+
+def _ranges(coord, valid, sorted_ids, strides):
+    """Start (K, R) and count (K, R) of each neighbour column of each query point in the
+    sorted ids of the other set (count 0 for invalid queries)."""
+    d = coord.shape[1]
+    offs = _offsets(d)  # (R, d-1)
+    base = coord[:, None, :-1] + offs[None]  # (K, R, d-1)
+    lead = jnp.sum(base * strides[None, None, :-1], axis=-1)  # (K, R)
+    k = coord[:, -1:]
+    # ids are integers: the end of cell hi (side "right") is the start of hi + 1, so both ends
+    # are one "left" search
+    q = jnp.stack([lead + (k - 1), lead + (k + 2)])  # (2, K, R)
+    pos = jnp.searchsorted(sorted_ids, q.reshape(-1), side="left",
+                           method="scan_unrolled").reshape(q.shape)
+    start, end = pos[0], pos[1]
+    cnt = jnp.where(valid[:, None], end - start, 0)
+    return start.astype(jnp.int32), cnt.astype(jnp.int32)
+
+
+# --------------------------------------------------------------------------------------------
+# the two passes
+# --------------------------------------------------------------------------------------------
+
+def _gather(cols, start, C):
+    """For each column (F, n + C) row of ``cols`` (structure of arrays, padded by C), the (K, R, C)
+    slices cols[f, start : start + C]: one 1-D gather per feature (measured 3x faster than
+    gathering (d,)-rows and reducing over a trailing axis of size d)."""
+    idx = start[..., None] + jnp.arange(C, dtype=jnp.int32)
+    return [jnp.take(col, idx, mode="clip") for col in cols]
+
+
+def _blocked(fn, n, per, *arrays):
+    """fn over the leading axis of the arrays in blocks of ``per`` rows (``lax.map`` of a
+    checkpointed body); pads to a multiple of ``per`` with copies of row 0 (results dropped)."""
+    nb = -(-n // per)
+    if nb == 1:
+        return fn(*arrays)
+    pad = nb * per - n
+
+    def padr(a):
+        if pad == 0:
+            return a.reshape((nb, per) + a.shape[1:])
+        a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
+        return a.reshape((nb, per) + a.shape[1:])
+
+    out = lax.map(lambda xs: jax.checkpoint(fn)(*xs), tuple(padr(a) for a in arrays))
+    return jax.tree_util.tree_map(lambda o: o.reshape((nb * per,) + o.shape[2:])[:n], out)
+
+
+def _choose_per(R, C, n):
+    """Queries per block: keep a block's candidate tile near 2^17 entries."""
+    return int(max(1, min(n, (1 << 17) // max(R * C, 1))))
+
+
+def _sqdist(cands, q):
+    """sum_a (cand_a - q_a)^2 over the gathered (K, R, C) coordinates and the (K, d) queries."""
+    d2 = 0.0
+    for a, ca in enumerate(cands):
+        diff = ca - q[:, a, None, None]
+        d2 = d2 + diff * diff
+    return d2
+
+
+def _pass_cols(Xws, startX, cntX, Tcols, C):
+    """s_n for the (sorted) observed points: sum of exp(-d2/2) over their candidates."""
+
+    def body(xw, st, ct):
+        cand = _gather(Tcols, st, C)  # d x (B, R, C)
+        ok = jnp.arange(C, dtype=jnp.int32)[None, None, :] < ct[..., None]
+        k = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, xw)), 0.0)
+        return jnp.sum(k, axis=(1, 2))
+
+    per = _choose_per(startX.shape[1], C, Xws.shape[0])
+    return _blocked(body, Xws.shape[0], per, Xws, startX, cntX)
+
+
+def _pass_rows(Tws, startT, cntT, Xcols, Wrows, C):
+    """P1_m and sum_n p_mn x~_n for the (sorted) model points.  Xcols: the observed points'
+    whitened coordinates as columns (d, n + C); Wrows: rows [c_n, c_n x~_n] (n + C, d + 1).
+    The distances use the column gathers; the sums are one contraction with the gathered rows
+    (measured: 1.3x faster than d + 1 separate reductions, which XLA does not fuse)."""
+
+    def body(tw, st, ct):
+        cand = _gather(Xcols, st, C)  # d x (B, R, C)
+        ok = jnp.arange(C, dtype=jnp.int32)[None, None, :] < ct[..., None]
+        e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, tw)), 0.0)
+        idx = st[..., None] + jnp.arange(C, dtype=jnp.int32)
+        W = jnp.take(Wrows, idx, axis=0, mode="clip")  # (B, R, C, d + 1)
+        S = jnp.einsum("brc,brcf->bf", e, W)
+        return S[:, 0], S[:, 1:]
+
+    per = _choose_per(startT.shape[1], C, Tws.shape[0])
+    return _blocked(body, Tws.shape[0], per, Tws, startT, cntT)
+
+
+# --------------------------------------------------------------------------------------------
+# the E-step
+# --------------------------------------------------------------------------------------------
+
+def resolve_estep(mode: str, M: int, N: int, d: int) -> str:
+    """"dense" or "local" for ``register(estep=mode)`` (static): ``"auto"`` is "local" when
+    min(M, N) >= AUTO_MIN_POINTS and d <= 3, else "dense"."""
+    if mode not in ESTEPS:
+        raise ValueError(f"estep: must be one of {ESTEPS}, got {mode!r}")
+    if mode == "auto":
+        return "local" if min(M, N) >= AUTO_MIN_POINTS and d <= 3 else "dense"
+    return mode
+
+
+def local_levels(M: int, N: int, d: int, levels=None):
+    """Static capacity levels C (entries per range), ascending.  Default: the largest is such
+    that the candidates of one point, 3^(d-1) C, are 1/4 of the smaller set (beyond about
+    0.3 the dense E-step is faster: measured at M = N = 5000 and 20 000), then halving down to
+    16 (the index and sort work, not the capacity, dominates below that)."""
+    if levels is not None:
+        return tuple(sorted({int(c) for c in levels}))
+    R = 3 ** (d - 1)
+    top = max(16, min(M, N) // (4 * R))
+    out = [top]
+    while out[-1] // 2 >= 16:
+        out.append(out[-1] // 2)
+    return tuple(sorted(set(out)))
+
+
+def _logc(d, L, w, Meff, Neff, dtype):
+    logdetS = 2.0 * jnp.sum(jnp.log(jnp.diag(L)))
+    logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
+    logc = (0.5 * d * math.log(2.0 * math.pi) + 0.5 * logdetS + logw - jnp.log1p(-w)
+            + jnp.log(Meff) - jnp.log(Neff)).astype(dtype)
+    return logc, logdetS
+
+
+def estep_local(
+    X, T, L, w, x_weights, y_weights, block: int | None = None, *,
+    radius: float = RADIUS, bound: float = BOUND, levels=None,
+) -> tuple[EStats, LocalInfo]:
+    """E-step statistics from the pairs in neighbouring grid cells, or the dense ones.
+
+    Same arguments and statistics as :func:`aniso_cpd_jax.estep.estep` (``block`` is the dense
+    fallback's); ``radius`` (static) the cell side in whitened units, ``bound`` the accepted
+    bound on the objective's error per observed point, ``levels`` the static capacities.
+    Returns (EStats, LocalInfo).
+    """
+    N, d = X.shape
+    M = T.shape[0]
+    dtype = X.dtype
+    caps = local_levels(M, N, d, levels)
+    sg = lax.stop_gradient
+
+    xv = x_weights > 0
+    tv = y_weights > 0
+    Meff = jnp.sum(y_weights)
+    Neff = jnp.sum(x_weights)
+    logc, logdetS = _logc(d, L, w, Meff, Neff, dtype)
+    center = sg(jnp.sum(X * x_weights[:, None], axis=0) / Neff)
+    Xw = whiten(X, L, center)
+    Tw = whiten(T, L, center)
+
+    # --- grid, sort, ranges (integers, no gradient) ---
+    lo, h, dims, strides = _grid(sg(Xw), sg(Tw), xv, tv, radius)
+    cX, idX, gapX = _cells(sg(Xw), xv, lo, h, dims, strides)
+    cT, idT, _ = _cells(sg(Tw), tv, lo, h, dims, strides)
+    pX = jnp.argsort(idX)
+    pT = jnp.argsort(idT)
+    sidX, sidT = idX[pX], idT[pT]
+    startX, cntX = _ranges(cX[pX], xv[pX], sidT, strides)  # model ranges of sorted X points
+    startT, cntT = _ranges(cT[pT], tv[pT], sidX, strides)  # observed ranges of sorted T points
+    cmax = jnp.maximum(jnp.max(cntX), jnp.max(cntT))
+    fits = jnp.asarray(caps, jnp.int32) >= cmax
+    level = jnp.where(jnp.any(fits), jnp.argmax(fits), len(caps)).astype(jnp.int32)
+    level = _batch_max(sg(level))
+
+    Xws, xws = Xw[pX], x_weights[pX]
+    Tws = Tw[pT]
+    n_valid_T = jnp.sum(tv).astype(dtype)
+    omit = n_valid_T - jnp.sum(cntX, axis=1).astype(dtype)  # per sorted X point
+    gapXs = gapX[pX]
+
+    invX = jnp.zeros((N,), jnp.int32).at[pX].set(jnp.arange(N, dtype=jnp.int32))
+    invT = jnp.zeros((M,), jnp.int32).at[pT].set(jnp.arange(M, dtype=jnp.int32))
+    xvs = xv[pX]
+
+    def local(C):
+        def run():
+            Tcols = jnp.concatenate([Tws, jnp.zeros((C, d), dtype)], axis=0).T
+            s = _pass_cols(Xws, startX, cntX, Tcols, C)
+            den = s + jnp.exp(logc)
+            okden = den > 0
+            dens = jnp.where(okden, den, 1.0)
+            c = jnp.where(xvs & okden, xws / dens, 0.0)
+            delta = jnp.where(omit > 0, omit * jnp.exp(-0.5 * gapXs * gapXs), 0.0) / dens
+            delta = jnp.where(okden | ~xvs, delta, jnp.inf)
+            Bn = jnp.sum(jnp.where(xvs, xws * jnp.log1p(delta), 0.0))
+            ll = jnp.sum(jnp.where(xvs, xws * jnp.log(dens), 0.0))
+            Xcols = jnp.concatenate([Xws, jnp.zeros((C, d), dtype)], axis=0).T
+            Wrows = jnp.concatenate([jnp.concatenate([c[:, None], c[:, None] * Xws], axis=1),
+                                     jnp.zeros((C, d + 1), dtype)], axis=0)
+            P1s, PXws = _pass_rows(Tws, startT, cntT, Xcols, Wrows, C)
+            P1 = P1s[invT]
+            # x = L x~ + center: PX_m = L sum_n p_mn x~_n + center P1_m
+            PX = PXws[invT] @ jnp.tril(L).T + P1[:, None] * center[None, :]
+            Pt1 = (s * c)[invX]
+            return (P1, Pt1, PX, ll), sg(Bn)
+        return run
+
+    def none():
+        z = jnp.zeros((), dtype)
+        return ((jnp.zeros((M,), dtype), jnp.zeros((N,), dtype), jnp.zeros((M, d), dtype), z),
+                z + jnp.inf)
+
+    (P1, Pt1, PX, ll), Bn = lax.switch(level, [local(C) for C in caps] + [none])
+    const = jnp.log1p(-w) - jnp.log(Meff) - 0.5 * d * math.log(2.0 * math.pi) - 0.5 * logdetS
+    st_local = EStats(P1=P1, Pt1=Pt1, PX=PX, Np=jnp.sum(P1), nll=-(Neff * const + ll))
+    ok = Bn <= bound * sg(Neff)
+    use = batch_all(ok)
+
+    def dense():
+        return estep(X, T, L, w, x_weights, y_weights, block)
+
+    st = lax.cond(use, lambda: st_local, dense)
+    capv = jnp.asarray(caps + (0,), jnp.int32)[level]
+    info = LocalInfo(local=use, bound=jnp.where(use, Bn, 0.0), level=jnp.where(use, level, -1),
+                     max_count=cmax, capacity=jnp.where(use, capv, 0))
+    if PROBE is not None:
+        probe = PROBE
+        jax.debug.callback(lambda *a: probe(LocalInfo(*a)), *sg(tuple(info)))
+    return st, info
