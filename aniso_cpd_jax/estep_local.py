@@ -72,6 +72,8 @@ AUTO_MIN_POINTS = 2000
 RADIUS = 8.0
 #: largest accepted bound on the objective's error, nats per observed point (else: dense)
 BOUND = 1e-7
+#: slots per chunk of a candidate list (the innermost, vectorised axis)
+CHUNK = 8
 _SENTINEL = 2**31 - 1  # cell id of invalid points: sorts after every real cell
 #: diagnostics: None, or a host function f(info: LocalInfo of NumPy values) called (through
 #: ``jax.debug.callback``) by every local E-step traced while it is set (benchmarks count the
@@ -85,8 +87,8 @@ class LocalInfo(NamedTuple):
     local: jax.Array  # bool: the local statistics were used (False: the dense fallback)
     bound: jax.Array  # bound B on nll_local - nll_exact (0 when dense); inf if not computed
     level: jax.Array  # int: capacity level used (-1: none fits, dense)
-    max_count: jax.Array  # int: the largest range count of either pass
-    capacity: jax.Array  # int: the capacity (C) of the level used, 0 when dense
+    max_count: jax.Array  # int: the most chunks any point of either pass needs
+    capacity: jax.Array  # int: chunks per point of the level used, 0 when dense
 
 
 @jax.custom_batching.custom_vmap
@@ -169,11 +171,37 @@ def _ranges(coord, valid, sorted_ids, strides):
 # the two passes
 # --------------------------------------------------------------------------------------------
 
-def _gather(cols, start, C):
-    """For each column (F, n + C) row of ``cols`` (structure of arrays, padded by C), the (K, R, C)
-    slices cols[f, start : start + C]: one 1-D gather per feature (measured 3x faster than
-    gathering (d,)-rows and reducing over a trailing axis of size d)."""
-    idx = start[..., None] + jnp.arange(C, dtype=jnp.int32)
+def _n_chunks(cnt, c0):
+    """Chunks of c0 slots each range needs (K, R) and their total per query (K,)."""
+    nch = (cnt + (c0 - 1)) // c0
+    return nch, jnp.sum(nch, axis=1)
+
+
+def _slots(start, cnt, K, c0):
+    """Compact the R ranges of each query into K chunks of c0 slots: chunk k belongs to the
+    range r with choff_r <= k < choff_r+1 (choff: exclusive prefix sums of the chunk counts),
+    its slots are start_r + (k - choff_r) c0 + lane, valid while < start_r + cnt_r.  Chunks
+    past the query's total start beyond its last range's end, so all their slots are invalid.
+    Returns the slot indices (B, K, c0) and their validity."""
+    nch, _ = _n_chunks(cnt, c0)
+    choff = jnp.cumsum(nch, axis=1) - nch  # (B, R)
+    shift = start - choff * c0
+    end = start + cnt
+    k = jnp.arange(K, dtype=jnp.int32)[None, :]
+    base = shift[:, :1] + k * c0
+    stop = jnp.broadcast_to(end[:, :1], base.shape)
+    for r in range(1, start.shape[1]):  # R - 1 compare-selects per chunk, no gather
+        m = k >= choff[:, r:r + 1]
+        base = jnp.where(m, shift[:, r:r + 1] + k * c0, base)
+        stop = jnp.where(m, end[:, r:r + 1], stop)
+    idx = base[..., None] + jnp.arange(c0, dtype=jnp.int32)
+    return idx, idx < stop[..., None]
+
+
+def _gather(cols, idx):
+    """cols[f, idx] for each feature row f of the (F, n + pad) structure of arrays: one 1-D
+    gather per feature (measured 3x faster than gathering (d,)-rows and reducing over a
+    trailing axis of size d)."""
     return [jnp.take(col, idx, mode="clip") for col in cols]
 
 
@@ -195,13 +223,13 @@ def _blocked(fn, n, per, *arrays):
     return jax.tree_util.tree_map(lambda o: o.reshape((nb * per,) + o.shape[2:])[:n], out)
 
 
-def _choose_per(R, C, n):
+def _choose_per(K, c0, n):
     """Queries per block: keep a block's candidate tile near 2^17 entries."""
-    return int(max(1, min(n, (1 << 17) // max(R * C, 1))))
+    return int(max(1, min(n, (1 << 17) // max(K * c0, 1))))
 
 
 def _sqdist(cands, q):
-    """sum_a (cand_a - q_a)^2 over the gathered (K, R, C) coordinates and the (K, d) queries."""
+    """sum_a (cand_a - q_a)^2 over the gathered (B, K, c0) coordinates and the (B, d) queries."""
     d2 = 0.0
     for a, ca in enumerate(cands):
         diff = ca - q[:, a, None, None]
@@ -209,35 +237,35 @@ def _sqdist(cands, q):
     return d2
 
 
-def _pass_cols(Xws, startX, cntX, Tcols, C):
+def _pass_cols(Xws, startX, cntX, Tcols, K, c0):
     """s_n for the (sorted) observed points: sum of exp(-d2/2) over their candidates."""
 
     def body(xw, st, ct):
-        cand = _gather(Tcols, st, C)  # d x (B, R, C)
-        ok = jnp.arange(C, dtype=jnp.int32)[None, None, :] < ct[..., None]
-        k = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, xw)), 0.0)
-        return jnp.sum(k, axis=(1, 2))
+        idx, ok = _slots(st, ct, K, c0)
+        cand = _gather(Tcols, idx)  # d x (B, K, c0)
+        e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, xw)), 0.0)
+        return jnp.sum(e, axis=(1, 2))
 
-    per = _choose_per(startX.shape[1], C, Xws.shape[0])
+    per = _choose_per(K, c0, Xws.shape[0])
     return _blocked(body, Xws.shape[0], per, Xws, startX, cntX)
 
 
-def _pass_rows(Tws, startT, cntT, Xcols, Wrows, C):
+def _pass_rows(Tws, startT, cntT, Xcols, Wrows, K, c0):
     """P1_m and sum_n p_mn x~_n for the (sorted) model points.  Xcols: the observed points'
-    whitened coordinates as columns (d, n + C); Wrows: rows [c_n, c_n x~_n] (n + C, d + 1).
-    The distances use the column gathers; the sums are one contraction with the gathered rows
-    (measured: 1.3x faster than d + 1 separate reductions, which XLA does not fuse)."""
+    whitened coordinates as feature rows (d, n + pad); Wrows: rows [c_n, c_n x~_n]
+    (n + pad, d + 1).  The distances use the column gathers; the sums are one contraction
+    with the gathered rows (measured: 1.3x faster than d + 1 separate reductions, which XLA
+    does not fuse)."""
 
     def body(tw, st, ct):
-        cand = _gather(Xcols, st, C)  # d x (B, R, C)
-        ok = jnp.arange(C, dtype=jnp.int32)[None, None, :] < ct[..., None]
+        idx, ok = _slots(st, ct, K, c0)
+        cand = _gather(Xcols, idx)  # d x (B, K, c0)
         e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, tw)), 0.0)
-        idx = st[..., None] + jnp.arange(C, dtype=jnp.int32)
-        W = jnp.take(Wrows, idx, axis=0, mode="clip")  # (B, R, C, d + 1)
-        S = jnp.einsum("brc,brcf->bf", e, W)
+        W = jnp.take(Wrows, idx, axis=0, mode="clip")  # (B, K, c0, d + 1)
+        S = jnp.einsum("bkc,bkcf->bf", e, W)
         return S[:, 0], S[:, 1:]
 
-    per = _choose_per(startT.shape[1], C, Tws.shape[0])
+    per = _choose_per(K, c0, Tws.shape[0])
     return _blocked(body, Tws.shape[0], per, Tws, startT, cntT)
 
 
@@ -256,16 +284,16 @@ def resolve_estep(mode: str, M: int, N: int, d: int) -> str:
 
 
 def local_levels(M: int, N: int, d: int, levels=None):
-    """Static capacity levels C (entries per range), ascending.  Default: the largest is such
-    that the candidates of one point, 3^(d-1) C, are 1/4 of the smaller set (beyond about
-    0.3 the dense E-step is faster: measured at M = N = 5000 and 20 000), then halving down to
-    16 (the index and sort work, not the capacity, dominates below that)."""
+    """Static capacity levels: chunks (of CHUNK slots) per point, ascending.  Default: the
+    largest gives every point CHUNK * K = 1/5 of the smaller set's size in candidate slots
+    (at about 1/4 the local E-step is as fast as the dense one: measured at M = N = 5000 and
+    20 000), then halving, at most 6 levels (each is compiled) and down to 8 chunks (below
+    that the index and sort work, not the slots, dominate)."""
     if levels is not None:
         return tuple(sorted({int(c) for c in levels}))
-    R = 3 ** (d - 1)
-    top = max(16, min(M, N) // (4 * R))
+    top = max(8, min(M, N) // (5 * CHUNK))
     out = [top]
-    while out[-1] // 2 >= 16:
+    while out[-1] // 2 >= 8 and len(out) < 6:
         out.append(out[-1] // 2)
     return tuple(sorted(set(out)))
 
@@ -313,7 +341,8 @@ def estep_local(
     sidX, sidT = idX[pX], idT[pT]
     startX, cntX = _ranges(cX[pX], xv[pX], sidT, strides)  # model ranges of sorted X points
     startT, cntT = _ranges(cT[pT], tv[pT], sidX, strides)  # observed ranges of sorted T points
-    cmax = jnp.maximum(jnp.max(cntX), jnp.max(cntT))
+    c0 = CHUNK
+    cmax = jnp.maximum(jnp.max(_n_chunks(cntX, c0)[1]), jnp.max(_n_chunks(cntT, c0)[1]))
     fits = jnp.asarray(caps, jnp.int32) >= cmax
     level = jnp.where(jnp.any(fits), jnp.argmax(fits), len(caps)).astype(jnp.int32)
     level = _batch_max(sg(level))
@@ -328,10 +357,10 @@ def estep_local(
     invT = jnp.zeros((M,), jnp.int32).at[pT].set(jnp.arange(M, dtype=jnp.int32))
     xvs = xv[pX]
 
-    def local(C):
+    def local(K):
         def run():
-            Tcols = jnp.concatenate([Tws, jnp.zeros((C, d), dtype)], axis=0).T
-            s = _pass_cols(Xws, startX, cntX, Tcols, C)
+            Tcols = jnp.concatenate([Tws, jnp.zeros((c0, d), dtype)], axis=0).T
+            s = _pass_cols(Xws, startX, cntX, Tcols, K, c0)
             den = s + jnp.exp(logc)
             okden = den > 0
             dens = jnp.where(okden, den, 1.0)
@@ -340,10 +369,10 @@ def estep_local(
             delta = jnp.where(okden | ~xvs, delta, jnp.inf)
             Bn = jnp.sum(jnp.where(xvs, xws * jnp.log1p(delta), 0.0))
             ll = jnp.sum(jnp.where(xvs, xws * jnp.log(dens), 0.0))
-            Xcols = jnp.concatenate([Xws, jnp.zeros((C, d), dtype)], axis=0).T
+            Xcols = jnp.concatenate([Xws, jnp.zeros((c0, d), dtype)], axis=0).T
             Wrows = jnp.concatenate([jnp.concatenate([c[:, None], c[:, None] * Xws], axis=1),
-                                     jnp.zeros((C, d + 1), dtype)], axis=0)
-            P1s, PXws = _pass_rows(Tws, startT, cntT, Xcols, Wrows, C)
+                                     jnp.zeros((c0, d + 1), dtype)], axis=0)
+            P1s, PXws = _pass_rows(Tws, startT, cntT, Xcols, Wrows, K, c0)
             P1 = P1s[invT]
             # x = L x~ + center: PX_m = L sum_n p_mn x~_n + center P1_m
             PX = PXws[invT] @ jnp.tril(L).T + P1[:, None] * center[None, :]
@@ -356,7 +385,7 @@ def estep_local(
         return ((jnp.zeros((M,), dtype), jnp.zeros((N,), dtype), jnp.zeros((M, d), dtype), z),
                 z + jnp.inf)
 
-    (P1, Pt1, PX, ll), Bn = lax.switch(level, [local(C) for C in caps] + [none])
+    (P1, Pt1, PX, ll), Bn = lax.switch(level, [local(K) for K in caps] + [none])
     const = jnp.log1p(-w) - jnp.log(Meff) - 0.5 * d * math.log(2.0 * math.pi) - 0.5 * logdetS
     st_local = EStats(P1=P1, Pt1=Pt1, PX=PX, Np=jnp.sum(P1), nll=-(Neff * const + ll))
     ok = Bn <= bound * sg(Neff)

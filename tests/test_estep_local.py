@@ -99,8 +99,8 @@ def test_large_sigma_overflows_to_dense():
 @pytest.mark.slow
 def test_capacity_overflow_falls_back_to_dense():
     X, T, L, xw, yw = _problem()
-    st, info = jax.jit(lambda *a: local_estep(*a, levels=(2,)))(X, T, L, 0.1, xw, yw)
-    assert not bool(info.local) and int(info.max_count) > 2
+    st, info = jax.jit(lambda *a: local_estep(*a, levels=(1,)))(X, T, L, 0.1, xw, yw)
+    assert not bool(info.local) and int(info.max_count) > 1
     _assert_same(st, _dense(X, T, L, 0.1, xw, yw))
 
 
@@ -121,7 +121,7 @@ def _scalar(st, X, T):
 
 
 def test_grad_matches_dense():
-    X, T, L, xw, yw = _problem(M=300, N=280)
+    X, T, L, xw, yw = _problem(M=300, N=280, scale=0.01)
     w = 0.1
 
     def f_loc(X, T, L, w):
@@ -140,7 +140,7 @@ def test_grad_matches_dense():
 
 @pytest.mark.slow
 def test_jvp_matches_dense():
-    X, T, L, xw, yw = _problem(M=300, N=280)
+    X, T, L, xw, yw = _problem(M=300, N=280, scale=0.01)
     w = 0.1
 
     def f_loc(X, T, L, w):
@@ -150,14 +150,14 @@ def test_jvp_matches_dense():
         return _scalar(estep(X, T, L, w, xw, yw), X, T)
 
     v = jnp.ones_like(T)
-    tl = jax.jit(lambda t: jax.jvp(lambda t: f_loc(X, t, L, w)[0], (t,), (v,))[1])(T)
+    tl = jax.jit(lambda t: jax.jvp(lambda t: f_loc(X, t, L, w), (t,), (v,))[1])(T)
     td = jax.jit(lambda t: jax.jvp(lambda t: f_den(X, t, L, w), (t,), (v,))[1])(T)
     np.testing.assert_allclose(tl, td, rtol=1e-8)
 
 
 @pytest.mark.slow
 def test_vmap_batch_decides_together():
-    X, T, L, xw, yw = _problem(M=300, N=280)
+    X, T, L, xw, yw = _problem(M=300, N=280, scale=0.01)
     Xs = jnp.stack([X, X, X])
     Ts = jnp.stack([T, T + 0.001, T * 1.01])
     Ls = jnp.stack([L, L, L * 10])  # the third item needs the dense E-step
@@ -192,8 +192,9 @@ def test_float32():
 
 
 def test_levels_and_modes():
-    assert local_levels(20000, 20000, 3) == (17, 34, 69, 138, 277, 555)
-    assert local_levels(300, 300, 3) == (16,)
+    assert local_levels(20000, 20000, 3) == (15, 31, 62, 125, 250, 500)
+    assert local_levels(100000, 100000, 3) == (78, 156, 312, 625, 1250, 2500)
+    assert local_levels(300, 300, 3) == (8,)
     assert local_levels(10, 10, 3, levels=(8, 4, 8)) == (4, 8)
     assert resolve_estep("auto", 5000, 5000, 3) == "local"
     assert resolve_estep("auto", 1000, 5000, 3) == "dense"
