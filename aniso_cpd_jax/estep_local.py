@@ -149,19 +149,40 @@ def _offsets(d: int):
     return jnp.asarray(offs, jnp.int32).reshape(len(offs), d - 1)
 
 
-def _ranges(coord, valid, sorted_ids, strides):
-    """Start (K, R) and count (K, R) of each neighbour column of each query point in the
-    sorted ids of the other set (count 0 for invalid queries)."""
+def _range_ids(coord, strides):
+    """First cell id and one past the last of each neighbour column of each point (2, K, R):
+    the columns are contiguous id ranges (i, j, k-1 .. k+1)."""
     d = coord.shape[1]
     offs = _offsets(d)  # (R, d-1)
-    base = coord[:, None, :-1] + offs[None]  # (K, R, d-1)
-    lead = jnp.sum(base * strides[None, None, :-1], axis=-1)  # (K, R)
+    lead = (jnp.sum(coord[:, :-1] * strides[:-1], axis=1)[:, None]
+            + jnp.sum(offs * strides[None, :-1], axis=1)[None, :])  # (K, R)
     k = coord[:, -1:]
-    # ids are integers: the end of cell hi (side "right") is the start of hi + 1, so both ends
-    # are one "left" search
-    q = jnp.stack([lead + (k - 1), lead + (k + 2)])  # (2, K, R)
-    pos = jnp.searchsorted(sorted_ids, q.reshape(-1), side="left",
-                           method="scan_unrolled").reshape(q.shape)
+    return jnp.stack([lead + (k - 1), lead + (k + 2)])
+
+
+def _ranges(coord, valid, sorted_ids, strides, n_cells, table_cap):
+    """Start (K, R) and count (K, R) of each neighbour column of each query point in the
+    sorted ids of the other set (count 0 for invalid queries).
+
+    The start of cell id c is the number of ids < c.  While the grid has at most ``table_cap``
+    cells (static) that is read from a table of every cell's start (a histogram and its prefix
+    sum: O(n + cells), then two gathers per column); otherwise two binary searches per column
+    (measured at M = N = 20 000: the table is ~5x faster)."""
+    q = _range_ids(coord, strides)  # (2, K, R)
+
+    def table():
+        cnt = jnp.zeros((table_cap + 1,), jnp.int32).at[jnp.minimum(sorted_ids, table_cap)].add(
+            1, indices_are_sorted=True)
+        first = jnp.cumsum(cnt) - cnt  # ids < c
+        return jnp.take(first, jnp.minimum(q, table_cap), mode="clip")
+
+    def search():
+        # ids are integers: the end of cell hi (side "right") is the start of hi + 1, so both
+        # ends are one "left" search
+        return jnp.searchsorted(sorted_ids, q.reshape(-1), side="left",
+                                method="scan_unrolled").reshape(q.shape).astype(jnp.int32)
+
+    pos = lax.cond(batch_all(n_cells <= table_cap), table, search)
     start, end = pos[0], pos[1]
     cnt = jnp.where(valid[:, None], end - start, 0)
     return start.astype(jnp.int32), cnt.astype(jnp.int32)
@@ -262,7 +283,8 @@ def _pass_rows(Tws, startT, cntT, Xcols, Wrows, K, c0):
         cand = _gather(Xcols, idx)  # d x (B, K, c0)
         e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, tw)), 0.0)
         W = jnp.take(Wrows, idx, axis=0, mode="clip")  # (B, K, c0, d + 1)
-        S = jnp.einsum("bkc,bkcf->bf", e, W)
+        B = e.shape[0]
+        S = jnp.einsum("bk,bkf->bf", e.reshape(B, -1), W.reshape(B, -1, W.shape[-1]))
         return S[:, 0], S[:, 1:]
 
     per = _choose_per(K, c0, Tws.shape[0])
@@ -339,8 +361,13 @@ def estep_local(
     pX = jnp.argsort(idX)
     pT = jnp.argsort(idT)
     sidX, sidT = idX[pX], idT[pT]
-    startX, cntX = _ranges(cX[pX], xv[pX], sidT, strides)  # model ranges of sorted X points
-    startT, cntT = _ranges(cT[pT], tv[pT], sidX, strides)  # observed ranges of sorted T points
+    # a table of cell starts while the grid has <= 16 (M + N) cells (it grows with the
+    # extent / sigma, not with the number of points)
+    n_cells = jnp.prod(dims.astype(jnp.float32))
+    cap = 16 * (M + N)
+    # model ranges of the sorted X points, observed ranges of the sorted T points
+    startX, cntX = _ranges(cX[pX], xv[pX], sidT, strides, n_cells, cap)
+    startT, cntT = _ranges(cT[pT], tv[pT], sidX, strides, n_cells, cap)
     c0 = CHUNK
     cmax = jnp.maximum(jnp.max(_n_chunks(cntX, c0)[1]), jnp.max(_n_chunks(cntT, c0)[1]))
     fits = jnp.asarray(caps, jnp.int32) >= cmax

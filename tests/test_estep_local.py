@@ -63,6 +63,9 @@ _dense = jax.jit(estep)
     dict(w=0.0, **PAD),
     dict(w=0.2, n_out=40, seed=1, **PAD),
     dict(w=0.1, seed=2, **PAD),
+    # sigma ~ 1e-4 of the extent: more than 2^31 cells of side 8 sigma, so the cells grow and
+    # the ranges come from binary searches (the grid exceeds the table of cell starts)
+    dict(w=0.1, seed=3, scale=1e-4, **PAD),
     pytest.param(dict(w=0.0, d=2, M=300, N=320, scale=0.01), marks=pytest.mark.slow),
     pytest.param(dict(w=0.05, d=1, M=200, N=150, scale=0.002), marks=pytest.mark.slow),
     pytest.param(dict(w=0.1, M=2000, N=1800, scale=0.01, n_out=20), marks=pytest.mark.slow),
