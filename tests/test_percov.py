@@ -16,6 +16,9 @@ from aniso_cpd_jax.noise import NOISE_MODELS
 from aniso_cpd_jax.percov import estep_cov, inv_logdet_small, percov_objective
 from aniso_cpd_jax.transforms import nonrigid as nr
 
+#: the per-point E-step, compiled (eager dispatch of its many small ops is slow)
+ecov = jax.jit(estep_cov, static_argnames=("block", "rows", "cols"))
+
 
 def _spd_batch(rng, n, d, scale=0.2):
     B = rng.normal(size=(n, d, d))
@@ -57,14 +60,14 @@ def test_estep_matches_dense_reference(block, d):
     Sig2 = 1.3 * Sig
     for w in (0.0, 0.2):
         ref = _dense_reference(X, T, Sig, C, w, xw, yw)
-        st = estep_cov(X, T, Sig, C, w, xw, yw, block, rows=True, cols=True)
+        st = ecov(X, T, Sig, C, w, xw, yw, block, rows=True, cols=True)
         for k in ("P1", "Pt1", "PX", "PA", "PAX", "Sn"):
             np.testing.assert_allclose(getattr(st, k), ref[k], atol=1e-12, err_msg=k)
         assert abs(float(st.nll) - ref["nll"]) < 1e-10 * abs(ref["nll"])
         # posteriors at (T, Sigma), statistics with another T (columns) / Sigma (rows)
         ref2 = _dense_reference(X, T, Sig, C, w, xw, yw, T2=T2, Sig2=Sig2)
-        st2 = estep_cov(X, T, Sig, C, w, xw, yw, block, rows=True, cols=True, T_stats=T2,
-                        Sigma_rows=Sig2)
+        st2 = ecov(X, T, Sig, C, w, xw, yw, block, rows=True, cols=True, T_stats=T2,
+                   Sigma_rows=Sig2)
         np.testing.assert_allclose(st2.PA, ref2["PA"], atol=1e-12)
         np.testing.assert_allclose(st2.PAX, ref2["PAX"], atol=1e-12)
         np.testing.assert_allclose(st2.Sn, ref2["Sn"], atol=1e-12)
@@ -77,7 +80,7 @@ def test_estep_zero_covariance_is_the_one_sigma_estep():
     Sig = np.diag([0.2, 0.5, 0.1])
     xw, yw = np.ones(N), np.ones(M)
     st0 = estep(X, T, jnp.linalg.cholesky(Sig), 0.1, xw, yw)
-    st = estep_cov(X, T, Sig, np.zeros((N, d, d)), 0.1, xw, yw, rows=True)
+    st = ecov(X, T, Sig, np.zeros((N, d, d)), 0.1, xw, yw, rows=True)
     for k in ("P1", "Pt1", "PX"):
         np.testing.assert_allclose(getattr(st, k), getattr(st0, k), atol=1e-13)
     assert abs(float(st.nll - st0.nll)) < 1e-11 * abs(float(st0.nll))
@@ -95,12 +98,16 @@ def test_small_matrix_algebra():
         np.testing.assert_allclose(ld, np.linalg.slogdet(A)[1], atol=1e-12)
 
 
+#: the options of the quick end-to-end tests (shared, so that they share compilations)
+QUICK = dict(tol=1e-9, max_iter=120, starts=("cold",))
+
+
 @pytest.mark.parametrize("noise,order", [
     ("anisotropic", "cpd"), pytest.param("isotropic", "cpd", marks=pytest.mark.slow),
     pytest.param("anisotropic", "paper", marks=pytest.mark.slow)])
 def test_zero_covariance_equals_the_plain_model(noise, order):
     c = datasets.synthetic_case(n=120, seed=1)
-    kw = dict(noise=noise, order=order, tol=1e-9, max_iter=120, starts=("cold",))
+    kw = dict(QUICK, noise=noise, order=order)
     r0 = ac.register(c.X, c.Y, **kw)
     r1 = ac.register(c.X, c.Y, x_cov=np.zeros(len(c.X)), **kw)
     assert int(r0.n_iter) == int(r1.n_iter)
@@ -230,16 +237,19 @@ def test_noise_step_descends_and_reaches_the_minimum(noise):
     ("anisotropic", "cpd"), pytest.param("isotropic", "paper", marks=pytest.mark.slow),
     pytest.param("anisotropic", "paper", marks=pytest.mark.slow)])
 def test_heteroscedastic_registration_is_monotone_and_better(noise, order):
-    c = datasets.heteroscedastic_case(n=150, seed=3)
-    r = ac.register(c.X, c.Y, noise=noise, order=order, x_cov=c.x_cov, tol=1e-8)
+    """Known per-point ellipsoids: E never increases, the result's statistics are the final
+    E-step's, and the fit is far closer to the truth than one global Sigma's."""
+    c = datasets.heteroscedastic_case(n=120, seed=3)
+    kw = dict(QUICK, noise=noise, order=order)
+    r = ac.register(c.X, c.Y, x_cov=c.x_cov, **kw)
     h = np.asarray(r.history)
     h = h[np.isfinite(h)]
     assert np.all(np.diff(h) <= 1e-10 * np.abs(h[:-1]))
-    # the result's statistics are the final E-step's (w = 0: every point's posterior sums to 1)
+    # w = 0: every point's posterior sums to 1
     np.testing.assert_allclose(float(jnp.sum(r.P1)), len(c.X), rtol=1e-9)
     np.testing.assert_allclose(r.Pt1, np.ones(len(c.X)), rtol=1e-9)
     assert float(jnp.max(jnp.abs(r.PX))) > 0.1
-    r0 = ac.register(c.X, c.Y, noise="isotropic")
+    r0 = ac.register(c.X, c.Y, **kw)
     rmse = lambda m: float(np.sqrt(np.mean(np.sum((np.asarray(m) - c.truth) ** 2, 1))))
     assert rmse(r.moved) < 0.6 * rmse(r0.moved)
 
@@ -311,7 +321,8 @@ def test_jit_vmap_grad_with_x_cov():
     assert abs(float(g - fd)) < 2e-3 * (abs(float(fd)) + 1e-3)
 
 
-@pytest.mark.parametrize("transform", ["rigid", pytest.param("affine", marks=pytest.mark.slow),
+@pytest.mark.parametrize("transform", [pytest.param("rigid", marks=pytest.mark.slow),
+                                       pytest.param("affine", marks=pytest.mark.slow),
                                        pytest.param("rigid+nonrigid", marks=pytest.mark.slow)])
 def test_zero_covariance_equals_the_plain_model_for_every_transform(transform):
     c = datasets.rotated_case(seed=0, angle=40, n=120)
