@@ -245,7 +245,7 @@ def choose_ts(rows, transform, ts_list):
     for ts in ts_list:
         m = f"x_cov surface ts={ts:g}"
         q = [r[key] / c[key] for src in rows for r, c in zip(rows[src][m], rows[src]["CPD (isotropic)"])]
-        score[ts] = float(np.median(q))
+        score[ts] = float(np.median(q)) if q else float("nan")
     return min(score, key=score.get), score
 
 
@@ -281,6 +281,8 @@ def report(rows, secs, transform, ms, chosen, n_reg):
                 ps.append(f"vs {nm}: p = {wilcoxon(e, cb):.2g}; {sign_test(e, cb):.2g} "
                           f"(lower in {wins}/{len(e)})")
             lines.append(f"\n{k}, ts={chosen:g}: " + ", ".join(ps))
+    if not rows:
+        return lines + ["", "(no source available)"]
     lines += ["", "seconds per registration: " + ", ".join(f"{m} {secs[m] / n_reg:.2f}" for m in ms)]
     return lines
 
