@@ -10,6 +10,7 @@ from .batch import BatchResult, register_batch
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
 from .io import PointFileError, load_points, load_result, save_points
+from .surface import surface_covariances
 
 __version__ = "0.1.0"
 
@@ -24,6 +25,7 @@ __all__ = [
     "BatchResult",
     "EStats",
     "estep",
+    "surface_covariances",
     "TRANSFORMS",
     "NOISES",
     "ORDERS",

@@ -269,6 +269,15 @@ def _register_files(args) -> int:
         opts.update(landmarks=_read_landmarks(args.landmarks), landmark_alpha=args.landmark_alpha)
     if args.x_cov:
         opts["x_cov"] = _read_covariances(args.x_cov, len(X), X.shape[1])
+    if args.surface_cov is not None:  # the sampling spread along FIXED's surface, added
+        from .api import check_cov
+        from .surface import surface_covariances
+
+        Cs = np.asarray(surface_covariances(X, tangent_scale=args.surface_cov))
+        if "x_cov" in opts:
+            Cs = Cs + np.asarray(check_cov("x_cov", opts["x_cov"], len(X), X.shape[1],
+                                           Cs.dtype))
+        opts["x_cov"] = Cs
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
     say(f"fixed {args.fixed}: {len(X)} points; moving {args.moving}: {len(Y)} points; "
         f"{args.transform}, {args.noise} noise, "
@@ -371,6 +380,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(FIXED's squared units): .npy of shape (N,), (N, d) or (N, d, d), or a text "
                    "file of 1, d or d*d columns (variance, per-axis variances or the row-major "
                    "matrix); --noise then models the extra error shared by all points")
+    r.add_argument("--surface-cov", metavar="TS", type=float, default=None,
+                   help="add surface-aware covariances from FIXED's local geometry "
+                   "(tangent_scale TS, e.g. 0.3-1): for scans that sample one surface "
+                   "independently; hurts one-to-one data")
     r.add_argument("-b", "--beta", type=float, default=2.0, help="kernel width (normalised frame)")
     r.add_argument("-l", "--lam", type=float, default=2.0, help="smoothness weight lambda")
     r.add_argument("-w", "--w", type=float, default=0.0, help="outlier weight in [0, 1)")

@@ -184,3 +184,17 @@ def test_cli_x_cov_file(tmp_path, capsys, monkeypatch):
                      str(tmp_path / "short.txt"), "-q"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("aniso-cpd: error:") and "50 rows" in err
+
+
+def test_cli_surface_cov(tmp_path, monkeypatch):
+    """--surface-cov TS registers with x_cov = surface_covariances(FIXED, tangent_scale=TS)."""
+    monkeypatch.setenv("ACPD_CACHE_DIR", "off")
+    c = datasets.synthetic_case(60, seed=3)
+    X, Y, out = tmp_path / "X.txt", tmp_path / "Y.txt", tmp_path / "m.txt"
+    save_points(X, c.X)
+    save_points(Y, c.Y)
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--surface-cov", "0.5",
+                     "--max-iter", "15", "-q"]) == 0
+    C = acpd.surface_covariances(c.X, tangent_scale=0.5)
+    ref = acpd.register(c.X, c.Y, x_cov=C, max_iter=15)
+    np.testing.assert_allclose(load_points(out), np.asarray(ref.moved), atol=1e-8)
