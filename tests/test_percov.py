@@ -73,6 +73,7 @@ def test_estep_matches_dense_reference(block, d):
         np.testing.assert_allclose(st2.Sn, ref2["Sn"], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_estep_zero_covariance_is_the_one_sigma_estep():
     rng = np.random.default_rng(0)
     M, N, d = 40, 50, 3
@@ -147,7 +148,8 @@ def _q_nonrigid(W, Y, G, PA, PAX, lam, lm=None):
 
 
 @pytest.mark.parametrize("solver,with_lm", [
-    ("dense", True), ("low_rank", False), ("factored", True),
+    ("dense", True), pytest.param("low_rank", False, marks=pytest.mark.slow),
+    pytest.param("factored", True, marks=pytest.mark.slow),
     pytest.param("dense", False, marks=pytest.mark.slow),
     pytest.param("low_rank", True, marks=pytest.mark.slow)])
 def test_nonrigid_percov_step_zeroes_the_gradient(solver, with_lm):

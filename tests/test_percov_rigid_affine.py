@@ -149,7 +149,7 @@ def _far_start(tm, Y, aux, d, rng):
 # --------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("d,tm,with_lm", _cases(
-    [(3, Rigid(scale=True), True), (3, Affine(), False)],
+    [(3, Rigid(scale=True), True)],
     [2, 3], [Rigid(scale=True), Rigid(scale=False), Affine()], [False, True]))
 def test_single_sigma_reproduces_existing_mstep(d, tm, with_lm):
     for seed, iso in [(0, False), (1, False), (2, True)]:
@@ -244,7 +244,7 @@ def _random_R(d, rng):
     return jnp.asarray(datasets.random_rotation(d, rng))
 
 
-@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
+@pytest.mark.parametrize("d", _cases([], [2, 3]))
 def test_metric_quad_is_Q_up_to_a_constant(d):
     """q(R, s) + const = Q(R, s, t(R, s)) = min_t Q(R, s, t): the translation elimination and
     the row-major vec conventions of J, H, At."""
