@@ -671,7 +671,7 @@ def register(
         large (a cell column holds more points than the largest static capacity) or when the
         bound on the neglected mass exceeds 1e-7 nats per observed point, so every recorded
         objective is within 1e-7 N of the exact one and EM stays monotone to within that.
-        ``"auto"``: "local" when both sets have >= 2000 points and d <= 3, else "dense".
+        ``"auto"``: "local" when both sets have >= 8000 points and d <= 3, else "dense".
         Per-point covariances (``x_cov``) always use their dense E-step.  See the user guide's
         page on large point sets.
 

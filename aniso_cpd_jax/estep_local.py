@@ -65,8 +65,11 @@ __all__ = ["LocalInfo", "estep_local", "local_levels", "resolve_estep", "ESTEPS"
 
 #: the E-step choices of ``register(estep=...)``
 ESTEPS = ("dense", "local", "auto")
-#: ``"auto"`` uses the local E-step when both sets have at least this many points and d <= 3
-AUTO_MIN_POINTS = 2000
+#: ``"auto"`` uses the local E-step when both sets have at least this many points and d <= 3:
+#: there the iterations it saves (~55 of 100 at 20 000 points, each ~14x cheaper) outweigh its
+#: extra compilation (+6 s measured at 20 000 points; at 5000 a first call was 3 s slower, a
+#: repeated one 30 % faster), see benchmarks/results/estep_local.md
+AUTO_MIN_POINTS = 8000
 
 #: truncation radius in whitened units: an omitted pair's kernel is <= exp(-RADIUS^2 / 2)
 RADIUS = 8.0
@@ -180,7 +183,7 @@ def _ranges(coord, valid, sorted_ids, strides, n_cells, table_cap):
         # ids are integers: the end of cell hi (side "right") is the start of hi + 1, so both
         # ends are one "left" search
         return jnp.searchsorted(sorted_ids, q.reshape(-1), side="left",
-                                method="scan_unrolled").reshape(q.shape).astype(jnp.int32)
+                                method="scan").reshape(q.shape).astype(jnp.int32)
 
     pos = lax.cond(batch_all(n_cells <= table_cap), table, search)
     start, end = pos[0], pos[1]

@@ -199,9 +199,9 @@ def test_levels_and_modes():
     assert local_levels(100000, 100000, 3) == (78, 156, 312, 625, 1250, 2500)
     assert local_levels(300, 300, 3) == (8,)
     assert local_levels(10, 10, 3, levels=(8, 4, 8)) == (4, 8)
-    assert resolve_estep("auto", 5000, 5000, 3) == "local"
-    assert resolve_estep("auto", 1000, 5000, 3) == "dense"
-    assert resolve_estep("auto", 5000, 5000, 4) == "dense"
+    assert resolve_estep("auto", 10000, 9000, 3) == "local"
+    assert resolve_estep("auto", 5000, 20000, 3) == "dense"
+    assert resolve_estep("auto", 10000, 10000, 4) == "dense"
     assert resolve_estep("local", 10, 10, 5) == "local"
     with pytest.raises(ValueError, match="estep"):
         resolve_estep("fast", 10, 10, 3)
@@ -231,3 +231,49 @@ def test_register_local_equals_dense_and_history_within_bound():
     B = estep_local.BOUND * case.X.shape[0]  # the largest bound any local iteration accepts
     assert np.all(np.diff(h) <= B + 1e-10 * np.abs(h[1:]))
     assert max(float(i.bound) for i in log) <= B
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kw", [
+    dict(transform="rigid"),
+    dict(transform="affine", w=0.1),
+    dict(transform="rigid+nonrigid"),
+    dict(transform="nonrigid", low_rank=50, grad=True, grad_mode="unrolled", max_iter=40),
+])
+def test_register_transforms_and_unrolled_grad(kw):
+    kw = dict(kw)
+    grad = kw.pop("grad", False)
+    case = datasets.synthetic_case(400, stds=(0.005, 0.005, 0.03), seed=1)
+    kw.setdefault("max_iter", 60)
+    X, Y = jnp.asarray(case.X), jnp.asarray(case.Y)
+    log = []
+    estep_local.PROBE = lambda info: log.append(bool(info.local))
+    try:
+        rl = acpd.register(X, Y, estep="local", **kw)
+        jax.block_until_ready(rl.moved)
+    finally:
+        estep_local.PROBE = None
+    assert sum(log) > 0  # some iterations ran locally (4 of 62 for rigid, up to 44 of 83)
+    rd = acpd.register(X, Y, **kw)
+    np.testing.assert_allclose(rl.moved, rd.moved, atol=1e-6)
+    np.testing.assert_allclose(rl.objective, rd.objective, rtol=1e-9)
+    if grad:
+        def loss(X, mode):
+            return jnp.sum(acpd.register(X, Y, estep=mode, **kw).moved ** 2)
+
+        gl = jax.grad(loss)(X, "local")
+        gd = jax.grad(loss)(X, "dense")
+        np.testing.assert_allclose(gl, gd, rtol=1e-6, atol=1e-6 * float(jnp.max(jnp.abs(gd))))
+
+
+@pytest.mark.slow
+def test_register_batch_vmap_local():
+    from aniso_cpd_jax.batch import register_batch
+
+    cases = [datasets.synthetic_case(300, stds=(0.005, 0.005, 0.03), seed=s) for s in (0, 1)]
+    Xs = [c.X for c in cases]
+    Ys = [c.Y for c in cases]
+    kw = dict(max_iter=40, starts=("cold",), strategy="vmap")
+    bl = register_batch(Xs, Ys, estep="local", **kw)
+    bd = register_batch(Xs, Ys, **kw)
+    np.testing.assert_allclose(bl.result.moved, bd.result.moved, atol=1e-6)
