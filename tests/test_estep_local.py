@@ -123,6 +123,7 @@ def _scalar(st, X, T):
     return st.nll + jnp.sum(st.PX * T) + jnp.sum(st.Pt1 * X[:, 0]) + jnp.sum(st.P1 ** 2)
 
 
+@pytest.mark.slow
 def test_grad_matches_dense():
     X, T, L, xw, yw = _problem(M=300, N=280, scale=0.01)
     w = 0.1
