@@ -9,12 +9,14 @@ the kernel exp(-d2_mn / 2) of a pair at whitened distance d_mn >= r is at most e
    mean of X) and binned into cubic cells of side h >= r (h = r unless the grid would have more
    than 2^31 cells; one empty margin cell on every side).  Cell ids are linear, the last axis
    fastest, so the 3 cells (i, j, k-1..k+1) of one column are contiguous in id order: the
-   3^d neighbouring cells of a point are 3^(d-1) *ranges* of the points sorted by cell id
-   (two ``searchsorted`` per range).  Indices, counts and the grid are computed under
-   ``stop_gradient``.
-2. **Pass 1 (columns).**  For every observed point, each of its ranges of sorted model points is
-   read as one contiguous slice of fixed capacity C (a gather whose slices are memcpys);
-   entries past the range's count are masked.  This gives s_n = sum over the candidates of
+   3^d neighbouring cells of a point are 3^(d-1) *ranges* of the points sorted by cell id.
+   Their ends come from a table of cell starts (a histogram of the sorted ids and its prefix
+   sum) while the grid has <= 16 (M + N) cells, else from binary searches.  Indices, counts
+   and the grid are computed under ``stop_gradient``.
+2. **Pass 1 (columns).**  For every observed point its ranges of sorted model points are
+   compacted into K chunks of CHUNK = 8 consecutive slots (a range of n points takes
+   ceil(n / 8) chunks; K static, see below); slots past a range's end are masked.  The
+   coordinates are gathered one feature at a time.  This gives s_n = sum over the candidates of
    exp(-d2_mn / 2) (differences taken directly, no GEMM form: exact for far-from-centre
    points), hence den_n = s_n + exp(log c), Pt1, the log-likelihood and c_n = w_n / den_n.
 3. **Pass 2 (rows).**  The same for every model point over its ranges of sorted observed points:
@@ -37,12 +39,13 @@ valid model points not among the candidates.  With delta_n = omit_n exp(-g_n^2/2
   the bound of each iteration.
 
 **When the dense E-step runs instead** (inside ``jit``, ``lax.switch`` / ``lax.cond``, decided for a
-whole batch under ``vmap``): when some range holds more points than the largest capacity level
-(overflow; always the case while Sigma is large and every pair is within reach), or when
-B > ``bound`` * (number of observed points), default 1e-7 nats per point (a point with no
-candidate at all and w = 0 has delta_n = inf).  So every iteration's objective is within
-1e-7 N of the exact one, far below the stopping test's resolution tol |E|.  The capacities are
-a few static levels (``levels``), the smallest that holds every range is used.
+whole batch under ``vmap``): when some point of either pass needs more chunks than the largest
+capacity level (overflow; always the case while Sigma is large and every pair is within
+reach), or when B > ``bound`` * (number of observed points), default 1e-7 nats per point (a
+point with no candidate at all and w = 0 has delta_n = inf).  So every iteration's objective
+is within 1e-7 N of the exact one, far below the stopping test's resolution tol |E|.  The
+capacities K are a few static levels (:func:`local_levels`), the smallest that holds every
+point is used; its branch of a ``lax.switch`` runs.
 
 Gradients: the gathered computation is differentiable in X, T and L (hence Sigma); only the
 integer indices are constant.  jit, vmap, float32 and float64 work.
