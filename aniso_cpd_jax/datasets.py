@@ -17,6 +17,7 @@ __all__ = [
     "make_shape",
     "random_rotation",
     "rotation_from_euler",
+    "rotation_about_axis",
     "smooth_deformation",
     "anisotropic_noise",
     "SyntheticCase",
@@ -92,6 +93,16 @@ def random_rotation(d: int, rng) -> np.ndarray:
     if np.linalg.det(Q) < 0:
         Q[:, 0] = -Q[:, 0]
     return Q
+
+
+def rotation_about_axis(axis, degrees: float) -> np.ndarray:
+    """The 3-D rotation by ``degrees`` about ``axis`` (Rodrigues' formula; axis need not be
+    unit length)."""
+    axis = np.asarray(axis, float)
+    axis = axis / np.linalg.norm(axis)
+    th = np.deg2rad(degrees)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
 
 
 def rotation_from_euler(ax: float, ay: float, az: float) -> np.ndarray:
@@ -227,11 +238,7 @@ def rotated_case(seed: int = 0, angle: float = 90.0, n: int = 300, amplitude: fl
     Y = Y - Y.mean(0)
     Y = Y / np.sqrt(np.mean(np.sum(Y**2, 1)))
     truth = smooth_deformation(Y, amplitude=amplitude, seed=seed + 1)
-    axis = rng.standard_normal(3)
-    axis /= np.linalg.norm(axis)
-    th = np.deg2rad(angle)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+    R = rotation_about_axis(rng.standard_normal(3), angle)
     truth = scale * truth @ R.T + np.asarray(shift, float)
     X = truth + anisotropic_noise(n, stds, seed=seed + 9)
     return RotatedCase(X=X, Y=Y, truth=truth, rotation=R)

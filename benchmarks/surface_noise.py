@@ -102,11 +102,7 @@ def _cached(path):
 
 
 def axis_rotation(rng, deg):
-    axis = rng.standard_normal(3)
-    axis /= np.linalg.norm(axis)
-    th = np.deg2rad(deg)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+    return datasets.rotation_about_axis(rng.standard_normal(3), deg)
 
 
 class Field:
