@@ -149,7 +149,7 @@ def _far_start(tm, Y, aux, d, rng):
 # --------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("d,tm,with_lm", _cases(
-    [(3, Rigid(scale=True), True)],
+    [],
     [2, 3], [Rigid(scale=True), Rigid(scale=False), Affine()], [False, True]))
 def test_single_sigma_reproduces_existing_mstep(d, tm, with_lm):
     for seed, iso in [(0, False), (1, False), (2, True)]:
@@ -326,7 +326,7 @@ def _q_rot_local(scale, q, R, w):
     return f(w), jax.grad(f)(w), jax.hessian(f)(w)
 
 
-@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
+@pytest.mark.parametrize("d", _cases([], [2, 3]))
 def test_rotation_solver_monotone_and_converged_general_H(d):
     rng = np.random.default_rng(5 + d)
     k = d * (d - 1) // 2

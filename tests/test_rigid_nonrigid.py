@@ -206,6 +206,7 @@ def test_init_pca_rescues_large_rotations():
     assert float(r.objective) <= float(np.min(np.asarray(r.start_objectives))) + 1e-9
 
 
+@pytest.mark.slow
 def test_default_gradient_with_a_held_parameter():
     """The implicit (jvp-rule) gradient with respect to a hyper-parameter works when the EM map
     holds a parameter constant (rigid+nonrigid's scale; rigid with scale=False): it used to fail
