@@ -77,6 +77,24 @@ def whiten(Z: Float[Array, "K d"], L: Float[Array, "d d"], center: Float[Array, 
     return (Z - center) @ Linv.T
 
 
+def column_posteriors(g, lc, half_q, xb_w):
+    """The log-sum-exp over the model points of one block's tile, shared by every E-step.
+
+    g (M, B): log-kernels without the per-column term -half_q (= -x^T A x / 2); lc (B,): the
+    log outlier constant in the same shifted frame (-inf when w = 0); xb_w (B,): weights.
+    Returns (ek, s, c, lse): ek = exp(g - column max), s its column sums, c = w_n / den_n (the
+    factor that turns ek's column n into posteriors) and lse = log(sum_m exp(-d2_mn/2) + c_n).
+    """
+    mx = jnp.maximum(jnp.max(g, axis=0), lc)  # finite: every column has a valid model point
+    ek = jnp.exp(g - mx[None, :])
+    s = jnp.sum(ek, axis=0)
+    den = s + jnp.exp(lc - mx)
+    # weight-0 (padded) columns may sit anywhere, den can underflow there: keep them out exactly
+    den = jnp.where(xb_w > 0, den, 1.0)
+    lse = mx - half_q + jnp.log(den)
+    return ek, s, xb_w / den, lse
+
+
 def _block_stats(A, logc, Xb, Xwb, xb_w):
     """Statistics of one block of X (the only O(M * B) work of the E-step).
 
@@ -101,14 +119,7 @@ def _block_stats(A, logc, Xb, Xwb, xb_w):
     Xa = jnp.concatenate([Xwb, jnp.ones_like(Xwb[:, :1])], axis=1)  # (B, d+1)
     g = A @ Xa.T  # (M, B)
     lc = logc + half_x2  # outlier term in the same shifted frame, -inf when w = 0
-    mx = jnp.maximum(jnp.max(g, axis=0), lc)  # finite: every column has a valid model point
-    ek = jnp.exp(g - mx[None, :])
-    s = jnp.sum(ek, axis=0)
-    den = s + jnp.exp(lc - mx)
-    # weight-0 (padded) columns may sit anywhere, den can underflow there: keep them out exactly
-    den = jnp.where(xb_w > 0, den, 1.0)
-    lse = mx - half_x2 + jnp.log(den)  # log( sum_m exp(-d2_mn/2) + c )
-    c = xb_w / den
+    ek, s, c, lse = column_posteriors(g, lc, half_x2, xb_w)
     V = jnp.concatenate([Xb * c[:, None], c[:, None]], axis=1)  # (B, d+1)
     R = ek @ V  # (M, d+1): [PX, P1]
     Pt1 = s * c

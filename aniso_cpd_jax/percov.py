@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .estep import EStats, choose_block
+from .estep import EStats, choose_block, column_posteriors
 
 __all__ = ["chol_small", "chol_inv_small", "inv_logdet_small", "estep_cov", "vech_pairs", "percov_objective"]
 
@@ -126,13 +126,7 @@ def _block(Tf, Ts, logc0, Xb, Cb, xb_w, Sigma, Sigma_rows, rows: bool, cols: boo
     half_xAx = 0.5 * jnp.sum(Xb * Ax, axis=1)
     g = Tf @ h.T  # (M, B): t^T A x - t^T A t / 2 (masked rows: hugely negative)
     lc = logc0 + 0.5 * logdet + half_xAx
-    mx = jnp.maximum(jnp.max(g, axis=0), lc)
-    ek = jnp.exp(g - mx[None, :])
-    s = jnp.sum(ek, axis=0)
-    den = s + jnp.exp(lc - mx)
-    den = jnp.where(xb_w > 0, den, 1.0)
-    lse = mx - half_xAx + jnp.log(den)  # log(sum_m exp(-d2_mn / 2) + c_n)
-    c = xb_w / den
+    ek, s, c, lse = column_posteriors(g, lc, half_xAx, xb_w)  # lse: log(sum_m e^(-d2/2) + c_n)
     ll = jnp.sum(jnp.where(xb_w > 0, xb_w * (lse - 0.5 * logdet), 0.0))
     Pt1 = s * c
     out = {"Pt1": Pt1, "ll": ll}
