@@ -77,16 +77,86 @@ def whiten(Z: Float[Array, "K d"], L: Float[Array, "d d"], center: Float[Array, 
     return (Z - center) @ Linv.T
 
 
-def column_posteriors(g, lc, half_q, xb_w):
+# exp(r) on |r| <= ln2/2: the degree-11 (float64) / degree-6 (float32) polynomial interpolating
+# exp at the Chebyshev nodes of that interval, in the monomial basis (computed in 50-digit
+# arithmetic and rounded; the interpolation error is 4.2e-18 / 2.5e-9 relative, far below one
+# ulp, so the evaluation's rounding dominates)
+_EXP_COEF = {
+    "float64": (1.0, 1.0, 0.5000000000000019, 0.1666666666666668, 0.0416666666664881,
+                0.008333333333319601, 0.0013888888952314775, 0.00019841269890047113,
+                2.4801485482328494e-05, 2.755724091857897e-06, 2.763263963904103e-07,
+                2.5110037605963777e-08),
+    "float32": (1.0, 1.0, 0.5, 0.16666415333747864, 0.04166635125875473, 0.00837512593716383,
+                0.0013941108481958508),
+}
+# per dtype: ln2 split in a high part with trailing zero bits (k * hi is exact) and the rest;
+# the flush threshold (just above the log of the smallest normal number); the clamp above; the mantissa width;
+# the exponent bias; the integer type of the bit pattern
+_EXP_CONST = {
+    "float64": (6.93147180369123816490e-01, 1.90821492927058770002e-10, -708.3964, 709.0, 52, 1023,
+                jnp.int64),
+    "float32": (0.693359375, -2.12194440e-4, -87.3365, 88.0, 23, 127, jnp.int32),
+}
+
+
+@jax.custom_jvp
+def poly_exp(x):
+    """exp(x) as a vectorisable polynomial (plain jnp ops, fused by XLA into the loop around it).
+
+    Cody-Waite range reduction x = k ln2 + r (k = round(x / ln2), ln2 split in hi + lo so
+    r is exact to a few ulp), a polynomial for exp(r) on |r| <= ln2/2 (``_EXP_COEF``), and 2^k
+    built from its bit pattern: the integer k + bias sits in the low mantissa bits of the float
+    k + (1.5 * 2^m + bias) and is shifted into the exponent field.  Within 2 ulp of the exact
+    exp in float64 and float32 (tests/test_estep.py; measured: 1.0 and 1.07 ulp at most, jnp.exp
+    2.0 and 1.0).
+
+    Domain: meant for x <= 0 (the E-step's arguments).  Below -708.3964 in float64 / -87.3365 in
+    float32 (just above the log of the smallest normal number) the result is exactly 0: subnormal
+    results are flushed, and -inf and huge negative values (the -1e300 / -1e30 of padded model
+    points) give 0 with no garbage from the bit pattern; NaN stays NaN; above 709 / 88 the
+    result is inf.  Differentiable through its custom JVP (d exp = exp * t).
+
+    Used for the float64 tile of the dense E-step (``_block_stats``), where XLA's CPU exp is a
+    rational approximation with a vector division: ``benchmarks/estep_floor.py`` (M = N = 5000,
+    d = 3, 2-core AMD EPYC with AVX2, jax 0.10.2; paired medians on a shared machine) measured the
+    E-step 1.26x faster with it (1.2x at M = N = 2000), P1/PX/Pt1 within 2.2e-16 of the jnp.exp
+    version.  In float32 it gained nothing (0.98x: XLA's float32 exp is already a polynomial), so
+    float32 keeps ``jnp.exp``; an Estrin evaluation and a degree-10 polynomial were no faster.
+    """
+    dt = jnp.result_type(x)
+    hi, lo, x_min, x_max, m, bias, itype = _EXP_CONST[jnp.dtype(dt).name]
+    coef = _EXP_COEF[jnp.dtype(dt).name]
+    xc = jnp.clip(x, x_min, x_max)
+    k = lax.round(xc * (1.0 / math.log(2.0)), lax.RoundingMethod.TO_NEAREST_EVEN)
+    r = (xc - k * hi) - k * lo
+    p = jnp.full_like(r, coef[-1])
+    for cj in coef[-2::-1]:
+        p = p * r + cj
+    shifted = k + (1.5 * 2.0**m + bias)  # exact: an integer below 2^(m+1)
+    scale = lax.bitcast_convert_type(lax.bitcast_convert_type(shifted, itype) << m, dt)
+    y = p * scale
+    y = jnp.where(x < x_min, jnp.zeros_like(y), y)
+    return jnp.where(x > x_max, jnp.full_like(y, jnp.inf), y)
+
+
+@poly_exp.defjvp
+def _poly_exp_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    y = poly_exp(x)
+    return y, y * t
+
+
+def column_posteriors(g, lc, half_q, xb_w, exp=jnp.exp):
     """The log-sum-exp over the model points of one block's tile, shared by every E-step.
 
     g (M, B): log-kernels without the per-column term -half_q (= -x^T A x / 2); lc (B,): the
     log outlier constant in the same shifted frame (-inf when w = 0); xb_w (B,): weights.
     Returns (ek, s, c, lse): ek = exp(g - column max), s its column sums, c = w_n / den_n (the
     factor that turns ek's column n into posteriors) and lse = log(sum_m exp(-d2_mn/2) + c_n).
+    ``exp`` evaluates the tile's exponentials (``_block_stats`` passes ``poly_exp`` in float64).
     """
     mx = jnp.maximum(jnp.max(g, axis=0), lc)  # finite: every column has a valid model point
-    ek = jnp.exp(g - mx[None, :])
+    ek = exp(g - mx[None, :])
     s = jnp.sum(ek, axis=0)
     den = s + jnp.exp(lc - mx)
     # weight-0 (padded) columns may sit anywhere, den can underflow there: keep them out exactly
@@ -95,7 +165,7 @@ def column_posteriors(g, lc, half_q, xb_w):
     return ek, s, xb_w / den, lse
 
 
-def _block_stats(A, logc, Xb, Xwb, xb_w):
+def _block_stats(A, logc, Xb, Xwb, xb_w, exp=None):
     """Statistics of one block of X (the only O(M * B) work of the E-step).
 
     A: (M, d+1) = [t~_m, -|t~_m|^2 / 2] for valid model points (a huge negative last entry for
@@ -106,7 +176,9 @@ def _block_stats(A, logc, Xb, Xwb, xb_w):
     the squared Mahalanobis distance on centred whitened coordinates); the |x~_n|^2/2 term is
     carried in the log-sum-exp shift, so the M x B tile needs no elementwise pre-pass.  A second
     GEMM with the (B, d+1) matrix [x_n c_n, c_n], c_n = w_n / den_n, gives PX and P1 together;
-    Pt1 is the column sum of the exponentials times c_n.  Each exp is evaluated once.
+    Pt1 is the column sum of the exponentials times c_n.  Each exp is evaluated once, by
+    ``exp`` (None: ``poly_exp`` in float64, ``jnp.exp`` otherwise; see ``poly_exp`` for the
+    measurement).
 
     The shift is the exact column max (stable for far outliers too).  A cheaper bound shift
     (|x~_n|^2/2, no max pass) with a ``lax.cond`` fallback for far columns was tried: on a quiet
@@ -115,11 +187,13 @@ def _block_stats(A, logc, Xb, Xwb, xb_w):
     vmapped ``register`` ("transpose rule for stop_gradient"), so the exact max is kept.
     """
     B, d = Xwb.shape
+    if exp is None:
+        exp = poly_exp if Xwb.dtype == jnp.float64 else jnp.exp
     half_x2 = 0.5 * jnp.sum(Xwb * Xwb, axis=1)
     Xa = jnp.concatenate([Xwb, jnp.ones_like(Xwb[:, :1])], axis=1)  # (B, d+1)
     g = A @ Xa.T  # (M, B)
     lc = logc + half_x2  # outlier term in the same shifted frame, -inf when w = 0
-    ek, s, c, lse = column_posteriors(g, lc, half_x2, xb_w)
+    ek, s, c, lse = column_posteriors(g, lc, half_x2, xb_w, exp)
     V = jnp.concatenate([Xb * c[:, None], c[:, None]], axis=1)  # (B, d+1)
     R = ek @ V  # (M, d+1): [PX, P1]
     Pt1 = s * c

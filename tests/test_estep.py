@@ -212,3 +212,95 @@ def test_assert_nonincreasing_detects_a_rise():
 
     with pytest.raises(AssertionError):
         assert_nonincreasing(R())
+
+
+# ----------------------------------------------------------------------------------------------
+# the tile's exp (estep.poly_exp, the float64 E-step's exponential)
+# ----------------------------------------------------------------------------------------------
+
+def _ulps(y, x, dtype):
+    """|y - exp(x)| in units of the spacing at exp(x) rounded to ``dtype`` (exact: float64 exp
+    of the float64 argument; np.exp itself is within ~0.5 ulp)."""
+    ref = np.exp(np.asarray(x, np.float64))
+    sp = np.spacing(ref.astype(dtype)).astype(np.float64)
+    return np.abs(np.asarray(y, np.float64) - ref) / sp
+
+
+@pytest.mark.parametrize("dtype,x_min,x_max", [(np.float64, -708.3964, 709.0),
+                                               (np.float32, -87.3365, 88.0)])
+def test_poly_exp_ulp_and_edges(dtype, x_min, x_max):
+    from aniso_cpd_jax.estep import poly_exp
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([-rng.uniform(0, 1, 20000), -rng.uniform(0, -x_min, 20000),
+                        rng.uniform(0, x_max, 2000), np.linspace(x_min, 0, 4001),
+                        [0.0, -0.0, x_min, -1e-300, -0.5 * np.log(2), 0.5 * np.log(2)]]).astype(dtype)
+    y = np.asarray(jax.jit(poly_exp)(jnp.asarray(x)))
+    assert y.dtype == dtype
+    assert np.max(_ulps(y, x, dtype)) <= 2.0
+    # edges: 1 at 0; exactly 0 below the smallest normal result (subnormals flushed), at -inf and
+    # at the E-step's padding value; NaN stays NaN
+    big = -1e300 if dtype == np.float64 else -1e30
+    sub = np.linspace(x_min - 37.0, x_min - 1e-3, 101)  # where exp is subnormal (or 0)
+    edge = np.concatenate([[0.0, big, -745.2, -746.0, -1e5, -np.inf], sub]).astype(dtype)
+    ye = np.asarray(jax.jit(poly_exp)(jnp.asarray(edge)))
+    assert ye[0] == 1.0
+    assert np.all(ye[1:] == 0.0)
+    assert np.all(np.exp(sub.astype(np.float64)) < np.finfo(dtype).tiny)
+    assert np.isnan(float(poly_exp(jnp.asarray(np.nan, dtype))))
+
+
+def test_poly_exp_jvp_grad_vmap():
+    from aniso_cpd_jax.estep import poly_exp
+
+    x = jnp.linspace(-30.0, 0.0, 7)
+    t = jnp.linspace(0.5, 2.0, 7)
+
+    @jax.jit
+    def derivs(x, t):
+        y, dy = jax.jvp(poly_exp, (x,), (t,))
+        g = jax.grad(lambda v: jnp.sum(poly_exp(v)))(x)
+        gv = jax.vmap(jax.grad(poly_exp))(x)
+        g2 = jax.vmap(jax.grad(jax.grad(poly_exp)))(x)  # second order: the rule calls poly_exp
+        return y, dy, g, gv, g2
+
+    y, dy, g, gv, g2 = derivs(x, t)
+    np.testing.assert_array_equal(np.asarray(dy), np.asarray(y * t))
+    for v in (y, g, gv, g2):
+        np.testing.assert_allclose(np.asarray(v), np.exp(np.asarray(x)), rtol=1e-15)
+
+
+def test_estep_poly_exp_equals_jnp_exp():
+    """The float64 E-step (poly_exp on the tile) against the same E-step with jnp.exp: values
+    (dense and streamed) and a gradient (streamed) agree to 1e-13 relative."""
+    import importlib
+    from functools import partial
+
+    es = importlib.import_module("aniso_cpd_jax.estep")
+    rng = np.random.default_rng(11)
+    N, M, d = 200, 150, 3
+    X = jnp.asarray(rng.standard_normal((N, d)))
+    T = jnp.asarray(rng.standard_normal((M, d)) * 0.9)
+    L = jnp.linalg.cholesky(jnp.asarray(_spd(rng, d, 0.05)))
+    yw = jnp.asarray((rng.uniform(size=M) > 0.1).astype(float))  # padded model points too
+
+    def run(T, block):
+        return es.estep(X, T, L, jnp.asarray(0.1), jnp.ones(N), yw, block=block)
+
+    def stats(T):
+        return run(T, None), run(T, 48), jax.grad(lambda T: run(T, 48).nll)(T)
+
+    new = jax.jit(stats)(T)
+    orig = es._block_stats
+    es._block_stats = partial(orig, exp=jnp.exp)
+    try:
+        old = jax.jit(stats)(T)
+    finally:
+        es._block_stats = orig
+    for st, st0 in zip(new[:2], old[:2]):
+        for k in ("P1", "Pt1", "PX"):
+            a, b = np.asarray(getattr(st, k)), np.asarray(getattr(st0, k))
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13 * np.abs(b).max(), err_msg=k)
+        np.testing.assert_allclose(float(st.nll), float(st0.nll), rtol=1e-13)
+    g, g0 = np.asarray(new[2]), np.asarray(old[2])
+    np.testing.assert_allclose(g, g0, rtol=1e-13, atol=1e-13 * np.abs(g0).max())
