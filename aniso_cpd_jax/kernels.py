@@ -104,34 +104,52 @@ def low_rank_eig(G: Float[Array, "M M"], K: int) -> tuple[Float[Array, "M K"], F
 
 
 def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float[Array, "L p"],
-                  block: int = 512, block_b: int = 2048) -> Float[Array, "K p"]:
+                  block: int = 512, block_b: int = 1024) -> Float[Array, "K p"]:
     """G(A, B) @ V streamed in tiles of ``block`` rows of A by ``block_b`` rows of B.
 
-    Never forms the K x L kernel: memory O((K + L)(d + p) + block * block_b * d), whatever K
-    and L are (a ``lax.map`` over A's blocks of a ``lax.scan`` over B's, each tile
-    rematerialised in reverse mode).  Differentiable in A, B, beta and V.  Padding rows of B
-    carry V = 0 and so contribute nothing.
+    Never forms the K x L kernel: memory O((K + L)(d + p) + block * block_b), whatever K and L
+    are (a ``lax.map`` over A's blocks of a ``lax.scan`` over B's, each tile rematerialised in
+    reverse mode).  Differentiable in A, B, beta and V.  Padding rows of B carry V = 0 and so
+    contribute nothing.
+
+    Each tile's exponent is one GEMM, as in the E-step: with both sets centred on B's mean,
+    -|a - b|^2 / (2 beta^2) = [a, 1] . [b, -|b|^2 / 2] / beta^2 - |a|^2 / (2 beta^2), clamped
+    at 0 (its exact maximum; rounding can push it above).  The error in the exponent is about
+    eps |a|^2 / beta^2, relative error ~1e-15 of the product in float64 (measured).  Measured
+    at |A| = 100 000, |B| = 5000, d = 3, float64 on 2 cores: 5-8x faster than the explicit
+    differences of :func:`sqdist` it replaced (a (block, block_b, d) tensor per tile); the tile
+    size (512 x 1024, about 4 MiB) was the fastest of 256 x 2048, 128 x 5000, 512 x 1024 and
+    1024 x 512.
     """
     K, d = A.shape
     L, p = V.shape
+    dtype = jnp.result_type(A.dtype, B.dtype, V.dtype)
     block = int(max(1, min(block, K)))
     block_b = int(max(1, min(block_b, L)))
     nblk, nb = -(-K // block), -(-L // block_b)
     pad_a, pad_b = nblk * block - K, nb * block_b - L
+    c = lax.stop_gradient(jnp.mean(B, axis=0))
+    A = A - c
+    B = B - c
+    ib = 1.0 / (beta * beta)
     Ap = jnp.concatenate([A, jnp.broadcast_to(A[:1], (pad_a, d))], axis=0) if pad_a else A
     Bp = jnp.concatenate([B, jnp.broadcast_to(B[:1], (pad_b, d))], axis=0) if pad_b else B
     Vp = jnp.concatenate([V, jnp.zeros((pad_b, p), V.dtype)], axis=0) if pad_b else V
-    Bs = Bp.reshape(nb, block_b, d)
+    Ba = jnp.concatenate([Bp * ib, -0.5 * ib * jnp.sum(Bp * Bp, axis=1, keepdims=True)], axis=1)
+    Bs = Ba.reshape(nb, block_b, d + 1)
     Vs = Vp.reshape(nb, block_b, p)
 
     def tile(acc, bv):
         Ab, Bb, Vb = bv
-        return acc + gaussian_kernel(Ab, Bb, beta) @ Vb
+        half_a2 = 0.5 * ib * jnp.sum(Ab * Ab, axis=1)
+        Aa = jnp.concatenate([Ab, jnp.ones_like(Ab[:, :1])], axis=1)
+        g = jnp.minimum(Aa @ Bb.T - half_a2[:, None], 0.0)
+        return acc + jnp.exp(g) @ Vb
 
     tile = jax.checkpoint(tile)
 
     def one(Ab):
-        acc0 = jnp.zeros((block, p), jnp.result_type(A.dtype, V.dtype))
+        acc0 = jnp.zeros((block, p), dtype)
         if nb == 1:
             return tile(acc0, (Ab, Bs[0], Vs[0]))
         acc, _ = lax.scan(lambda acc, bv: (tile(acc, (Ab,) + bv), None), acc0, (Bs, Vs))
