@@ -71,6 +71,10 @@ class RegistrationResult(eqx.Module):
       y_index, x_index: with ``downsample``, the indices of the kept model / observed points
         (None otherwise).  ``P1``, ``PX`` and ``params`` then refer to the kept model points,
         ``Pt1`` to the kept observed points; ``moved`` is every model point mapped by the field.
+        With ``refine`` > 0 they refer to all points (the full-resolution stage's).
+      coarse_n_iter, coarse_objective: with ``downsample`` and ``refine`` > 0, the EM
+        iterations and the final objective of the kept points' stage (None otherwise);
+        ``n_iter``, ``objective`` and ``history`` are then the full-resolution stage's.
       starts: the start names that ran (static), e.g. ``("cold", "isotropic")``.
       P1: (M,) posterior mass of each model point at the returned parameters.
       Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
@@ -105,6 +109,8 @@ class RegistrationResult(eqx.Module):
     fallback_objective: Array
     y_index: Any = None
     x_index: Any = None
+    coarse_n_iter: Any = None
+    coarse_objective: Any = None
     tmodel: Any = eqx.field(static=True, default=None)
     starts: tuple = eqx.field(static=True, default=("cold",))
 
@@ -441,15 +447,17 @@ def subsample_indices(key, weights, K: int, keep=None):
 @partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
                                    "order", "block", "grad_mode", "scale", "starts",
                                    "limits", "starts_strategy", "select", "downsample",
-                                   "callback", "estep"))
+                                   "callback", "estep", "refine"))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None,
                    landmark_alpha=None, x_cov=None, *, transform, noise, max_iter,
                    normalize, low_rank, order, block, grad_mode="implicit", scale=True,
                    starts=("cold",), limits=(0,), starts_strategy="map",
-                   select="bic", downsample=None, seed=None, callback=None, estep="dense"):
+                   select="bic", downsample=None, seed=None, callback=None, estep="auto",
+                   refine=0):
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
+    full = (Xn, Yn, x_weights, y_weights)  # the full-resolution sets (refine's stage)
     Yn_all = Yn
     y_index = x_index = None
     lm = None
@@ -459,6 +467,7 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
         lm = make_landmarks(lm_y, lm_x, lm_c, Xn, landmark_alpha / frame.x_scale**2,
                             Y.shape[0])
     Cn = None if x_cov is None else x_cov / frame.x_scale**2  # a covariance in X's units
+    lm_full, Cn_full = lm, Cn
     if downsample is not None:  # register K kept points of each set, then map all of Y
         kx, ky = jax.random.split(jax.random.PRNGKey(seed))
         if X.shape[0] > downsample:
@@ -495,8 +504,17 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
                              max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
                              limits=limits, strategy=starts_strategy, select=select,
                              callback=callback, estep_mode=estep)
+    coarse = None
+    if refine and (x_index is not None or y_index is not None):
+        out, coarse, Yn = _refine_stage(out, full, y_index, lm_full, Cn_full, hyper, tmodel,
+                                        noise, refine, order=order, block=block,
+                                        grad_mode=grad_mode, strategy=starts_strategy,
+                                        select=select, callback=callback, estep=estep)
+        y_index_fit = None
+    else:
+        y_index_fit = y_index
     fitted = tmodel.export(out.params, out.aux, Yn, hyper)
-    T_all = out.T if y_index is None else tmodel.apply_new(fitted, Yn_all)
+    T_all = out.T if y_index_fit is None else tmodel.apply_new(fitted, Yn_all)
     return RegistrationResult(
         moved=T_all * frame.x_scale + frame.x_mean,
         cov=out.Sigma * frame.x_scale**2,
@@ -518,9 +536,36 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
         fallback_objective=sinfo.fallback_objective,
         y_index=y_index,
         x_index=x_index,
+        coarse_n_iter=None if coarse is None else coarse.n_iter,
+        coarse_objective=None if coarse is None else coarse.objective,
         tmodel=tmodel,
         starts=starts,
     )
+
+
+def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, noise, refine, **kw):
+    """``register(downsample=K, refine=n)``'s second stage: at most n EM iterations on the full
+    sets, from the kept points' fit carried to every model point (``TransformModel.embed``:
+    the same field, so the first full-resolution E-step sees the coarse result's moved
+    points), with Sigma from the coarse fit and ``noise``'s model from the first iteration.
+    Returns (the full problem's EMOutput, the coarse EMOutput, the full model set)."""
+    Xn, Yn, x_weights, y_weights = full
+    M = Yn.shape[0]
+    params0 = out.params if y_index is None else tmodel.embed(out.params, out.aux, y_index, M)
+    h = dict(hyper)
+    h["rms_ratio"] = _mean_scale(Xn, x_weights)[1] / _mean_scale(Yn, y_weights)[1]
+    h.pop("lm", None)
+    h.pop("x_cov", None)
+    if lm is not None:
+        h["lm"] = lm
+    if Cn is not None:
+        h["x_cov"] = Cn
+    fine, _ = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, NOISE_MODELS[noise], h,
+                          max_iter=refine, order=kw["order"], block=kw["block"],
+                          grad_mode=kw["grad_mode"], limits=(0,), strategy=kw["strategy"],
+                          select=kw["select"], callback=kw["callback"],
+                          estep_mode=kw["estep"], theta0=(params0, out.Sigma))
+    return fine, out, Yn
 
 
 def _float_dtype(*arrays):
@@ -560,7 +605,8 @@ def register(
     landmark_alpha: float = 1e-8,
     init: str = "identity",
     x_cov=None,
-    estep: str = "dense",
+    estep: str = "auto",
+    refine: int = 0,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -664,16 +710,25 @@ def register(
         x_cov).  An EM iteration costs two passes over the M x N pairs instead of one (see the
         user guide's page on per-point uncertainty).  With every C_n = 0 the result equals
         x_cov=None up to rounding.
-      estep: how the E-step is computed (static).  ``"dense"`` (default): every M x N pair,
+      estep: how the E-step is computed (static).  ``"dense"``: every M x N pair,
         streamed (:mod:`aniso_cpd_jax.estep`).  ``"local"``: only the pairs in neighbouring
         cells of a grid of side 8 in Sigma-whitened units (:mod:`aniso_cpd_jax.estep_local`);
         an iteration falls back to the dense E-step inside the compiled loop while Sigma is
         large (a cell column holds more points than the largest static capacity) or when the
         bound on the neglected mass exceeds 1e-7 nats per observed point, so every recorded
         objective is within 1e-7 N of the exact one and EM stays monotone to within that.
-        ``"auto"``: "local" when both sets have >= 8000 points and d <= 3, else "dense".
-        Per-point covariances (``x_cov``) always use their dense E-step.  See the user guide's
-        page on large point sets.
+        ``"auto"`` (default): "local" when both sets have >= 8000 points and d <= 3, else
+        "dense" (decided per stage with ``refine``).  Per-point covariances (``x_cov``) always
+        use their dense E-step.  See the user guide's page on large point sets.
+      refine: with ``downsample``, the number of full-resolution EM iterations (at most; the
+        ``tol`` test stops them earlier) run after the registration of the kept points (static;
+        0, the default, runs none).  The full-resolution stage starts from the kept points'
+        field carried to every model point, with their Sigma, and fits ``noise``'s model on
+        all points (one start); the result (``moved``, ``cov``, ``P1``, ``params``,
+        ``objective``, ``history``, ``n_iter``) is then that stage's, an EM fixed point of the
+        full problem, while ``start*`` and ``isotropic_fallback`` describe the kept points'
+        stage and ``coarse_n_iter`` / ``coarse_objective`` report its iterations and objective.
+        With ``estep="auto"`` large sets refine with the local E-step.
 
     Returns:
       A :class:`RegistrationResult`.  Options are static; arrays and beta, lam, w, tol are traced,
@@ -711,6 +766,12 @@ def register(
         raise ValueError(f"seed: must be an integer, got {seed!r}")
     if callback is not None and not callable(callback):
         raise ValueError(f"callback: must be None or callable, got {type(callback).__name__}")
+    if isinstance(refine, bool) or not isinstance(refine, numbers.Integral) or refine < 0:
+        raise ValueError(f"refine: must be a non-negative integer, got {refine!r}")
+    if refine and downsample is None:
+        raise ValueError("refine: only applies with downsample=K (the full-resolution "
+                         "iterations after the registration of K points); without downsample "
+                         "every iteration is at full resolution (use max_iter)")
     M_fit = Y.shape[0] if downsample is None else min(Y.shape[0], int(downsample))
     lms = check_landmarks(landmarks, Y.shape[0], X.shape[0], landmark_alpha)
     if lms is not None:
@@ -724,7 +785,8 @@ def register(
     if low_rank is not None and low_rank > M_fit:
         raise ValueError(f"low_rank: must be <= the number of (kept) model points {M_fit}, "
                          f"got {low_rank}")
-    _check_memory(transform, low_rank, M_fit, dt, None if x_cov is None else X.shape[1])
+    _check_memory(transform, low_rank, Y.shape[0] if refine else M_fit, dt,
+                  None if x_cov is None else X.shape[1])
     x_cov = check_cov("x_cov", x_cov, X.shape[0], X.shape[1], dt)
     X = jnp.asarray(X, dt)
     Y = jnp.asarray(Y, dt)
@@ -740,7 +802,7 @@ def register(
                           starts=starts, limits=limits, starts_strategy=starts_strategy,
                           select=select, downsample=None if downsample is None else int(downsample),
                           seed=None if downsample is None else int(seed), callback=callback,
-                          estep=estep)
+                          estep=estep, refine=int(refine))
 
 
 def check_cov(name, C, n, d, dt):

@@ -250,6 +250,16 @@ def _size_rule(M, N, low_rank, downsample):
     return low_rank, downsample
 
 
+def _nonneg_int(v):
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v!r}")
+    return n
+
+
 def _register_files(args) -> int:
     from . import io
     from .api import default_starts, register
@@ -262,7 +272,10 @@ def _register_files(args) -> int:
     starts = None if args.starts is None else tuple(args.starts.split(","))
     opts = dict(transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
                 w=args.w, max_iter=args.max_iter, tol=args.tol, normalize=not args.no_normalize,
-                low_rank=low_rank, downsample=downsample, seed=args.seed, starts=starts)
+                low_rank=low_rank, downsample=downsample, seed=args.seed, starts=starts,
+                estep=args.estep)
+    if args.refine and downsample is not None:
+        opts["refine"] = args.refine
     if args.init != "identity":
         opts["init"] = args.init
     if args.landmarks:
@@ -284,6 +297,7 @@ def _register_files(args) -> int:
         f"{'exact kernel' if low_rank is None else f'rank-{low_rank} kernel'}"
         f"{'' if downsample is None else f', {downsample} points of each set'}")
     n_starts = len(default_starts(args.transform, args.noise) if starts is None else starts)
+    n_starts += 1 if opts.get("refine") else 0  # the full-resolution stage reports as one more
     prog = Progress(args.max_iter, n_starts, args.quiet)
     t0 = time.perf_counter()
     try:
@@ -297,10 +311,15 @@ def _register_files(args) -> int:
     if args.save_result:
         res.save(args.save_result)
     std, _ = res.noise_axes
-    say(f"{int(res.n_iter)} iterations in {dt:.1f} s, start '{res.start_name}'"
+    stage = "" if res.coarse_n_iter is None else \
+        f"{int(res.coarse_n_iter)} iterations on {downsample} points, then "
+    say(f"{stage}{int(res.n_iter)} iterations in {dt:.1f} s, start '{res.start_name}'"
         f"{' (isotropic fallback)' if bool(res.isotropic_fallback) else ''}; objective "
         f"{float(res.objective):.8g}; noise std {np.array2string(np.asarray(std), precision=5)}")
-    if not bool(res.converged):
+    if not bool(res.converged) and res.coarse_n_iter is not None:
+        print(f"aniso-cpd: note: the full-resolution stage ran all {args.refine} iterations "
+              f"of --refine without meeting --tol", file=sys.stderr)
+    elif not bool(res.converged):
         print(f"aniso-cpd: warning: did not converge in {args.max_iter} iterations "
               f"(status {int(res.status)}); raise --max-iter or loosen --tol", file=sys.stderr)
     say(f"moved points written to {args.output}"
@@ -399,6 +418,12 @@ def build_parser() -> argparse.ArgumentParser:
                    f"'none', or 'auto' ({AUTO_DOWNSAMPLE} when a set has more than "
                    f"{AUTO_DOWNSAMPLE_OVER} points)")
     r.add_argument("--seed", type=int, default=0, help="seed of --downsample's draw")
+    r.add_argument("--refine", type=_nonneg_int, default=0, metavar="N",
+                   help="with --downsample: at most N more EM iterations on all points, "
+                   "starting from the downsampled fit (0: none)")
+    r.add_argument("--estep", default="auto", choices=("auto", "dense", "local"),
+                   help="E-step: every pair ('dense'), the pairs in neighbouring cells of a "
+                   "whitened grid ('local'), or 'auto' (local from 8000 points of each set)")
     r.add_argument("--starts", default=None, help="comma-separated starts, e.g. 'cold' or "
                    "'cold,isotropic' (default: the library's choice for the model)")
     r.add_argument("--no-normalize", action="store_true", help="do not centre and scale the sets")

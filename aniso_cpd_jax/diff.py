@@ -378,10 +378,11 @@ def run_em_diff(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, *, max_iter: 
                 order: str = "cpd", block: int | None = None, grad_mode="implicit",
                 limits: tuple = (0,), strategy: str = "map",
                 select: str = "bic", callback=None,
-                estep_mode: str = "dense") -> tuple[EMOutput, StartsInfo]:
+                estep_mode: str = "dense", theta0=None) -> tuple[EMOutput, StartsInfo]:
     """:func:`aniso_cpd_jax.em.run_em` with starts and a differentiation rule (``grad_mode``);
-    ``estep_mode``: see :func:`aniso_cpd_jax.em.make_problem`."""
+    ``estep_mode``: see :func:`aniso_cpd_jax.em.make_problem`; ``theta0``: (params, Sigma) to
+    start from (None: the models' own initial state)."""
     prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
                         block=block, callback=callback, estep_mode=estep_mode)
     return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode, limits=limits,
-                         strategy=strategy, select=select)
+                         strategy=strategy, select=select, theta0=theta0)

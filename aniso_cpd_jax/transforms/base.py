@@ -65,6 +65,13 @@ class TransformModel:
     def update_at(self, params, aux, Y, X, stats, Sigma, noise, hyper, warm=None):
         return self.update(params, aux, Y, X, stats, Sigma, noise, hyper)
 
+    def embed(self, params, aux, index, M: int) -> Any:
+        """Parameters for the full model set of M points that reproduce the transform fitted on
+        the model points ``Y[index]`` (``register(downsample=K, refine=n)``: the start of the
+        full-resolution stage).  Parameters not tied to model points (rigid, affine) are
+        returned unchanged."""
+        return params
+
     def export(self, params, aux, Y, hyper) -> Any:
         raise NotImplementedError
 

@@ -225,6 +225,14 @@ class Nonrigid(TransformModel):
         return NonrigidParams(W=_percov_dense(aux["G"], PA, r, lam))
 
     # --- new points --------------------------------------------------------------------------
+    def embed(self, params, aux, index, M: int):
+        """W on all M model points that gives the kept points' field exactly: the kept points'
+        coefficients V (= W, or Q Q^T W for a rank-K kernel, as ``apply_new`` uses) at their
+        rows, 0 elsewhere, so sum_m G(y, y_m) W_m is the fitted field v(y) at every y (and the
+        penalty W^T G W is the fitted one, for the exact kernel)."""
+        V = params.W if "Q" not in aux else aux["Q"] @ (aux["Q"].T @ params.W)
+        return NonrigidParams(W=jnp.zeros((M, V.shape[1]), V.dtype).at[index].set(V))
+
     def export(self, params, aux, Y, hyper):
         return NonrigidFitted(Y=Y, W=params.W, beta=hyper["beta"], Q=aux.get("Q"))
 

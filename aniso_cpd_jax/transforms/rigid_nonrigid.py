@@ -156,6 +156,10 @@ class RigidNonrigid(TransformModel):
         return jax.lax.cond(warm, motion_only,
                             lambda: self.update(params, aux, Y, X, stats, Sigma, noise, hyper))
 
+    def embed(self, params, aux, index, M: int):
+        f = self._field.embed(NonrigidParams(W=params.W), aux["field"], index, M)
+        return params._replace(W=f.W)
+
     def export(self, params, aux, Y, hyper):
         return RigidNonrigidFitted(
             motion=RigidParams(R=params.R, s=params.s, t=params.t),

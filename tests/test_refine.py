@@ -1,0 +1,141 @@
+"""``register(downsample=K, refine=n)``: a fit on K points of each set, then n full-resolution
+EM iterations from it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import aniso_cpd_jax as acpd
+from aniso_cpd_jax import datasets
+from aniso_cpd_jax.kernels import gaussian_kernel
+from aniso_cpd_jax.transforms import make_transform
+
+
+@pytest.fixture(scope="module")
+def case():
+    return datasets.synthetic_case(400, stds=(0.005, 0.005, 0.03), seed=0)
+
+
+def _rmse(a, b):
+    return float(np.sqrt(np.mean(np.sum((np.asarray(a) - np.asarray(b)) ** 2, 1))))
+
+
+@pytest.mark.parametrize("low_rank", [None, 20])
+@pytest.mark.parametrize("transform", ["nonrigid", "rigid+nonrigid"])
+def test_embed_reproduces_the_kept_points_field(low_rank, transform):
+    """The full-resolution start is the same field: sum_m G(y, y_m) W_m over all M model
+    points equals the fitted field of the kept points (``apply_new``) at every y, and for the
+    exact kernel the penalty W^T G W is the kept points' one."""
+    rng = np.random.default_rng(0)
+    Y = jnp.asarray(rng.normal(size=(60, 3)))
+    idx = jnp.asarray(np.sort(rng.choice(60, 25, replace=False)))
+    tm = make_transform(transform, low_rank=low_rank)
+    hyper = {"beta": jnp.asarray(1.5), "lam": jnp.asarray(2.0), "rms_ratio": jnp.asarray(1.0)}
+    aux = tm.prepare(Y[idx], jnp.ones(25), hyper)
+    p = tm.init(Y[idx], aux)
+    p = p._replace(W=jnp.asarray(rng.normal(size=(25, 3))))
+    if transform == "rigid+nonrigid":
+        p = p._replace(t=jnp.asarray([0.1, -0.2, 0.3]))
+    full = tm.embed(p, aux, idx, 60)
+    assert full.W.shape == (60, 3)
+    assert np.all(np.asarray(full.W)[np.setdiff1d(np.arange(60), np.asarray(idx))] == 0)
+    field = np.asarray(gaussian_kernel(Y, Y, 1.5) @ full.W)
+    fitted = tm.export(p, aux, Y[idx], hyper)
+    moved = np.asarray(tm.apply_new(fitted, Y))
+    if transform == "nonrigid":
+        np.testing.assert_allclose(Y + field, moved, atol=1e-12)
+    else:
+        np.testing.assert_allclose(p.s * (Y + field) @ np.asarray(p.R).T + p.t, moved, atol=1e-12)
+    if low_rank is None:
+        pen_full = float(jnp.sum(full.W * (gaussian_kernel(Y, Y, 1.5) @ full.W)))
+        Gk = gaussian_kernel(Y[idx], Y[idx], 1.5)
+        np.testing.assert_allclose(pen_full, float(jnp.sum(p.W * (Gk @ p.W))), rtol=1e-12)
+
+
+def _objective_np(X, T, Sigma, W, G, lam):
+    """E = -sum_n log(1/M sum_m N(x_n; t_m, Sigma)) + lam/2 tr(W^T G W) (w = 0), dense NumPy."""
+    Li = np.linalg.inv(np.linalg.cholesky(Sigma))
+    D = (X[None, :, :] - T[:, None, :]) @ Li.T
+    q = -0.5 * np.sum(D * D, axis=2)
+    mx = q.max(0)
+    lse = mx + np.log(np.exp(q - mx).sum(0))
+    d = X.shape[1]
+    logn = -0.5 * d * np.log(2 * np.pi) - 0.5 * np.linalg.slogdet(Sigma)[1] - np.log(len(T))
+    return -np.sum(lse + logn) + 0.5 * lam * np.sum(W * (G @ W))
+
+
+def test_refine_starts_at_the_kept_points_fit_and_descends(case):
+    """The first full-resolution objective is E(all points) at the coarse fit (field and Sigma
+    carried over, checked against a dense NumPy objective); the stage is monotone EM on all
+    points and ends with all-point statistics."""
+    kw = dict(downsample=300, max_iter=40, tol=0.0)
+    c = acpd.register(case.X, case.Y, **kw)
+    r = acpd.register(case.X, case.Y, refine=25, **kw)
+    f = c.frame
+    Xn = (np.asarray(case.X) - np.asarray(f.x_mean)) / float(f.x_scale)
+    Tn = (np.asarray(c.moved) - np.asarray(f.x_mean)) / float(f.x_scale)
+    Yk = (np.asarray(case.Y)[np.asarray(c.y_index)] - np.asarray(f.y_mean)) / float(f.y_scale)
+    Sig = np.asarray(c.cov) / float(f.x_scale) ** 2
+    E0 = _objective_np(Xn, Tn, Sig, np.asarray(c.params.W), np.asarray(
+        gaussian_kernel(jnp.asarray(Yk), jnp.asarray(Yk), 2.0)), 2.0)
+    h = np.asarray(r.history)
+    np.testing.assert_allclose(h[0], E0, rtol=1e-10)
+    assert int(r.coarse_n_iter) == 40 and int(r.n_iter) == 25
+    np.testing.assert_allclose(float(r.coarse_objective), float(c.objective), rtol=1e-12)
+    assert np.all(np.diff(h[:25]) <= 1e-9 * np.abs(h[1:25]))
+    assert float(r.objective) < h[0]
+    M, N = case.Y.shape[0], case.X.shape[0]
+    assert r.P1.shape == (M,) and r.Pt1.shape == (N,) and r.params.W.shape == (M, 3)
+    np.testing.assert_allclose(float(jnp.sum(r.P1)), float(jnp.sum(r.Pt1)), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(r.moved), np.asarray(r.transform(case.Y)), atol=1e-10)
+    # what it is for: closer to the truth than the kept points' fit, and no further than the
+    # full-resolution run of the same length
+    full = acpd.register(case.X, case.Y, max_iter=65, tol=0.0)
+    e_c, e_r, e_f = (_rmse(x.moved, case.X_clean) for x in (c, r, full))
+    assert e_r < 0.5 * e_c and e_r < 1.3 * e_f, (e_c, e_r, e_f)
+
+
+def test_refine_rigid_lands_on_the_full_resolution_fit(case):
+    full = acpd.register(case.X, case.Y, transform="rigid", tol=1e-10, max_iter=300)
+    r = acpd.register(case.X, case.Y, transform="rigid", downsample=100, refine=300, tol=1e-10)
+    assert bool(r.converged)
+    np.testing.assert_allclose(np.asarray(r.R), np.asarray(full.R), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(r.moved), np.asarray(full.moved), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(r.cov), np.asarray(full.cov), rtol=1e-4)
+
+
+def test_refine_options(case):
+    with pytest.raises(ValueError, match="refine"):
+        acpd.register(case.X, case.Y, refine=5)
+    for bad in (-1, 1.5, True, "3"):
+        with pytest.raises(ValueError, match="refine"):
+            acpd.register(case.X, case.Y, downsample=100, refine=bad)
+    # nothing was subsampled: the run already is at full resolution, refine adds nothing
+    a = acpd.register(case.X, case.Y, max_iter=20)
+    b = acpd.register(case.X, case.Y, max_iter=20, downsample=400, refine=10)
+    assert b.coarse_n_iter is None
+    np.testing.assert_array_equal(np.asarray(a.moved), np.asarray(b.moved))
+
+
+@pytest.mark.slow
+def test_refine_local_estep_equals_dense_and_grad(case):
+    kw = dict(downsample=150, refine=20, max_iter=30, low_rank=30)
+    d = acpd.register(case.X, case.Y, estep="dense", **kw)
+    lo = acpd.register(case.X, case.Y, estep="local", **kw)
+    np.testing.assert_allclose(np.asarray(lo.moved), np.asarray(d.moved), atol=1e-6)
+    np.testing.assert_allclose(float(lo.objective), float(d.objective), rtol=1e-8)
+    # the implicit gradient is the full problem's (a fixed point of all-point EM): against
+    # central differences along one direction of X
+    X = jnp.asarray(case.X)
+    V = jnp.asarray(np.random.default_rng(1).normal(size=X.shape))
+    wts = jnp.asarray(np.random.default_rng(2).normal(size=case.Y.shape))
+    kw.update(tol=1e-12, refine=400)
+
+    def f(X):
+        return jnp.sum(wts * acpd.register(X, case.Y, **kw).moved)
+
+    g = jax.grad(f)(X)
+    eps = 1e-5
+    fd = (f(X + eps * V) - f(X - eps * V)) / (2 * eps)
+    np.testing.assert_allclose(float(jnp.sum(g * V)), float(fd), rtol=2e-3)
