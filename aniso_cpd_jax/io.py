@@ -216,8 +216,10 @@ def _namedtuples():
     from .transforms.affine import AffineParams
     from .transforms.nonrigid import NonrigidFitted, NonrigidParams
     from .transforms.rigid import RigidParams
+    from .transforms.rigid_nonrigid import RigidNonrigidFitted, RigidNonrigidParams
 
-    return {c.__name__: c for c in (AffineParams, NonrigidFitted, NonrigidParams, RigidParams)}
+    return {c.__name__: c for c in (AffineParams, NonrigidFitted, NonrigidParams, RigidParams,
+                                    RigidNonrigidFitted, RigidNonrigidParams)}
 
 
 def _unpack(prefix, arrays, meta, classes):
@@ -267,6 +269,7 @@ def load_result(path):
     from .transforms.affine import Affine
     from .transforms.nonrigid import Nonrigid
     from .transforms.rigid import Rigid
+    from .transforms.rigid_nonrigid import RigidNonrigid
 
     p = Path(path)
     if not p.is_file():
@@ -280,7 +283,7 @@ def load_result(path):
     if header.get("version") != RESULT_VERSION:
         raise PointFileError(f"{path}: saved by an incompatible version ({header.get('version')})")
     meta, classes = header["fields"], _namedtuples()
-    tms = {c.__name__: c for c in (Nonrigid, Rigid, Affine)}
+    tms = {c.__name__: c for c in (Nonrigid, Rigid, Affine, RigidNonrigid)}
     tm = header["tmodel"]
     tmodel = tms[tm["cls"]](**tm["options"])
     names = {k.split(".")[0] for k in meta}

@@ -72,7 +72,9 @@ def test_point_file_errors_name_the_file(tmp_path):
 
 
 @pytest.mark.parametrize("opts", [dict(), dict(low_rank=15), dict(transform="rigid"),
-                                  dict(transform="affine")])
+                                  dict(transform="affine"),
+                                  dict(transform="rigid+nonrigid", starts=("cold",)),
+                                  dict(downsample=80, refine=5)])
 def test_saved_result_transforms_like_the_original(tmp_path, case, opts):
     r = acpd.register(case.X, case.Y, max_iter=25, **opts)
     p = tmp_path / "fit.npz"
