@@ -3,6 +3,7 @@
     python benchmarks/large.py                          # M = N in {20 000, 100 000}
     python benchmarks/large.py --quick                  # M = N in {3000, 10 000}, a fast check
     python benchmarks/large.py --sizes 20000 --bcpd /path/to/bcpd --out benchmarks/results/large.md
+    python benchmarks/large.py --sizes 1000000 --methods ours-aniso-ds,ours-iso-ds,bcpd++
 
 Data (``aniso_cpd_jax.datasets.synthetic_case``, the same as ``bench_transform.py``): the 3-D
 "blob" surface with M points, its smooth deformation (the noise-free truth) and an observation
@@ -17,10 +18,15 @@ Methods (each in its own subprocess, so the peak RSS is the method's own: the ch
   points, 20 000 by default: beyond that it is E-step bound and takes many minutes);
 * ours, anisotropic / isotropic, ``register(X, Y, downsample=5000, low_rank=100)``: a fit on
   5000 random points of each set, then ``moved`` for every model point through the fitted field;
-* BCPD ``-A`` (Nystrom + KD-tree) and BCPD++ (``-A -DB,5000,0.08``: voxel downsampling to 5000
-  points and interpolation) from ``--bcpd`` or ``$BCPD`` (build it with
-  ``../shared/peers/build-bcpd.sh DIR``); skipped with a message when absent.  Its default
-  transformation model (similarity + nonrigid) is used, as the peers README's command line;
+* ours, anisotropic / isotropic, ``register(X, Y, downsample=5000, refine=R, low_rank=100)``
+  (R = ``--refine``, 20 by default; up to ``--refine-max`` points): the same fit on 5000 points,
+  then at most R EM iterations on all points from it (the local E-step, ``estep="auto"``);
+  compared with BCPD ``-A``, the other full-resolution answer;
+* BCPD ``-A`` (Nystrom + KD-tree; up to ``--bcpd-full-max`` points) and BCPD++
+  (``-A -DB,5000,0.08``: voxel downsampling to 5000 points and interpolation) from ``--bcpd``
+  or ``$BCPD`` (build it with ``../shared/peers/build-bcpd.sh DIR``); skipped with a message
+  when absent.  Its default transformation model (similarity + nonrigid) is used, as the peers
+  README's command line;
 * rustcpd (rank 300, pivoted Cholesky) where importable, up to ``--full-max`` points.  pycpd is
   not run: it forms the M x N posterior and solves with the dense M x M kernel (20 000^3 flops
   per iteration), far beyond the 10-minute cap at 20 000 points.
@@ -34,8 +40,8 @@ is its VB loops, on the downsampled sets for BCPD++).  RSS = the method's peak r
 RMSE = the moved model's point RMSE to the noise-free truth (one-to-one).  surface = mean
 distance from the moved points to the true surface, measured against a 2 000 000-point sample
 of the same deformed surface (its floor, the truth's own points, is printed).  ratio = wall s
-over BCPD's (``-A`` for the full-resolution rows, BCPD++ for the downsampled ones, at the same
-size); < 1 means faster than BCPD.
+over BCPD's (``-A`` for the full-resolution and refined rows, BCPD++ for the downsampled ones,
+at the same size); < 1 means faster than BCPD.
 
 Other processes share the machine's cores: the load average is recorded; compare ratios.
 """
@@ -58,6 +64,7 @@ HERE = Path(__file__).resolve().parent
 BETA, LAM, MAX_ITER, TOL = 2.0, 2.0, 50, 1e-5
 STDS = (0.005, 0.005, 0.03)
 DS = 5000  # points kept by the downsampled modes (ours and BCPD++)
+REFINE = 20  # full-resolution iterations after the downsampled fit (the "refine" rows)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -120,6 +127,8 @@ def worker_ours(a):
     kw = dict(noise=a.noise, beta=BETA, lam=LAM, max_iter=MAX_ITER, tol=TOL, low_rank=100)
     if a.downsample:
         kw["downsample"] = a.downsample
+    if a.refine:
+        kw["refine"] = a.refine
 
     def call():
         r = acpd.register(X, Y, **kw)
@@ -134,9 +143,11 @@ def worker_ours(a):
         r = call()
         warm = time.perf_counter() - t
     np.save(a.moved, np.asarray(r.moved, np.float64))
-    return dict(cold=cold, warm=warm, iters=int(np.sum(np.asarray(r.start_iters))),
-                iters_detail=[int(i) for i in np.asarray(r.start_iters)],
-                fallback=bool(r.isotropic_fallback))
+    detail = [int(i) for i in np.asarray(r.start_iters)]
+    if r.coarse_n_iter is not None:  # refine: the kept points' starts, then all points
+        detail.append(int(r.n_iter))
+    return dict(cold=cold, warm=warm, iters=int(np.sum(detail)), iters_detail=detail,
+                fallback=bool(r.isotropic_fallback), refined=r.coarse_n_iter is not None)
 
 
 def worker_rustcpd(a):
@@ -233,6 +244,12 @@ def main():
     ap.add_argument("--json", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--noise", default="anisotropic", help=argparse.SUPPRESS)
     ap.add_argument("--downsample", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--refine", type=int, default=REFINE,
+                    help="full-resolution iterations of the 'downsample + refine' rows (0: none)")
+    ap.add_argument("--refine-max", type=int, default=100000,
+                    help="largest M = N for the 'downsample + refine' rows")
+    ap.add_argument("--bcpd-full-max", type=int, default=100000,
+                    help="largest M = N for BCPD -A (full resolution; 171 s at 100 000)")
     a = ap.parse_args()
 
     if a.worker:
@@ -293,8 +310,13 @@ def main():
                                  dict(noise=noise, downsample=0)))
                 jobs.append((f"ours-{tag}-ds", f"ours, {tag}, `downsample={ds}, low_rank=100`",
                              "ours", dict(noise=noise, downsample=ds)))
-            if bcpd:
+                if a.refine and n <= a.refine_max:
+                    jobs.append((f"ours-{tag}-ref",
+                                 f"ours, {tag}, `downsample={ds}, refine={a.refine}, low_rank=100`",
+                                 "ours", dict(noise=noise, downsample=ds, refine=a.refine)))
+            if bcpd and n <= a.bcpd_full_max:
                 jobs.append(("bcpd-A", "BCPD `-A`", "bcpd", ["-A"]))
+            if bcpd:
                 jobs.append(("bcpd++", f"BCPD++ `-A -DB,{ds},0.08`", "bcpd",
                              ["-A", f"-DB,{ds},0.08"]))
             if have_rust and n <= full_max:
@@ -310,14 +332,15 @@ def main():
                     cmd = me + ["--worker", kind, "--data", str(data), "--moved", str(moved),
                                 "--json", str(js), "--warm-below", str(a.warm_below)]
                     if kind == "ours":
-                        cmd += ["--noise", extra["noise"], "--downsample", str(extra["downsample"])]
+                        cmd += ["--noise", extra["noise"], "--downsample", str(extra["downsample"]),
+                                "--refine", str(extra.get("refine", 0))]
                     rc, wall, rss, tail = run_child(cmd, a.timeout)
                     if rc == 0:
                         info = json.loads(js.read_text())
                         row.update(cold=info["cold"], wall=info["warm"] or info["cold"],
                                    warm=info["warm"] is not None, iters=info["iters"],
                                    iters_detail=info.get("iters_detail"),
-                                   fallback=info.get("fallback"))
+                                   fallback=info.get("fallback"), refined=info.get("refined"))
                         rss = info["rss"] or rss
                         P = np.load(moved)
                 else:
@@ -372,21 +395,29 @@ def fmt_row(r):
             f"surface {r['surface']:.4f}")
 
 
+def _n(n):
+    """20 000, 1 000 000: thousands separated by spaces."""
+    return f"{n:,}".replace(",", " ")
+
+
 def render(rows, notes, sizes):
     out = ["| M = N | method | wall s | cold s | iterations | s / iteration | peak RSS GiB | "
            "RMSE | surface | time ratio to BCPD |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["method"] == "unregistered":
-            out.append(f"| {r['n']:,} | unregistered (surface floor {r['floor']:.4f}) | | | | | | "
-                       f"{r['rmse']:.4f} | {r['surface']:.4f} | |".replace(",", " "))
+            out.append(f"| {_n(r['n'])} | unregistered (surface floor {r['floor']:.4f}) | | | | | | "
+                       f"{r['rmse']:.4f} | {r['surface']:.4f} | |")
             continue
         if "wall" not in r:
-            out.append(f"| {r['n']:,} | {r['method']} | {r.get('error', 'failed')} | | | | "
-                       f"{r['rss']:.2f} | | | |".replace(",", " ", 1))
+            out.append(f"| {_n(r['n'])} | {r['method']} | {r.get('error', 'failed')} | | | | "
+                       f"{r['rss']:.2f} | | | |")
             continue
         it = r.get("iters")
-        if r.get("iters_detail") and len(r["iters_detail"]) > 1:
+        if r.get("refined"):  # the kept points' starts, then the full-resolution stage
+            co = r["iters_detail"][:-1]
+            it = f"{' + '.join(map(str, co))} on {DS}, then {r['iters_detail'][-1]} on all"
+        elif r.get("iters_detail") and len(r["iters_detail"]) > 1:
             it = f"{it} ({' + '.join(map(str, r['iters_detail']))})"
         wall = f"{r['wall']:.2f}" + ("" if r.get("warm") or r["key"].startswith(("bcpd", "rust"))
                                      else " (cold)")
@@ -394,9 +425,8 @@ def render(rows, notes, sizes):
         ratio = (f"{r['ratio']:.2f}× {'BCPD++' if r['ratio_ref'] == 'bcpd++' else '`-A`'}"
                  if "ratio" in r else "")
         cold = f"{r['cold']:.2f}" if not r["key"].startswith("bcpd") else "—"
-        out.append(f"| {r['n']:,} | {r['method']} | {wall} | {cold} | {it} | {si} | "
-                   f"{r['rss']:.2f} | {r['rmse']:.4f} | {r['surface']:.4f} | {ratio} |"
-                   .replace(",", " ", 1))
+        out.append(f"| {_n(r['n'])} | {r['method']} | {wall} | {cold} | {it} | {si} | "
+                   f"{r['rss']:.2f} | {r['rmse']:.4f} | {r['surface']:.4f} | {ratio} |")
     out.append("")
     out += [f"- {s}" for s in notes]
     return "\n".join(out)
