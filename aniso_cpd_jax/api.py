@@ -58,6 +58,7 @@ class RegistrationResult(eqx.Module):
       objective: the objective E (negative log-likelihood plus penalty) at the returned
         parameters, in the normalised frame where ``normalize=True``.
       history: (max_iter,) E at the start of each iteration (NaN past ``n_iter``); non-increasing.
+        With ``refine`` > 0: (refine,), the full-resolution stage's.
       status: 0 converged, 1 reached ``max_iter``, 2 stopped because an iteration went non-finite.
       start: index (into ``starts``) of the start whose result this is: the one with the lowest
         final objective.  ``start_name`` gives its name.
@@ -66,7 +67,8 @@ class RegistrationResult(eqx.Module):
       isotropic_fallback: True when the result is the isotropic (CPD) fit at the end of the
         ``"isotropic"`` start's warm-up, chosen by ``select="bic"`` because the anisotropic fits
         did not improve the objective by more than the price of their extra parameters;
-        ``cov`` is then sigma^2 I.
+        ``cov`` is then sigma^2 I (with ``refine`` > 0 it describes the kept points' stage,
+        and ``cov`` is the full-resolution stage's fit of ``noise``'s model).
       fallback_objective: E of that isotropic fit (inf when no warm-up converged).
       y_index, x_index: with ``downsample``, the indices of the kept model / observed points
         (None otherwise).  ``P1``, ``PX`` and ``params`` then refer to the kept model points,
@@ -84,7 +86,8 @@ class RegistrationResult(eqx.Module):
         R, s, t and V: ``moved = s * (Y + v(Y)) @ R.T + t``.
       V: (nonrigid, rigid+nonrigid) the displacement's kernel coefficients in Y's units,
         v(y) = sum_m exp(-|y - y_m|^2 / (2 (beta y_scale)^2)) V_m, centred on the (kept) model
-        points (``Y[res.y_index]`` with ``downsample``, so V then has K rows).  rigid+nonrigid:
+        points (``Y[res.y_index]`` with ``downsample``, so V then has K rows; all M with
+        ``refine`` > 0).  rigid+nonrigid:
         ``moved = s * (Y + v(Y)) @ R.T + t``; nonrigid: ``moved = x_mean + (x_scale / y_scale)
         * (Y - y_mean + v(Y))`` with ``res.frame`` (the same when ``normalize=False``).
     """
@@ -546,8 +549,10 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
 def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, noise, refine, **kw):
     """``register(downsample=K, refine=n)``'s second stage: at most n EM iterations on the full
     sets, from the kept points' fit carried to every model point (``TransformModel.embed``:
-    the same field, so the first full-resolution E-step sees the coarse result's moved
-    points), with Sigma from the coarse fit and ``noise``'s model from the first iteration.
+    the same field for the exact kernel, so the first full-resolution E-step sees the coarse
+    result's moved points; with ``low_rank`` the full set's rank-K kernel reproduces it to its
+    truncation error), with Sigma from the coarse fit and ``noise``'s model from the first
+    iteration.
     Returns (the full problem's EMOutput, the coarse EMOutput, the full model set)."""
     Xn, Yn, x_weights, y_weights = full
     M = Yn.shape[0]
