@@ -461,6 +461,9 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
     full = (Xn, Yn, x_weights, y_weights)  # the full-resolution sets (refine's stage)
+    # RMS radius of X over Y's (normalised frame): rigid+nonrigid's scale, from all points (the
+    # same value in both stages of refine, so its first full-resolution step does not move s)
+    rms_ratio = _mean_scale(Xn, x_weights)[1] / _mean_scale(Yn, y_weights)[1]
     Yn_all = Yn
     y_index = x_index = None
     lm = None
@@ -495,8 +498,7 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
     if max(warm_caps) > 0:  # an isotropic start: the warm-up machinery, capped per start
         nmodel = WarmUp(main=nmodel, warm_iters=max(warm_caps))
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
-             # RMS radius of X over Y's (normalised frame): rigid+nonrigid's scale
-             "rms_ratio": _mean_scale(Xn, x_weights)[1] / _mean_scale(Yn, y_weights)[1],
+             "rms_ratio": rms_ratio,
              "scale_ratio": frame.y_scale / frame.x_scale,  # s of a scale-free rigid motion
              "x_scale": frame.x_scale}  # for the progress hook's noise std in X's frame
     if lm is not None:
@@ -558,7 +560,6 @@ def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, noise, refine, **kw
     M = Yn.shape[0]
     params0 = out.params if y_index is None else tmodel.embed(out.params, out.aux, y_index, M)
     h = dict(hyper)
-    h["rms_ratio"] = _mean_scale(Xn, x_weights)[1] / _mean_scale(Yn, y_weights)[1]
     h.pop("lm", None)
     h.pop("x_cov", None)
     if lm is not None:

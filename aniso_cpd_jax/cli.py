@@ -274,8 +274,11 @@ def _register_files(args) -> int:
                 w=args.w, max_iter=args.max_iter, tol=args.tol, normalize=not args.no_normalize,
                 low_rank=low_rank, downsample=downsample, seed=args.seed, starts=starts,
                 estep=args.estep)
-    if args.refine and downsample is not None:
+    if args.refine and downsample is not None and max(len(X), len(Y)) > downsample:
         opts["refine"] = args.refine
+    elif args.refine and not args.quiet:
+        print("aniso-cpd: note: --refine applies after a downsampled fit; no set was "
+              "downsampled here, so every iteration already runs on all points", file=sys.stderr)
     if args.init != "identity":
         opts["init"] = args.init
     if args.landmarks:
@@ -313,8 +316,11 @@ def _register_files(args) -> int:
     std, _ = res.noise_axes
     stage = "" if res.coarse_n_iter is None else \
         f"{int(res.coarse_n_iter)} iterations on {downsample} points, then "
+    fb = "" if not bool(res.isotropic_fallback) else \
+        " (isotropic fallback)" if res.coarse_n_iter is None else \
+        f" (isotropic fallback on the {downsample} points)"
     say(f"{stage}{int(res.n_iter)} iterations in {dt:.1f} s, start '{res.start_name}'"
-        f"{' (isotropic fallback)' if bool(res.isotropic_fallback) else ''}; objective "
+        f"{fb}; objective "
         f"{float(res.objective):.8g}; noise std {np.array2string(np.asarray(std), precision=5)}")
     if not bool(res.converged) and res.coarse_n_iter is not None:
         print(f"aniso-cpd: note: the full-resolution stage ran all {args.refine} iterations "

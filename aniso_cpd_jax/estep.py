@@ -177,8 +177,8 @@ def _block_stats(A, logc, Xb, Xwb, xb_w, exp=None):
     carried in the log-sum-exp shift, so the M x B tile needs no elementwise pre-pass.  A second
     GEMM with the (B, d+1) matrix [x_n c_n, c_n], c_n = w_n / den_n, gives PX and P1 together;
     Pt1 is the column sum of the exponentials times c_n.  Each exp is evaluated once, by
-    ``exp`` (None: ``poly_exp`` in float64, ``jnp.exp`` otherwise; see ``poly_exp`` for the
-    measurement).
+    ``exp`` (None: ``poly_exp`` in float64 on CPU, ``jnp.exp`` otherwise; see ``poly_exp`` for
+    the measurement).
 
     The shift is the exact column max (stable for far outliers too).  A cheaper bound shift
     (|x~_n|^2/2, no max pass) with a ``lax.cond`` fallback for far columns was tried: on a quiet
@@ -188,7 +188,9 @@ def _block_stats(A, logc, Xb, Xwb, xb_w, exp=None):
     """
     B, d = Xwb.shape
     if exp is None:
-        exp = poly_exp if Xwb.dtype == jnp.float64 else jnp.exp
+        # measured only on CPU (where XLA's float64 exp divides); other backends keep jnp.exp
+        cpu = jax.default_backend() == "cpu"
+        exp = poly_exp if (Xwb.dtype == jnp.float64 and cpu) else jnp.exp
     half_x2 = 0.5 * jnp.sum(Xwb * Xwb, axis=1)
     Xa = jnp.concatenate([Xwb, jnp.ones_like(Xwb[:, :1])], axis=1)  # (B, d+1)
     g = A @ Xa.T  # (M, B)

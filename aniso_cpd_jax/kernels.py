@@ -112,14 +112,14 @@ def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float
     reverse mode).  Differentiable in A, B, beta and V.  Padding rows of B carry V = 0 and so
     contribute nothing.
 
-    Each tile's exponent is one GEMM, as in the E-step: with both sets centred on B's mean,
+    In float64 each tile's exponent is one GEMM, as in the E-step: with both sets centred on B's mean,
     -|a - b|^2 / (2 beta^2) = [a, 1] . [b, -|b|^2 / 2] / beta^2 - |a|^2 / (2 beta^2), clamped
     at 0 (its exact maximum; rounding can push it above).  The error in the exponent is about
     eps |a|^2 / beta^2, relative error ~1e-15 of the product in float64 (measured).  Measured
     at |A| = 100 000, |B| = 5000, d = 3, float64 on 2 cores: 5-8x faster than the explicit
     differences of :func:`sqdist` it replaced (a (block, block_b, d) tensor per tile); the tile
     size (512 x 1024, about 4 MiB) was the fastest of 256 x 2048, 128 x 5000, 512 x 1024 and
-    1024 x 512.
+    1024 x 512.  float32 keeps the explicit differences (see ``gemm_form`` below).
     """
     K, d = A.shape
     L, p = V.shape
@@ -135,15 +135,25 @@ def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float
     Ap = jnp.concatenate([A, jnp.broadcast_to(A[:1], (pad_a, d))], axis=0) if pad_a else A
     Bp = jnp.concatenate([B, jnp.broadcast_to(B[:1], (pad_b, d))], axis=0) if pad_b else B
     Vp = jnp.concatenate([V, jnp.zeros((pad_b, p), V.dtype)], axis=0) if pad_b else V
-    Ba = jnp.concatenate([Bp * ib, -0.5 * ib * jnp.sum(Bp * Bp, axis=1, keepdims=True)], axis=1)
-    Bs = Ba.reshape(nb, block_b, d + 1)
+    # the GEMM form in float64 only: its exponent error eps |a|^2 / beta^2 is 1e-5-1e-4 relative
+    # in float32 at beta = 0.05-0.2 (measured; the differences keep ~eps)
+    gemm_form = dtype == jnp.float64
+    if gemm_form:
+        Ba = jnp.concatenate([Bp * ib, -0.5 * ib * jnp.sum(Bp * Bp, axis=1, keepdims=True)],
+                             axis=1)
+    else:
+        Ba = Bp
+    Bs = Ba.reshape(nb, Ba.shape[0] // nb, Ba.shape[1])
     Vs = Vp.reshape(nb, block_b, p)
 
     def tile(acc, bv):
         Ab, Bb, Vb = bv
-        half_a2 = 0.5 * ib * jnp.sum(Ab * Ab, axis=1)
-        Aa = jnp.concatenate([Ab, jnp.ones_like(Ab[:, :1])], axis=1)
-        g = jnp.minimum(Aa @ Bb.T - half_a2[:, None], 0.0)
+        if gemm_form:
+            half_a2 = 0.5 * ib * jnp.sum(Ab * Ab, axis=1)
+            Aa = jnp.concatenate([Ab, jnp.ones_like(Ab[:, :1])], axis=1)
+            g = jnp.minimum(Aa @ Bb.T - half_a2[:, None], 0.0)
+        else:  # float32: explicit differences (Bb holds the raw points then)
+            g = -0.5 * ib * sqdist(Ab, Bb)
         return acc + jnp.exp(g) @ Vb
 
     tile = jax.checkpoint(tile)

@@ -249,7 +249,7 @@ def main():
     ap.add_argument("--refine-max", type=int, default=100000,
                     help="largest M = N for the 'downsample + refine' rows")
     ap.add_argument("--bcpd-full-max", type=int, default=100000,
-                    help="largest M = N for BCPD -A (full resolution; 171 s at 100 000)")
+                    help="largest M = N for BCPD -A (full resolution; 148-171 s at 100 000)")
     a = ap.parse_args()
 
     if a.worker:

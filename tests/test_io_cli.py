@@ -200,3 +200,24 @@ def test_cli_surface_cov(tmp_path, monkeypatch):
     C = acpd.surface_covariances(c.X, tangent_scale=0.5)
     ref = acpd.register(c.X, c.Y, x_cov=C, max_iter=15)
     np.testing.assert_allclose(load_points(out), np.asarray(ref.moved), atol=1e-8)
+
+
+def test_cli_refine_and_estep(tmp_path, capsys, monkeypatch):
+    """--downsample K --refine N --estep E run register(downsample=K, refine=N, estep=E); with
+    nothing downsampled --refine only prints a note."""
+    monkeypatch.setenv("ACPD_CACHE_DIR", "off")
+    c = datasets.synthetic_case(120, seed=4)
+    X, Y, out = tmp_path / "X.txt", tmp_path / "Y.txt", tmp_path / "m.txt"
+    save_points(X, c.X)
+    save_points(Y, c.Y)
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--downsample", "90",
+                     "--refine", "6", "--estep", "dense", "--max-iter", "10"]) == 0
+    err = capsys.readouterr().err
+    assert "iterations on 90 points, then" in err
+    ref = acpd.register(c.X, c.Y, downsample=90, refine=6, estep="dense", max_iter=10)
+    np.testing.assert_allclose(load_points(out), np.asarray(ref.moved), atol=1e-8)
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--refine", "6",
+                     "--max-iter", "5"]) == 0
+    assert "--refine applies after a downsampled fit" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["register", str(X), str(Y), "-o", str(out), "--refine", "-1"])

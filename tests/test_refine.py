@@ -118,24 +118,57 @@ def test_refine_options(case):
     np.testing.assert_array_equal(np.asarray(a.moved), np.asarray(b.moved))
 
 
+def test_refine_rigid_nonrigid_and_landmarks(case):
+    """The joint model refines monotonically (its scale is the all-point RMS ratio in both
+    stages); landmarks keep their full-resolution indices in the second stage."""
+    r = acpd.register(case.X, case.Y, transform="rigid+nonrigid", starts=("cold",),
+                      downsample=300, max_iter=20, refine=15, tol=0.0)
+    h = np.asarray(r.history)[:15]
+    assert np.all(np.isfinite(h)) and np.all(np.diff(h) <= 1e-9 * np.abs(h[1:]))
+    assert r.params.W.shape == case.Y.shape
+    # a landmark pair on model points the subsample may drop: y 7 -> its true partner x
+    X = np.asarray(case.X)
+    j = int(np.argmin(np.sum((X - case.X_clean[7]) ** 2, 1)))
+    lm = (np.array([7]), np.array([j]))
+    a = acpd.register(case.X, case.Y, downsample=300, refine=10, max_iter=20, landmarks=lm,
+                      landmark_alpha=1e-6)
+    assert np.linalg.norm(np.asarray(a.moved)[7] - X[j]) < 1e-2
+
+
 @pytest.mark.slow
 def test_refine_local_estep_equals_dense_and_grad(case):
+    from aniso_cpd_jax import estep_local
+
     kw = dict(downsample=150, refine=20, max_iter=30, low_rank=30)
     d = acpd.register(case.X, case.Y, estep="dense", **kw)
-    lo = acpd.register(case.X, case.Y, estep="local", **kw)
+    seen = []
+    estep_local.PROBE = lambda info: seen.append(bool(info.local))
+    try:
+        lo = acpd.register(case.X, case.Y, estep="local", **kw)
+        jax.block_until_ready(lo.moved)
+    finally:
+        estep_local.PROBE = None
+    assert any(seen), "the local E-step never ran locally: the comparison would prove nothing"
     np.testing.assert_allclose(np.asarray(lo.moved), np.asarray(d.moved), atol=1e-6)
     np.testing.assert_allclose(float(lo.objective), float(d.objective), rtol=1e-8)
-    # the implicit gradient is the full problem's (a fixed point of all-point EM): against
-    # central differences along one direction of X
+    # the implicit gradient is the full problem's (a fixed point of all-point EM): where the
+    # refined fit lands on the plain full-resolution optimum (300 of 400 points kept), its
+    # gradient is that optimum's, and both match central differences along one direction of X
     X = jnp.asarray(case.X)
     V = jnp.asarray(np.random.default_rng(1).normal(size=X.shape))
     wts = jnp.asarray(np.random.default_rng(2).normal(size=case.Y.shape))
-    kw.update(tol=1e-12, refine=400)
+    base = dict(low_rank=30, tol=1e-12)
+    ref = dict(base, downsample=300, max_iter=30, refine=600)
+    plain = dict(base, max_iter=2000, starts=("cold",))
+    np.testing.assert_allclose(np.asarray(acpd.register(X, case.Y, **ref).moved),
+                               np.asarray(acpd.register(X, case.Y, **plain).moved), atol=1e-5)
 
-    def f(X):
+    def f(X, kw):
         return jnp.sum(wts * acpd.register(X, case.Y, **kw).moved)
 
-    g = jax.grad(f)(X)
+    g_ref = float(jnp.sum(jax.grad(f)(X, ref) * V))
+    g_plain = float(jnp.sum(jax.grad(f)(X, plain) * V))
     eps = 1e-5
-    fd = (f(X + eps * V) - f(X - eps * V)) / (2 * eps)
-    np.testing.assert_allclose(float(jnp.sum(g * V)), float(fd), rtol=2e-3)
+    fd = float((f(X + eps * V, ref) - f(X - eps * V, ref)) / (2 * eps))
+    np.testing.assert_allclose(g_ref, g_plain, rtol=1e-5)
+    np.testing.assert_allclose(g_ref, fd, rtol=1e-4)

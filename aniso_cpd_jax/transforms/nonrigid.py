@@ -230,7 +230,7 @@ class Nonrigid(TransformModel):
         coefficients V (= W, or Q Q^T W for a rank-K kernel, as ``apply_new`` uses) at their
         rows, 0 elsewhere, so sum_m G(y, y_m) W_m is the fitted field v(y) at every y (and the
         penalty W^T G W is the fitted one, for the exact kernel)."""
-        V = params.W if "Q" not in aux else aux["Q"] @ (aux["Q"].T @ params.W)
+        V = _coeffs(params.W, aux.get("Q"))
         return NonrigidParams(W=jnp.zeros((M, V.shape[1]), V.dtype).at[index].set(V))
 
     def export(self, params, aux, Y, hyper):
@@ -245,7 +245,7 @@ class Nonrigid(TransformModel):
         system per point.  A point whose full step would not lower its residual takes half the
         step.  Stops after ``iters`` steps or once every residual is at rounding level.
         Returns (Y, residual |T(Y) - Z|)."""
-        V = fitted.W if fitted.Q is None else fitted.Q @ (fitted.Q.T @ fitted.W)
+        V = _coeffs(fitted.W, fitted.Q)
         Yc = fitted.Y
         d = Z.shape[1]
         rhs = jnp.concatenate([V, (V[:, :, None] * Yc[:, None, :]).reshape(V.shape[0], d * d)],
@@ -296,7 +296,7 @@ class Nonrigid(TransformModel):
         """V, the displacement's kernel coefficients in Y's units: moved = y + v(y) (Y's frame
         before the normalisation's change of frame) with v(y) = sum_m exp(-|y - y_m|^2 / (2 b^2))
         V_m, b = beta * y_scale.  (V = W for the exact kernel, Q Q^T W for a rank-K one.)"""
-        V = fitted.W if fitted.Q is None else fitted.Q @ (fitted.Q.T @ fitted.W)
+        V = _coeffs(fitted.W, fitted.Q)
         return {"V": V * frame.y_scale[..., None, None]}
 
     def apply_new(self, fitted, Z):
@@ -304,8 +304,14 @@ class Nonrigid(TransformModel):
 
         V = W for the exact kernel; with a rank-K kernel V = Q (Q^T W) (M x d, formed once), so
         the product costs |Z| M d, not |Z| M K."""
-        V = fitted.W if fitted.Q is None else fitted.Q @ (fitted.Q.T @ fitted.W)
+        V = _coeffs(fitted.W, fitted.Q)
         return Z + kernel_matmul(Z, fitted.Y, fitted.beta, V)
+
+
+def _coeffs(W, Q):
+    """The kernel coefficients V of the fitted field v(z) = G(z, Y) V: W for the exact kernel,
+    Q (Q^T W) for a rank-K one (on the model points G Q Q^T W = Q L Q^T W, the fitted field)."""
+    return W if Q is None else Q @ (Q.T @ W)
 
 
 class _Diag(NamedTuple):
