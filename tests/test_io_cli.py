@@ -202,6 +202,7 @@ def test_cli_surface_cov(tmp_path, monkeypatch):
     np.testing.assert_allclose(load_points(out), np.asarray(ref.moved), atol=1e-8)
 
 
+@pytest.mark.slow
 def test_cli_refine_and_estep(tmp_path, capsys, monkeypatch):
     """--downsample K --refine N --estep E run register(downsample=K, refine=N, estep=E); with
     nothing downsampled --refine only prints a note."""

@@ -65,6 +65,7 @@ def _objective_np(X, T, Sigma, W, G, lam):
     return -np.sum(lse + logn) + 0.5 * lam * np.sum(W * (G @ W))
 
 
+@pytest.mark.slow
 def test_refine_starts_at_the_kept_points_fit_and_descends(case):
     """The first full-resolution objective is E(all points) at the coarse fit (field and Sigma
     carried over, checked against a dense NumPy objective); the stage is monotone EM on all
@@ -96,6 +97,7 @@ def test_refine_starts_at_the_kept_points_fit_and_descends(case):
     assert e_r < 0.5 * e_c and e_r < 1.3 * e_f, (e_c, e_r, e_f)
 
 
+@pytest.mark.slow
 def test_refine_rigid_lands_on_the_full_resolution_fit(case):
     full = acpd.register(case.X, case.Y, transform="rigid", tol=1e-10, max_iter=300)
     r = acpd.register(case.X, case.Y, transform="rigid", downsample=100, refine=300, tol=1e-10)
@@ -118,6 +120,7 @@ def test_refine_options(case):
     np.testing.assert_array_equal(np.asarray(a.moved), np.asarray(b.moved))
 
 
+@pytest.mark.slow
 def test_refine_rigid_nonrigid_and_landmarks(case):
     """The joint model refines monotonically (its scale is the all-point RMS ratio in both
     stages); landmarks keep their full-resolution indices in the second stage."""
