@@ -311,7 +311,11 @@ def test_jit_vmap_batch_and_grad():
         one = acpd.register(Xb, Yb, landmarks=l, landmark_alpha=1e-3, **kw)
         np.testing.assert_allclose(np.asarray(res[b].moved), np.asarray(one.moved), atol=1e-9)
     # gradient with respect to the data and to alpha (implicit), against finite differences
-    kwc = dict(kw, tol=1e-12, max_iter=400)
+    # a fixed 300 iterations (far past convergence, which takes ~70) and one start: with a
+    # stopping test, rounding moved one finite-difference evaluation across it (69 against 70
+    # iterations, measured), a jump the differences divide by 2h; a single start keeps the
+    # choice between two starts at the same optimum out of it too
+    kwc = dict(kw, tol=0.0, max_iter=300, starts=("cold",))
     loss = lambda X, la: jnp.sum(acpd.register(X, Y, landmarks=(yi, yi),  # noqa: E731
                                                landmark_alpha=jnp.exp(la), **kwc).moved[:5] ** 2)
     la = float(np.log(1e-2))
