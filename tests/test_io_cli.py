@@ -188,13 +188,19 @@ def test_cli_x_cov_file(tmp_path, capsys, monkeypatch):
     assert err.startswith("aniso-cpd: error:") and "50 rows" in err
 
 
+def _case_files(tmp_path, c):
+    """FIXED and MOVING text files of a generated case, and an output path."""
+    X, Y, out = tmp_path / "X.txt", tmp_path / "Y.txt", tmp_path / "m.txt"
+    save_points(X, c.X)
+    save_points(Y, c.Y)
+    return X, Y, out
+
+
 def test_cli_surface_cov(tmp_path, monkeypatch):
     """--surface-cov TS registers with x_cov = surface_covariances(FIXED, tangent_scale=TS)."""
     monkeypatch.setenv("ACPD_CACHE_DIR", "off")
     c = datasets.synthetic_case(60, seed=3)
-    X, Y, out = tmp_path / "X.txt", tmp_path / "Y.txt", tmp_path / "m.txt"
-    save_points(X, c.X)
-    save_points(Y, c.Y)
+    X, Y, out = _case_files(tmp_path, c)
     assert cli.main(["register", str(X), str(Y), "-o", str(out), "--surface-cov", "0.5",
                      "--max-iter", "15", "-q"]) == 0
     C = acpd.surface_covariances(c.X, tangent_scale=0.5)
@@ -208,9 +214,7 @@ def test_cli_refine_and_estep(tmp_path, capsys, monkeypatch):
     nothing downsampled --refine only prints a note."""
     monkeypatch.setenv("ACPD_CACHE_DIR", "off")
     c = datasets.synthetic_case(120, seed=4)
-    X, Y, out = tmp_path / "X.txt", tmp_path / "Y.txt", tmp_path / "m.txt"
-    save_points(X, c.X)
-    save_points(Y, c.Y)
+    X, Y, out = _case_files(tmp_path, c)
     assert cli.main(["register", str(X), str(Y), "-o", str(out), "--downsample", "90",
                      "--refine", "6", "--estep", "dense", "--max-iter", "10"]) == 0
     err = capsys.readouterr().err
