@@ -201,6 +201,7 @@ DEADLOCK_SCRIPT = textwrap.dedent(r"""
 """)
 
 
+@pytest.mark.slow
 def test_vmapped_3d_batch_does_not_deadlock():
     """Regression: a vmapped batch of 4 anisotropic 3-D registrations at M = N = 131 (d = 3
     concurrent 131 x 131 factorisations per EM step) hung forever in jaxlib's batched LAPACK before

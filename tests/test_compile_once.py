@@ -38,7 +38,9 @@ def _case(n, seed):
 
 # n = 600 also exercises the factored exact M-W solve (M >= 512) and its Cholesky fallback branch
 @pytest.mark.parametrize("noise,low_rank,n", [("isotropic", None, 40), ("anisotropic", None, 40),
-                                              ("anisotropic", 6, 40), ("anisotropic", None, 600)])
+                                              ("anisotropic", 6, 40),
+                                              pytest.param("anisotropic", None, 600,
+                                                           marks=pytest.mark.slow)])
 def test_register_does_not_recompile(noise, low_rank, n):
     X0, Y0 = _case(n, 0)
     values = [dict(beta=2.0, lam=2.0, w=0.0, tol=1e-5),

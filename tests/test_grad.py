@@ -146,6 +146,7 @@ def test_bad_grad_mode():
                       grad_mode="adjoint")
 
 
+@pytest.mark.slow
 def test_second_order_raises_clearly(problem):
     """Second-order derivatives are not supported: a clear error, not a NaN or a wrong number
     (both of which jax.hessian returned before, through custom_root / the unrolled scan)."""

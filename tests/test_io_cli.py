@@ -71,8 +71,9 @@ def test_point_file_errors_name_the_file(tmp_path):
         save_points(tmp_path / "x.stl", np.zeros((4, 3)))
 
 
-@pytest.mark.parametrize("opts", [dict(), dict(low_rank=15), dict(transform="rigid"),
-                                  dict(transform="affine"),
+@pytest.mark.parametrize("opts", [dict(), pytest.param(dict(low_rank=15), marks=pytest.mark.slow),
+                                  dict(transform="rigid"),
+                                  pytest.param(dict(transform="affine"), marks=pytest.mark.slow),
                                   dict(transform="rigid+nonrigid", starts=("cold",)),
                                   dict(downsample=80, refine=5)])
 def test_saved_result_transforms_like_the_original(tmp_path, case, opts):

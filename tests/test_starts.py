@@ -146,7 +146,8 @@ def test_compiles_once_for_both_starts(small):
     assert f._cache_size() == 1
 
 
-@pytest.mark.parametrize("grad_mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("grad_mode", ["implicit", "unrolled"])
 def test_gradient_through_the_chosen_start_matches_fd(trap, grad_mode):
     """The gradient is the chosen start's (the selection is piecewise constant): central finite
     differences of the default two-start registration along a random direction.  tol = 0: the

@@ -66,8 +66,9 @@ def test_transform_memory_does_not_grow_with_Z_times_M():
     assert stats.temp_size_in_bytes < 64 * 2**20, stats
 
 
-@pytest.mark.parametrize("opts", [dict(), dict(low_rank=30), dict(transform="rigid"),
-                                  dict(transform="affine")])
+@pytest.mark.parametrize("opts", [dict(), pytest.param(dict(low_rank=30), marks=pytest.mark.slow),
+                                  dict(transform="rigid"),
+                                  pytest.param(dict(transform="affine"), marks=pytest.mark.slow)])
 def test_inverse_transform_round_trip(opts):
     case = datasets.synthetic_case(150, seed=1, amplitude=0.15)
     res = acpd.register(case.X, case.Y, max_iter=60, **opts)
