@@ -89,7 +89,10 @@ class RegistrationResult(eqx.Module):
         points (``Y[res.y_index]`` with ``downsample``, so V then has K rows; all M with
         ``refine`` > 0).  rigid+nonrigid:
         ``moved = s * (Y + v(Y)) @ R.T + t``; nonrigid: ``moved = x_mean + (x_scale / y_scale)
-        * (Y - y_mean + v(Y))`` with ``res.frame`` (the same when ``normalize=False``).
+        * (Y - y_mean + v(Y))`` with ``res.frame`` (the same when ``normalize=False``).  With a
+        rank-K kernel on more than 512 model points, ``transform`` evaluates the factor's own
+        (Nystrom) extension on its pivot points, the fitted field at every model point; this
+        sum over all model points agrees with it to the factor's truncation.
     """
 
     moved: Float[Array, "M d"]

@@ -24,12 +24,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.scipy.linalg import solve_triangular
 from jaxtyping import Array, Float
 
 from .linalg import sym_eigh
 
 __all__ = ["gaussian_kernel", "sqdist", "low_rank_eig", "kernel_matmul", "pivoted_cholesky",
-           "factor_eig", "limit_lapack_threads", "rounding_floor"]
+           "factor_eig", "limit_lapack_threads", "rounding_floor", "nystrom_factor",
+           "nystrom_coefficients"]
 
 _LAPACK_LIMITED = False
 
@@ -169,7 +171,8 @@ def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float
     return out.reshape(nblk * block, p)[:K]
 
 
-def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
+def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None,
+                     pivots: bool = False):
     """Greedy pivoted partial Cholesky G ~= F F^T of the Gaussian kernel of Y, matrix-free.
 
     Args:
@@ -180,7 +183,10 @@ def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
     Returns:
       (F, err): F (M, rank) with trailing zero columns when it stopped early, and
       err = max(max_i (G - F F^T)_ii, ``rounding_floor(dtype)``) >= 0 (an upper bound on
-      ||G - F F^T||_2 / M down to the rounding level).
+      ||G - F F^T||_2 / M down to the rounding level).  With ``pivots=True``:
+      (F, err, piv, n): also the (rank,) int32 pivot rows in the order chosen (0 past n) and
+      the number n of columns computed.  F[piv[:n], :n] is then lower triangular up to
+      rounding: the Cholesky factor of G[piv, piv] (see :func:`nystrom_factor`).
 
     Rounding: each new column is (G_:p - F F_p^T) / sqrt(d_p) and the residual diagonal is kept by
     updates d_i -= F_ip^2, so both carry an absolute error of ~eps (|F_i| <= 1).  Once d_p nears
@@ -203,11 +209,11 @@ def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
     stop = jnp.maximum(jnp.asarray(tol, dtype), floor)
 
     def cond(c):
-        j, F, dg = c
+        j, F, dg, _ = c
         return (j < rank) & (jnp.max(dg) > stop)
 
     def body(c):
-        j, F, dg = c
+        j, F, dg, piv = c
         p = jnp.argmax(dg)
         dp = dg[p]
         yp = Y[p]
@@ -217,10 +223,37 @@ def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None):
         col = col.at[p].set(jnp.sqrt(dp))
         F = lax.dynamic_update_slice_in_dim(F, col[:, None], j, axis=1)
         dg = jnp.maximum(dg - col * col, 0.0).at[p].set(0.0)
-        return j + 1, F, dg
+        return j + 1, F, dg, piv.at[j].set(p.astype(jnp.int32))
 
-    _, F, dg = lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), F0, diag0))
-    return F, jnp.maximum(jnp.max(dg), floor)
+    n, F, dg, piv = lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), F0, diag0,
+                                                jnp.zeros((rank,), jnp.int32)))
+    err = jnp.maximum(jnp.max(dg), floor)
+    return (F, err, piv, n) if pivots else (F, err)
+
+
+def nystrom_factor(F: Float[Array, "M r"], piv, n, Q: Float[Array, "M K"]):
+    """The small pieces of the Nystrom extension of a rank-K field Q Q^T W built on a pivoted
+    Cholesky factor F (see :func:`nystrom_coefficients`): (L, FQ), L (r, r) the Cholesky factor
+    of G[piv, piv] in pivot order (F[piv], lower triangular up to rounding) and FQ = F^T Q
+    (r, K).  Columns past ``n`` (the factor stopped early) are neutral: L = I, FQ = 0 there."""
+    r = F.shape[1]
+    used = jnp.arange(r) < n
+    L = jnp.where(used[:, None] & used[None, :], jnp.tril(F[piv]), jnp.eye(r, dtype=F.dtype))
+    return L, jnp.where(used[:, None], F.T @ Q, 0.0)
+
+
+def nystrom_coefficients(L: Float[Array, "r r"], FQ: Float[Array, "r K"],
+                         QtW: Float[Array, "K p"]) -> Float[Array, "r p"]:
+    """Coefficients A on the pivot points y_piv of the field F F^T V, V = Q Q^T W (Q the top-K
+    eigenvectors of F F^T): v(z) = sum_j G(z, y_piv_j) A_j for any point z.
+
+    The pivoted Cholesky row of a new point is f(z) = L^-1 G(piv, z), so
+    f(z) . (F^T V) = G(z, piv) L^-T F^T V: the factor's own extension.  At every model point it
+    is F F^T V = Q Lambda Q^T W, the fitted field, up to rounding (the exact-kernel sum
+    G(z, Y) V differs from it by the factor's truncation, (G - F F^T) V), and it costs |Z| r
+    kernel evaluations instead of |Z| M.  Rounding: the triangular solve amplifies by up to
+    1 / L_min, L_min^2 being the last pivot's residual (>= the factor's tolerance)."""
+    return solve_triangular(L, FQ @ QtW, lower=True, trans="T")
 
 
 def rounding_floor(dtype) -> float:

@@ -98,3 +98,52 @@ def test_inverse_transform_gradient_and_validation():
         res.inverse_transform(Z, iters=0)
     with pytest.raises(ValueError, match="Z"):
         res.inverse_transform(Z[:, :2])
+
+
+def test_nystrom_extension_is_the_factor_s_own_field():
+    """A matrix-free rank-K kernel (M > 512) maps new points through its pivoted Cholesky
+    factor's pivots: v(z) = G(z, Yp) A equals the Nystrom formula G(z, P) G(P, P)^-1 G(P, Y) V
+    (dense NumPy), reproduces the fitted field at every model point, agrees with the exact
+    kernel sum G(z, Y) V to the factor's truncation, and the inverse maps back."""
+    case = datasets.synthetic_case(700, seed=4)
+    res = acpd.register(case.X, case.Y, low_rank=15, max_iter=25, starts=("cold",))
+    fit = res.fitted
+    assert fit.A is not None and fit.Yp.shape == (64 + 15, 3)
+    f = res.frame
+    Yn = (np.asarray(case.Y) - np.asarray(f.y_mean)) / float(f.y_scale)
+    Z = Yn[:200] + 0.05 * np.random.default_rng(3).standard_normal((200, 3))
+    P = np.asarray(fit.Yp)
+    gk = lambda a, b: np.asarray(gaussian_kernel(jnp.asarray(a), jnp.asarray(b), 2.0))  # noqa: E731
+    Q, W = np.asarray(fit.Q), np.asarray(fit.W)
+    V = Q @ (Q.T @ W)
+    # dense Nystrom formula on the pivots (the solve in long double would not change it: the
+    # pivots' kernel is well conditioned at this rank, cond < 1e9)
+    ref = Z + gk(Z, P) @ np.linalg.solve(gk(P, P), gk(P, Yn) @ V)
+    got = np.asarray(res.tmodel.apply_new(fit, jnp.asarray(Z)))
+    np.testing.assert_allclose(got, ref, atol=1e-7)
+    # at the model points it is the fitted field Q Lambda Q^T W (res.moved), to rounding
+    np.testing.assert_allclose(np.asarray(res.transform(case.Y)), np.asarray(res.moved),
+                               atol=1e-10)
+    # the exact kernel sum differs from it only by the factor's truncation
+    assert np.abs(got - (Z + gk(Z, Yn) @ V)).max() < 1e-5
+    back, r = res.tmodel.inverse_new(fit, jnp.asarray(got))
+    np.testing.assert_allclose(np.asarray(back), Z, atol=1e-9)
+    assert float(jnp.max(r)) < 1e-10
+
+
+def test_nystrom_factor_that_stopped_early_is_neutral_past_its_rank():
+    """A wide kernel is resolved by few pivots: the factor stops before its width r, and the
+    unused columns get coefficient 0 (their pivot index, 0, would otherwise count twice)."""
+    from aniso_cpd_jax.kernels import nystrom_coefficients, nystrom_factor, pivoted_cholesky
+
+    rng = np.random.default_rng(0)
+    Y = jnp.asarray(rng.uniform(-0.5, 0.5, (600, 3)))
+    F, err, piv, n = pivoted_cholesky(Y, 4.0, 80, 1e-13, pivots=True)
+    assert int(n) < 80 and float(err) <= 1e-13
+    Q = jnp.linalg.qr(F[:, : int(n)])[0][:, :5]
+    L, FQ = nystrom_factor(F, piv, n, Q)
+    A = nystrom_coefficients(L, FQ, jnp.ones((5, 3)))
+    assert np.all(np.asarray(A)[int(n):] == 0.0) and np.all(np.isfinite(np.asarray(A)))
+    # on the model points the expansion is F F^T Q 1 (the low-rank field)
+    got = np.asarray(kernel_matmul(Y, Y[piv], 4.0, A))
+    np.testing.assert_allclose(got, np.asarray(F @ (F.T @ (Q @ jnp.ones((5, 3))))), atol=1e-8)

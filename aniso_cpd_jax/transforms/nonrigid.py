@@ -51,6 +51,8 @@ from ..kernels import (
     kernel_matmul,
     limit_lapack_threads,
     low_rank_eig,
+    nystrom_coefficients,
+    nystrom_factor,
     pivoted_cholesky,
 )
 from ..landmarks import fold_landmarks, landmark_stats
@@ -84,6 +86,10 @@ class NonrigidFitted(NamedTuple):
     W: jax.Array  # (M, d)
     beta: jax.Array
     Q: jax.Array | None  # (M, K) kernel eigenvectors (low rank) or None
+    # the matrix-free rank-K kernel's own extension to new points (``kernels.nystrom_coefficients``):
+    # v(z) = G(z, Yp) A on the factor's r pivot points (None: v(z) = G(z, Y) V)
+    Yp: jax.Array | None = None  # (r, d) pivot points
+    A: jax.Array | None = None  # (r, d) their coefficients
 
 
 @dataclass(frozen=True)
@@ -101,10 +107,12 @@ class Nonrigid(TransformModel):
             # matrix-free: never forms the M x M kernel.  Pivoted Cholesky to rank 2K (or until
             # the residual is at rounding level), then the exact top-K eigenpairs of F F^T.
             r = int(min(M, max(2 * self.low_rank, self.low_rank + 64)))
-            F, _ = pivoted_cholesky(jax.lax.stop_gradient(Y), jax.lax.stop_gradient(beta), r,
-                                    EXACT_TOL, valid=valid_b)
+            F, _, piv, n = pivoted_cholesky(jax.lax.stop_gradient(Y), jax.lax.stop_gradient(beta),
+                                            r, EXACT_TOL, valid=valid_b, pivots=True)
             Q, lam = factor_eig(F, self.low_rank)
-            return {"Q": Q, "lam": lam}
+            # for new points, the factor's own (Nystrom) extension through its r pivots
+            Lp, FQ = nystrom_factor(F, piv, n, Q)
+            return {"Q": Q, "lam": lam, "piv": piv, "Lp": Lp, "FQ": FQ}
         G = gaussian_kernel(Y, Y, beta)
         # padded (weight-0) model points must not couple to the real ones
         valid = valid_b.astype(G.dtype)
@@ -234,6 +242,10 @@ class Nonrigid(TransformModel):
         return NonrigidParams(W=jnp.zeros((M, V.shape[1]), V.dtype).at[index].set(V))
 
     def export(self, params, aux, Y, hyper):
+        if "Lp" in aux:  # matrix-free rank K: new points through the factor's pivots
+            A = nystrom_coefficients(aux["Lp"], aux["FQ"], aux["Q"].T @ params.W)
+            return NonrigidFitted(Y=Y, W=params.W, beta=hyper["beta"], Q=aux["Q"],
+                                  Yp=Y[aux["piv"]], A=A)
         return NonrigidFitted(Y=Y, W=params.W, beta=hyper["beta"], Q=aux.get("Q"))
 
     def inverse_new(self, fitted, Z, iters: int = 20):
@@ -245,8 +257,7 @@ class Nonrigid(TransformModel):
         system per point.  A point whose full step would not lower its residual takes half the
         step.  Stops after ``iters`` steps or once every residual is at rounding level.
         Returns (Y, residual |T(Y) - Z|)."""
-        V = _coeffs(fitted.W, fitted.Q)
-        Yc = fitted.Y
+        Yc, V = _centres(fitted)
         d = Z.shape[1]
         rhs = jnp.concatenate([V, (V[:, :, None] * Yc[:, None, :]).reshape(V.shape[0], d * d)],
                               axis=1)
@@ -295,7 +306,9 @@ class Nonrigid(TransformModel):
     def parameters(self, fitted, frame):
         """V, the displacement's kernel coefficients in Y's units: moved = y + v(y) (Y's frame
         before the normalisation's change of frame) with v(y) = sum_m exp(-|y - y_m|^2 / (2 b^2))
-        V_m, b = beta * y_scale.  (V = W for the exact kernel, Q Q^T W for a rank-K one.)"""
+        V_m, b = beta * y_scale.  (V = W for the exact kernel, Q Q^T W for a rank-K one; a
+        matrix-free rank-K fit's ``apply_new`` uses its pivots' expansion instead, which
+        agrees with this sum to the factor's truncation.)"""
         V = _coeffs(fitted.W, fitted.Q)
         return {"V": V * frame.y_scale[..., None, None]}
 
@@ -303,9 +316,20 @@ class Nonrigid(TransformModel):
         """T(Z) = Z + G(Z, Y) V, streamed (``kernels.kernel_matmul``: never the |Z| x M kernel).
 
         V = W for the exact kernel; with a rank-K kernel V = Q (Q^T W) (M x d, formed once), so
-        the product costs |Z| M d, not |Z| M K."""
-        V = _coeffs(fitted.W, fitted.Q)
-        return Z + kernel_matmul(Z, fitted.Y, fitted.beta, V)
+        the product costs |Z| M d, not |Z| M K.  A matrix-free rank-K kernel (M above
+        ``DENSE_EIG_MAX_M``) uses its factor's own extension instead, T(Z) = Z + G(Z, Yp) A on
+        the factor's r pivot points (``kernels.nystrom_coefficients``): the fitted field at
+        every model point, at |Z| r d (r = 2K or fewer)."""
+        Yc, V = _centres(fitted)
+        return Z + kernel_matmul(Z, Yc, fitted.beta, V)
+
+
+def _centres(fitted):
+    """(centres, coefficients) of the fitted field v(z) = G(z, centres) coefficients: the
+    factor's pivots and A for a matrix-free rank-K kernel, else the model points and V."""
+    if fitted.A is not None:
+        return fitted.Yp, fitted.A
+    return fitted.Y, _coeffs(fitted.W, fitted.Q)
 
 
 def _coeffs(W, Q):
