@@ -100,7 +100,7 @@ def test_inverse_transform_gradient_and_validation():
         res.inverse_transform(Z[:, :2])
 
 
-def test_nystrom_extension_is_the_factor_s_own_field():
+def test_nystrom_extension_is_the_factor_s_own_field(tmp_path):
     """A matrix-free rank-K kernel (M > 512) maps new points through its pivoted Cholesky
     factor's pivots: v(z) = G(z, Yp) A equals the Nystrom formula G(z, P) G(P, P)^-1 G(P, Y) V
     (dense NumPy), reproduces the fitted field at every model point, agrees with the exact
@@ -129,6 +129,12 @@ def test_nystrom_extension_is_the_factor_s_own_field():
     back, r = res.tmodel.inverse_new(fit, jnp.asarray(got))
     np.testing.assert_allclose(np.asarray(back), Z, atol=1e-9)
     assert float(jnp.max(r)) < 1e-10
+    # a saved fit keeps its pivots and maps new points the same way
+    res.save(tmp_path / "fit.npz")
+    again = acpd.load_result(tmp_path / "fit.npz")
+    assert again.fitted.A is not None
+    Zy = np.asarray(case.Y)[:50] + 0.01
+    np.testing.assert_array_equal(np.asarray(again.transform(Zy)), np.asarray(res.transform(Zy)))
 
 
 def test_nystrom_factor_that_stopped_early_is_neutral_past_its_rank():
