@@ -3,7 +3,11 @@
 import os
 from pathlib import Path
 
-import jax
+# pytest-xdist runs one worker process per core (pyproject's addopts): on a GPU each JAX process
+# would otherwise reserve 75 % of the device's memory at start-up, and the second would fail
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
 import numpy as np
 import pytest
 
@@ -11,9 +15,10 @@ jax.config.update("jax_enable_x64", True)
 # XLA's compilation is about 75 % of the quick suite's time (measured with jax.monitoring's
 # compile-duration events: 174 of 231 s in five test files), and most of it is spent optimising
 # programs that then run for milliseconds: the tests compile with XLA's optimisations mostly off
-# (the same operations in the same order, only less fused and vectorised; the whole quick suite
-# took 6.3 instead of 12.8 minutes, both with pytest-xdist's two workers).  ACPD_TEST_XLA_OPT=1 compiles
-# as a user's program does; .ci/run runs the slow tests that way.
+# (the same operations in the same order, only less fused and vectorised; three test files took
+# 89 s against 118 s at full optimisation, both in pytest-xdist's two workers, and 145 s in one
+# process).  ACPD_TEST_XLA_OPT=1 compiles as a user's program does; .ci/run runs the slow tests
+# that way.
 if os.environ.get("ACPD_TEST_XLA_OPT", "0").strip() in ("", "0"):
     jax.config.update("jax_disable_most_optimizations", True)
 
