@@ -234,10 +234,14 @@ class Nonrigid(TransformModel):
 
     # --- new points --------------------------------------------------------------------------
     def embed(self, params, aux, index, M: int):
-        """W on all M model points that gives the kept points' field exactly: the kept points'
-        coefficients V (= W, or Q Q^T W for a rank-K kernel, as ``apply_new`` uses) at their
-        rows, 0 elsewhere, so sum_m G(y, y_m) W_m is the fitted field v(y) at every y (and the
-        penalty W^T G W is the fitted one, for the exact kernel)."""
+        """W on all M model points that carries the kept points' field: the kept points'
+        coefficients V (= W, or Q Q^T W for a rank-K kernel) at their rows, 0 elsewhere, so
+        sum_m G(y, y_m) W_m is the exact-kernel sum of the fit at every y (the fitted field
+        itself, and the fitted penalty W^T G W, for the exact kernel).  For a matrix-free
+        rank-K fit ``apply_new`` uses the factor's pivot expansion instead, which this sum
+        matches to the factor's truncation; the pivots' own coefficients A are not embedded:
+        they are large and cancelling (up to 1 / L_min), and the full stage's rank-K kernel
+        would amplify its truncation by as much."""
         V = _coeffs(params.W, aux.get("Q"))
         return NonrigidParams(W=jnp.zeros((M, V.shape[1]), V.dtype).at[index].set(V))
 
