@@ -7,6 +7,7 @@
 
 from .api import NOISES, ORDERS, TRANSFORMS, RegistrationResult, register
 from .batch import BatchResult, register_batch
+from .cache import enable_compile_cache
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
 from .io import PointFileError, load_points, load_result, save_points
@@ -18,6 +19,7 @@ __all__ = [
     "register",
     "RegistrationResult",
     "register_batch",
+    "enable_compile_cache",
     "load_points",
     "save_points",
     "load_result",

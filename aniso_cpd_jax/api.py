@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numbers
 import os
+import time
 from functools import partial
 from typing import Any
 
@@ -13,14 +14,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import em
 from .diff import as_grad_mode, run_em_diff
 from .em import start_limits
-from .estep_local import ESTEPS
+from .estep_local import ESTEPS, resolve_estep
 from .landmarks import check_landmarks, make_landmarks, n_landmark_points
 from .noise import NOISE_MODELS, WarmUp
 from .transforms import make_transform
 
-__all__ = ["register", "RegistrationResult", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
+__all__ = ["register", "RegistrationResult", "bucket_size", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
            "STARTS_STRATEGIES", "SELECTIONS"]
 
 TRANSFORMS = ("nonrigid", "rigid", "affine", "rigid+nonrigid")
@@ -450,16 +452,16 @@ def subsample_indices(key, weights, K: int, keep=None):
     return jnp.sort(idx)
 
 
-@partial(jax.jit, static_argnames=("transform", "noise", "max_iter", "normalize", "low_rank",
-                                   "order", "block", "grad_mode", "scale", "starts",
-                                   "limits", "starts_strategy", "select", "downsample",
-                                   "callback", "estep", "refine"))
-def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None,
-                   landmark_alpha=None, x_cov=None, *, transform, noise, max_iter,
-                   normalize, low_rank, order, block, grad_mode="implicit", scale=True,
-                   starts=("cold",), limits=(0,), starts_strategy="map",
-                   select="bic", downsample=None, seed=None, callback=None, estep="auto",
-                   refine=0):
+_STATIC = ("transform", "noise", "max_iter", "normalize", "low_rank", "order", "block",
+           "grad_mode", "scale", "starts", "limits", "starts_strategy", "select", "downsample",
+           "callback", "estep", "refine")
+
+
+def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landmark_alpha=None,
+           x_cov=None, *, transform, noise, normalize, low_rank, scale=True, limits=(0,),
+           downsample=None, seed=None, **_):
+    """Everything before the EM loop: normalisation, landmarks, per-point covariances, the
+    downsampling, the models and the hyper-parameters.  Returns a dict (a pytree)."""
     frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
@@ -508,14 +510,30 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
         hyper["lm"] = lm
     if Cn is not None:
         hyper["x_cov"] = Cn
-    out, sinfo = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, nmodel, hyper,
-                             max_iter=max_iter, order=order, block=block, grad_mode=grad_mode,
-                             limits=limits, strategy=starts_strategy, select=select,
-                             callback=callback, estep_mode=estep)
+    return dict(frame=frame, full=full, Yn_all=Yn_all, Xn=Xn, Yn=Yn, x_weights=x_weights,
+                y_weights=y_weights, lm_full=lm_full, Cn_full=Cn_full, y_index=y_index,
+                x_index=x_index, tmodel=tmodel, nmodel=nmodel, hyper=hyper)
+
+
+def _problem(su, *, order, block, estep, callback=None, **_):
+    """The EM problem of the (kept) sets of a ``_setup``."""
+    return em.make_problem(su["Xn"], su["Yn"], su["x_weights"], su["y_weights"], su["tmodel"],
+                           su["nmodel"], su["hyper"], order=order, block=block,
+                           callback=callback, estep_mode=estep)
+
+
+def _conclude(su, out, sinfo, *, noise, refine=0, order, block, grad_mode="implicit",
+              starts_strategy="map", select="bic", callback=None, estep="auto",
+              starts=("cold",), **_):
+    """Everything after the EM loop: refine's full-resolution stage, the fitted transform and
+    the result in X's frame."""
+    frame, tmodel, hyper = su["frame"], su["tmodel"], su["hyper"]
+    y_index, x_index, Yn_all = su["y_index"], su["x_index"], su["Yn_all"]
+    Yn = su["Yn"]
     coarse = None
     if refine and (x_index is not None or y_index is not None):
-        out, coarse, Yn = _refine_stage(out, full, y_index, lm_full, Cn_full, hyper, tmodel,
-                                        noise, refine, order=order, block=block,
+        out, coarse, Yn = _refine_stage(out, su["full"], y_index, su["lm_full"], su["Cn_full"],
+                                        hyper, tmodel, noise, refine, order=order, block=block,
                                         grad_mode=grad_mode, strategy=starts_strategy,
                                         select=select, callback=callback, estep=estep)
         y_index_fit = None
@@ -549,6 +567,97 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
         tmodel=tmodel,
         starts=starts,
     )
+
+
+@partial(jax.jit, static_argnames=_STATIC)
+def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None,
+                   landmark_alpha=None, x_cov=None, **opts):
+    """The whole registration as one program (options static, see :func:`register`)."""
+    su = _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks, landmark_alpha, x_cov,
+                **opts)
+    out, sinfo = run_em_diff(su["Xn"], su["Yn"], su["x_weights"], su["y_weights"], su["tmodel"],
+                             su["nmodel"], su["hyper"], max_iter=opts["max_iter"],
+                             order=opts["order"], block=opts["block"],
+                             grad_mode=opts["grad_mode"], limits=opts["limits"],
+                             strategy=opts["starts_strategy"], select=opts["select"],
+                             callback=opts["callback"], estep_mode=opts["estep"])
+    return _conclude(su, out, sinfo, **opts)
+
+
+# --- register(callback=...): progress between compiled chunks of iterations ------------------
+# A host callback inside a program keeps JAX's persistent compilation cache from storing it, so
+# every process would compile again.  With a callback and concrete inputs, register runs three
+# callback-free programs instead -- prepare (everything before the loop, and every start's
+# initial loop state), advance (a loop state by at most k iterations; k is traced, so one
+# program serves every chunk) and conclude (the choice among the starts and everything after
+# the loop) -- and calls the callback on the host between chunks.  The iterations are those of
+# the one-program run, so the results are the same.
+
+@eqx.filter_jit
+def _chunk_prepare(args, opts):
+    su = _setup(*args, **opts)
+    prob = _problem(su, **opts)
+    theta0 = prob.theta0()
+    Ls, Is = start_limits(opts["limits"])
+    start_theta = em.initial_states(prob, theta0, Is)
+    states = tuple(em.init_state(prob, start_theta(i), opts["max_iter"], L, final=True)
+                   for L, i in zip(Ls, Is))
+    return su, prob, states
+
+
+@eqx.filter_jit
+def _chunk_advance(prob, state, stop_at, max_iter):
+    return em.run_loop(prob, state, max_iter, stop_at)
+
+
+@eqx.filter_jit
+def _chunk_conclude(su, prob, states, opts):
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    best, sinfo = em.choose_output(prob, em.loop_output(prob, stacked), opts["select"])
+    return _conclude(su, em.chosen_output(prob, best), sinfo, **opts)
+
+
+#: the chunks of ``register(callback=...)`` aim at this many seconds each (the first chunk is
+#: one iteration, which also compiles the loop program)
+CHUNK_SECONDS = 0.25
+
+
+def _phase(callback, text: str):
+    ph = getattr(callback, "phase", None)
+    if callable(ph):
+        ph(text)
+
+
+def _register_chunked(args, opts, callback):
+    """:func:`register` with a host-side progress callback, run as three cacheable programs."""
+    max_iter = opts["max_iter"]
+    names = opts["starts"]
+    _phase(callback, "compiling")
+    su, prob, states = _chunk_prepare(args, opts)
+    x_scale = np.asarray(su["frame"].x_scale)
+    states = list(states)
+    # a chunk of no iterations: compiles (or loads) the loop program within this phase
+    jax.block_until_ready(_chunk_advance(prob, states[0], jnp.zeros((), jnp.int32), max_iter))
+    for k, s in enumerate(states):
+        _phase(callback, f"start {k + 1}/{len(states)} '{names[k]}'")
+        chunk, last = 1, None
+        while True:
+            t0 = time.perf_counter()
+            s = _chunk_advance(prob, s, jnp.asarray(int(s.it) + chunk, jnp.int32), max_iter)
+            it, done = int(s.it), bool(s.done)
+            dt = time.perf_counter() - t0
+            if it > 0 and it != last:
+                E = float(np.asarray(s.history)[it - 1])
+                std = np.sqrt(np.maximum(np.linalg.eigvalsh(np.asarray(s.Sigma)), 0.0)) * x_scale
+                callback(it - 1, E, std)
+                last = it
+            if done:
+                break
+            per_it = dt / max(chunk, 1)
+            chunk = int(max(1, min(max_iter, CHUNK_SECONDS / max(per_it, 1e-6))))
+        states[k] = s
+    _phase(callback, "finishing")
+    return _chunk_conclude(su, prob, tuple(states), opts)
 
 
 def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, noise, refine, **kw):
@@ -616,6 +725,7 @@ def register(
     x_cov=None,
     estep: str = "auto",
     refine: int = 0,
+    pad_to: int | str | None = None,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -681,14 +791,25 @@ def register(
         one-to-one correspondence any more, so Sigma also absorbs the sampling spread at the
         reduced density (see the user guide's page on large point sets).
       seed: integer seed of ``downsample``'s draw.
-      callback: None, or a function ``f(iteration, objective, noise_std)`` called on the host
-        once per EM iteration (``jax.debug.callback``): the iteration number (from 0; it starts
-        again at 0 for each start), the objective E at its start and the noise standard
-        deviations (ascending, X's frame).  Static: pass the same function object to reuse a
-        compilation.  None (default) adds nothing to the compiled program.  Works under jit and
-        vmap (called per item); gradients are unaffected (reverse mode with
-        ``grad_mode="unrolled"`` reports the rematerialised iterations again).  JAX's persistent
-        compilation cache does not store programs with host callbacks.
+      callback: None, or a function ``f(iteration, objective, noise_std)`` for progress.  With
+        concrete inputs, register runs as three programs (prepare, advance the loop by a chunk
+        of iterations, conclude) and calls ``f`` on the host between chunks (about every
+        0.25 s, and at the end of each start) with the last iteration run (from 0; again from
+        0 for each start), the objective E at its start and the current noise standard
+        deviations (ascending, X's frame); if ``f`` has a ``phase(name)`` method it is told the
+        phases: "compiling", "start k/S 'name'", "finishing".  The results equal those without
+        a callback, and the programs hold no host callback, so JAX's persistent compilation
+        cache (:func:`aniso_cpd_jax.enable_compile_cache`) keeps them.  Under ``jit``/``vmap``
+        /``grad`` (traced inputs) ``f`` is instead called once per iteration from inside the
+        program (``jax.debug.callback``; static: pass the same function object to reuse a
+        compilation; such programs are not cached across processes).
+      pad_to: None (default), ``"bucket"`` or an int.  Pad X and Y with weight-0 points (exact
+        in the model: only the rounding of differently shaped sums differs, measured 1e-15 to
+        6e-11 on the moved points in float64 after EM's iterations) up to a size bucket (the next
+        of 16 sizes per doubling, :func:`bucket_size`: at most ~7 % more points, typically
+        2-3 %) or to the given size, so that one compiled program (in memory or in the
+        persistent cache) serves every size in the bucket.  The result is cut back to the real
+        points.  With ``downsample=K`` a set of at most K points is padded to at most K.
       landmarks: None, or known correspondences ``(y_index, x_index)`` -- integer arrays of
         equal length K: model point ``y_index[k]`` should land on observed point
         ``x_index[k]`` -- or ``(y_index, x_index, confidence)`` with a non-negative weight per
@@ -801,17 +922,97 @@ def register(
     Y = jnp.asarray(Y, dt)
     x_weights = _check_weights("x_weights", x_weights, X.shape[0], dt)
     y_weights = _check_weights("y_weights", y_weights, Y.shape[0], dt)
+    N_real, M_real = X.shape[0], Y.shape[0]
+    if pad_to is not None:
+        # the E-step's kind from the real sizes (padding must not flip "auto")
+        estep = resolve_estep(estep, M_real, N_real, X.shape[1])
+        Np_ = _padded_size("pad_to", pad_to, N_real, downsample)
+        Mp_ = _padded_size("pad_to", pad_to, M_real, downsample)
+        X, x_weights = _pad_set(X, x_weights, Np_)
+        Y, y_weights = _pad_set(Y, y_weights, Mp_)
+        if x_cov is not None and Np_ > N_real:
+            x_cov = jnp.concatenate([x_cov, jnp.zeros((Np_ - N_real,) + x_cov.shape[1:], dt)])
     scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
-    return _register_impl(X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
-                          lms, None if lms is None else scal(landmark_alpha), x_cov,
-                          transform=transform, noise=noise, max_iter=int(max_iter),
-                          normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
-                          order=order, block=None if block is None else int(block),
-                          grad_mode=as_grad_mode(grad_mode), scale=scale,
-                          starts=starts, limits=limits, starts_strategy=starts_strategy,
-                          select=select, downsample=None if downsample is None else int(downsample),
-                          seed=None if downsample is None else int(seed), callback=callback,
-                          estep=estep, refine=int(refine))
+    args = (X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
+            lms, None if lms is None else scal(landmark_alpha), x_cov)
+    opts = dict(transform=transform, noise=noise, max_iter=int(max_iter),
+                normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
+                order=order, block=None if block is None else int(block),
+                grad_mode=as_grad_mode(grad_mode), scale=scale,
+                starts=starts, limits=limits, starts_strategy=starts_strategy,
+                select=select, downsample=None if downsample is None else int(downsample),
+                seed=None if downsample is None else int(seed), callback=None,
+                estep=estep, refine=int(refine))
+    if callback is not None and not any(isinstance(a, jax.core.Tracer)
+                                        for a in jax.tree_util.tree_leaves(args)):
+        res = _register_chunked(args, opts, callback)
+    else:
+        # no callback, or under a transformation: reported from inside the program
+        opts["callback"] = callback
+        res = _register_impl(*args, **opts)
+    if (X.shape[0], Y.shape[0]) != (N_real, M_real):
+        res = unpad_result(res, N_real, M_real)
+    return res
+
+
+def unpad_result(res: RegistrationResult, n_x: int, n_y: int) -> RegistrationResult:
+    """Drop padding rows from one (unbatched) result: arrays whose leading axis is the padded M or
+    N (moved, P1, PX, Pt1, and the transform's per-point parameters) are cut to n_y / n_x."""
+    M = res.moved.shape[0]
+    N = res.Pt1.shape[0]
+
+    def cut_m(a):
+        return a[:n_y] if hasattr(a, "ndim") and a.ndim >= 1 and a.shape[0] == M else a
+
+    return eqx.tree_at(
+        lambda r: (r.moved, r.P1, r.PX, r.Pt1, r.params, r.fitted),
+        res,
+        (res.moved[:n_y], res.P1[:n_y], res.PX[:n_y], res.Pt1[:n_x] if N else res.Pt1,
+         jax.tree_util.tree_map(cut_m, res.params), jax.tree_util.tree_map(cut_m, res.fitted)),
+        is_leaf=lambda x: x is None,
+    )
+
+
+def bucket_size(n: int) -> int:
+    """The size bucket of ``register(pad_to="bucket")``: the smallest size >= n on a grid of 16
+    sizes per doubling (2^(k/16)), rounded up to a multiple of 2^(floor(log2 n) - 5) (32 for
+    1024 <= n < 2048): at most ~4.4 % + 3.2 % more points; n itself up to 64."""
+    n = int(n)
+    if n <= 64:
+        return n
+    m = 1 << max(0, n.bit_length() - 1 - 5)
+    k = int(np.ceil(16 * np.log2(n) - 1e-9))
+    while True:
+        b = -(-int(np.ceil(2.0 ** (k / 16))) // m) * m
+        if b >= n:
+            return int(b)
+        k += 1
+
+
+def _padded_size(name, pad_to, n, downsample):
+    if isinstance(pad_to, str):
+        if pad_to != "bucket":
+            raise ValueError(f"{name}: must be None, 'bucket' or an integer, got {pad_to!r}")
+        size = bucket_size(n)
+    elif isinstance(pad_to, numbers.Integral) and not isinstance(pad_to, bool):
+        if pad_to < n:
+            raise ValueError(f"{name}: {pad_to} is smaller than a set of {n} points")
+        size = int(pad_to)
+    else:
+        raise ValueError(f"{name}: must be None, 'bucket' or an integer, got {pad_to!r}")
+    if downsample is not None and n <= downsample:  # such a set is not downsampled: keep it so
+        size = min(size, int(downsample))
+    return size
+
+
+def _pad_set(P, wts, size):
+    """P (n, d) and its weights padded to ``size`` rows: copies of the weighted mean, weight 0."""
+    n = P.shape[0]
+    if size == n:
+        return P, wts
+    mean = (wts @ P) / jnp.maximum(jnp.sum(wts), jnp.finfo(P.dtype).tiny)
+    P = jnp.concatenate([P, jnp.broadcast_to(mean, (size - n, P.shape[1])).astype(P.dtype)])
+    return P, jnp.concatenate([wts, jnp.zeros((size - n,), wts.dtype)])
 
 
 def check_cov(name, C, n, d, dt):

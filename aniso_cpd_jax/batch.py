@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .api import RegistrationResult, check_cov, register
+from .api import RegistrationResult, check_cov, register, unpad_result
 from .landmarks import check_landmarks
 
 __all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result"]
@@ -171,24 +171,6 @@ class BatchResult(eqx.Module):
     def y_mask(self):
         """(B, M_max) bool: True for real (non-padding) model points."""
         return np.arange(self.result.moved.shape[1])[None, :] < np.asarray(self.n_y)[:, None]
-
-
-def unpad_result(res: RegistrationResult, n_x: int, n_y: int) -> RegistrationResult:
-    """Drop padding rows from one (unbatched) result: arrays whose leading axis is the padded M or
-    N (moved, P1, PX, Pt1, and the transform's per-point parameters) are cut to n_y / n_x."""
-    M = res.moved.shape[0]
-    N = res.Pt1.shape[0]
-
-    def cut_m(a):
-        return a[:n_y] if hasattr(a, "ndim") and a.ndim >= 1 and a.shape[0] == M else a
-
-    return eqx.tree_at(
-        lambda r: (r.moved, r.P1, r.PX, r.Pt1, r.params, r.fitted),
-        res,
-        (res.moved[:n_y], res.P1[:n_y], res.PX[:n_y], res.Pt1[:n_x] if N else res.Pt1,
-         jax.tree_util.tree_map(cut_m, res.params), jax.tree_util.tree_map(cut_m, res.fitted)),
-        is_leaf=lambda x: x is None,
-    )
 
 
 def _hyper(v, B, name, dt):

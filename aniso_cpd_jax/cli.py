@@ -106,68 +106,88 @@ AUTO_DOWNSAMPLE = 5000
 def cache_dir() -> str | None:
     """The persistent compilation cache folder of the command line (None: disabled)."""
     env = os.environ.get("ACPD_CACHE_DIR")
-    if env is not None:
-        return None if env.strip().lower() in ("", "off", "0", "none") else env
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "aniso_cpd_jax", "jax")
+    if env is not None and env.strip().lower() in ("", "off", "0", "none"):
+        return None
+    from .cache import default_cache_dir
+
+    return default_cache_dir()
 
 
 def _setup_jax(float32: bool):
     import jax
 
+    from .cache import enable_compile_cache
+
     if not float32:
         jax.config.update("jax_enable_x64", True)
     d = cache_dir()
     if d:
-        try:
-            os.makedirs(d, exist_ok=True)
-            jax.config.update("jax_compilation_cache_dir", d)
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-        except (OSError, AttributeError):
-            pass  # a read-only home: run without the cache
+        enable_compile_cache(d)  # a read-only home: runs without the cache
     return jax
 
 
 class Progress:
-    """The registration's per-iteration hook: a tqdm bar on a terminal, plain lines otherwise."""
+    """The registration's progress display: its phases with their times and, per start, the
+    iterations (a tqdm bar on a terminal, plain lines otherwise).
 
-    def __init__(self, total: int, starts: int, quiet: bool, stream=sys.stderr):
-        self.quiet, self.stream, self.total, self.starts = quiet, stream, total, starts
-        self.start, self.last_it, self.bar = 0, -1, None
+    ``register`` calls it between compiled chunks of iterations (so the programs stay in the
+    persistent compilation cache) and tells it the phases through :meth:`phase`: "compiling"
+    (building or loading the programs), "start k/S 'name'" (EM from one of the robust starts;
+    the lower objective wins) and "finishing" (choosing among the starts, the full-resolution
+    stage of --refine, mapping the points)."""
+
+    def __init__(self, total: int, quiet: bool, stream=sys.stderr):
+        self.quiet, self.stream, self.total = quiet, stream, total
+        self.bar, self.name, self.t0, self.it = None, None, None, 0
         self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self.times = {}
+        self.t_line = 0.0
 
-    def _new_bar(self):
-        if self.bar is not None:
+    def _end_phase(self):
+        if self.name is None:
+            return
+        dt = time.perf_counter() - self.t0
+        self.times[self.name] = dt
+        if self.bar is not None:  # the bar ends at the iterations actually run
+            self.bar.total = max(self.bar.n, 1)
+            self.bar.refresh()
             self.bar.close()
-        self.bar = None
-        if self.tty:
-            try:
-                from tqdm import tqdm
+            self.bar = None
+        if not self.quiet:
+            what = f" ({self.it} iterations)" if self.name.startswith("start") else ""
+            print(f"  {self.name}: {dt:.1f} s{what}", file=self.stream, flush=True)
 
-                self.bar = tqdm(total=self.total, file=self.stream, leave=False,
-                                desc=f"start {self.start + 1}/{self.starts}", unit="it")
-            except ImportError:
-                self.bar = None
+    def phase(self, name: str):
+        self._end_phase()
+        self.name, self.t0, self.it = name, time.perf_counter(), 0
+        self.t_line = self.t0
+        if self.quiet or not name.startswith("start") or not self.tty:
+            return
+        try:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, file=self.stream, leave=False, desc=name,
+                            unit="it")
+        except ImportError:
+            self.bar = None
 
     def __call__(self, it, objective, std):
+        """Iterations 0..it of the current start have run; E at the start of the last one."""
+        self.it = it + 1
         if self.quiet:
             return
-        if it <= self.last_it or self.last_it < 0:  # a new start begins at iteration 0
-            if self.last_it >= 0:
-                self.start += 1
-            self._new_bar()
-        self.last_it = it
         s = np.array2string(np.asarray(std), precision=4)
         if self.bar is not None:
-            self.bar.update(1)
+            self.bar.update(self.it - self.bar.n)
             self.bar.set_postfix_str(f"E={objective:.6g} std={s}")
-        elif it % 10 == 0:
-            print(f"start {self.start + 1}/{self.starts} iteration {it:4d}  E = {objective:.8g}  "
-                  f"noise std {s}", file=self.stream, flush=True)
+        elif not self.tty and time.perf_counter() - self.t_line >= 2.0:  # a line per 2 s
+            self.t_line = time.perf_counter()
+            print(f"  iteration {it:4d}  E = {objective:.8g}  noise std {s}", file=self.stream,
+                  flush=True)
 
     def close(self):
-        if self.bar is not None:
-            self.bar.close()
+        self._end_phase()
+        self.name = None
 
 
 def _size_arg(words: tuple, minimum: int, what: str):
@@ -262,7 +282,7 @@ def _nonneg_int(v):
 
 def _register_files(args) -> int:
     from . import io
-    from .api import default_starts, register
+    from .api import register
 
     X = io.load_points(args.fixed)
     Y = io.load_points(args.moving, dim=X.shape[1])
@@ -273,7 +293,7 @@ def _register_files(args) -> int:
     opts = dict(transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
                 w=args.w, max_iter=args.max_iter, tol=args.tol, normalize=not args.no_normalize,
                 low_rank=low_rank, downsample=downsample, seed=args.seed, starts=starts,
-                estep=args.estep)
+                estep=args.estep, pad_to=None if args.pad == "none" else "bucket")
     if args.refine and downsample is not None and max(len(X), len(Y)) > downsample:
         opts["refine"] = args.refine
     elif args.refine and not args.quiet:
@@ -299,9 +319,7 @@ def _register_files(args) -> int:
         f"{args.transform}, {args.noise} noise, "
         f"{'exact kernel' if low_rank is None else f'rank-{low_rank} kernel'}"
         f"{'' if downsample is None else f', {downsample} points of each set'}")
-    n_starts = len(default_starts(args.transform, args.noise) if starts is None else starts)
-    n_starts += 1 if opts.get("refine") else 0  # the full-resolution stage reports as one more
-    prog = Progress(args.max_iter, n_starts, args.quiet)
+    prog = Progress(args.max_iter, args.quiet)
     t0 = time.perf_counter()
     try:
         res = register(X, Y, callback=None if args.quiet else prog, **opts)
@@ -430,6 +448,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--estep", default="auto", choices=("auto", "dense", "local"),
                    help="E-step: every pair ('dense'), the pairs in neighbouring cells of a "
                    "whitened grid ('local'), or 'auto' (local from 8000 points of each set)")
+    r.add_argument("--pad", default="bucket", choices=("bucket", "none"),
+                   help="pad both sets with weight-0 points up to a size bucket (16 sizes per "
+                   "doubling), so that one cached compiled program serves nearby sizes; 'none': "
+                   "register the sets as they are (same result to rounding)")
     r.add_argument("--starts", default=None, help="comma-separated starts, e.g. 'cold' or "
                    "'cold,isotropic' (default: the library's choice for the model)")
     r.add_argument("--no-normalize", action="store_true", help="do not centre and scale the sets")

@@ -211,9 +211,9 @@ def _warm_flag(prob: EMProblem, fallback):
 
 
 def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str, select: str):
-    """(dyn, F, run) for the implicit rules: the problem's arrays as one explicit argument, the
-    fixed-point map F(theta, dyn, fallback) and the engine's multi-start loop
-    run(dyn, theta0) -> (the chosen candidate, StartsInfo).
+    """(dyn, F, Es, run) for the implicit rules: the problem's arrays as one explicit argument,
+    the fixed-point map F(theta, dyn, fallback), the E-step Es(theta, dyn) -> (T, statistics, E)
+    and the engine's multi-start loop run(dyn, theta0) -> (the chosen candidate, StartsInfo).
 
     Every array leaf goes into ``dyn``, bool ones too (e.g. the kernel factor's "F_ok"): a traced
     array closed over by a custom rule leaks out of vmap(grad) as a constant."""
@@ -223,11 +223,14 @@ def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str, select:
         p = eqx.combine(dyn_, static)
         return p.fixed_point_map(theta, warm=_warm_flag(p, fallback))
 
+    def Es(theta, dyn_):
+        return eqx.combine(dyn_, static).e_step(theta)
+
     def run(dyn_, theta0_):
         return run_starts(eqx.combine(dyn_, static), max_iter=max_iter, limits=limits,
                           theta0=theta0_, strategy=strategy, select=select)
 
-    return dyn, F, run
+    return dyn, F, Es, run
 
 
 def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy,
@@ -238,11 +241,14 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
     solved by ``lax.custom_linear_solve`` (linear in its right-hand side and transposable: its
     transpose is the same solver on (I - J)^T, the adjoint system), so forward and reverse mode
     both work.  Unlike ``lax.custom_root`` (used before; same formula), nothing of the derivative
-    is traced unless a derivative is taken: a plain forward ``register`` traces only the loop
-    (measured at M = N = 1000, anisotropic: tracing 2.4 s -> 0.33 s).
+    is traced unless a derivative is taken: a plain forward ``register`` traces only the loop.
+
+    Outputs theta*, the E-step at theta* (moved points, statistics, objective: the loop's own
+    last E-step, so a forward program holds one E-step) and the loop information; the E-step's
+    tangent is its JVP at theta* along (dtheta*, dp).
     """
     solver = mode.solver
-    dyn, F, run = _split(prob, max_iter, limits, strategy, select)
+    dyn, F, Es, run = _split(prob, max_iter, limits, strategy, select)
     dt = prob.X.dtype
 
     @jax.custom_jvp
@@ -250,13 +256,13 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
         out, starts = run(dyn_, theta0_)
         # floating loop information: its tangent is an ordinary zero (no float0 plumbing)
         info = tuple(a.astype(dt) for a in _loop_info(out, starts))
-        return (out.params, out.Sigma), info
+        return (out.params, out.Sigma), (out.T, out.stats, out.objective), info
 
     @fp.defjvp
     def fp_jvp(primals, tangents):
         dyn_, theta0_ = primals
         ddyn, _ = tangents  # theta* does not depend on the starting point
-        theta, info = fp(dyn_, theta0_)
+        theta, est, info = fp(dyn_, theta0_)
         fb = info[7] > 0  # the chosen candidate is a converged warm-up state
         _, rhs = jax.jvp(lambda d: F(theta, d, fb), (dyn_,), (ddyn,))  # dF/dp dp
         # a leaf of theta the map holds constant (e.g. rigid+nonrigid's scale) has a zero
@@ -272,45 +278,57 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
 
         dtheta = lax.custom_linear_solve(matvec, rhs, solve=solver.solve,
                                          transpose_solve=solver.solve)
-        return (theta, info), (dtheta, jax.tree_util.tree_map(jnp.zeros_like, info))
+        _, dest = jax.jvp(Es, (theta, dyn_), (dtheta, ddyn))
+        return (theta, est, info), (dtheta, dest, jax.tree_util.tree_map(jnp.zeros_like, info))
 
-    theta, (n, c, st, h, objs, iters, k, fb, fbo) = fp(dyn, theta0)
+    theta, est, (n, c, st, h, objs, iters, k, fb, fbo) = fp(dyn, theta0)
     sg = lax.stop_gradient
     i32 = lambda a: sg(a).astype(jnp.int32)  # noqa: E731
-    return theta, (i32(n), sg(c) > 0, i32(st), sg(h), sg(objs), i32(iters), i32(k), sg(fb) > 0,
-                   sg(fbo))
+    return theta, est, (i32(n), sg(c) > 0, i32(st), sg(h), sg(objs), i32(iters), i32(k),
+                        sg(fb) > 0, sg(fbo))
 
 
 def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy,
                      select):
-    """theta* by the while-loop engine, reverse-mode derivative by a hand-written custom_vjp."""
+    """theta* by the while-loop engine, reverse-mode derivative by a hand-written custom_vjp.
+
+    Outputs as :func:`_fixed_point_root`.  Backward: with the cotangents (c_theta, c_E) of theta*
+    and of the E-step outputs, u solves (I - J^T) u = c_theta + (dEs/dtheta)^T c_E and the
+    data's cotangent is (dF/dp)^T u + (dEs/dp)^T c_E."""
     solver = mode.solver
-    dyn, F, run = _split(prob, max_iter, limits, strategy, select)
+    dyn, F, Es, run = _split(prob, max_iter, limits, strategy, select)
 
     @jax.custom_vjp
     def fp(dyn_, theta0_):
         out, starts = run(dyn_, theta0_)
-        return (out.params, out.Sigma), _loop_info(out, starts)
+        return (out.params, out.Sigma), (out.T, out.stats, out.objective), _loop_info(out, starts)
 
     def fp_fwd(dyn_, theta0_):
-        theta, info = fp(dyn_, theta0_)
-        return (theta, info), (dyn_, theta, theta0_, info[7])
+        theta, est, info = fp(dyn_, theta0_)
+        return (theta, est, info), (dyn_, theta, theta0_, info[7])
 
     def fp_bwd(res, cts):
         dyn_, theta, theta0_, fb = res
-        ct_theta, _ = cts
+        ct_theta, ct_est, _ = cts
+        _, vjp_est = jax.vjp(Es, theta, dyn_)
+        g_theta_e, g_dyn_e = vjp_est(ct_est)
         _, vjp_theta = jax.vjp(lambda th: F(th, dyn_, fb), theta)
 
         def A(u):  # (I - J^T) u
             return _tsub(u, vjp_theta(u)[0])
 
-        u = solver.solve(A, ct_theta)
+        u = solver.solve(A, jax.tree_util.tree_map(jnp.add, ct_theta, g_theta_e))
         _, vjp_dyn = jax.vjp(lambda d: F(theta, d, fb), dyn_)
-        g_dyn = vjp_dyn(u)[0]
+        g_dyn = jax.tree_util.tree_map(_add_ct, vjp_dyn(u)[0], g_dyn_e)
         return g_dyn, jax.tree_util.tree_map(jnp.zeros_like, theta0_)
 
     fp.defvjp(fp_fwd, fp_bwd)
     return fp(dyn, theta0)
+
+
+def _add_ct(a, b):
+    """Sum of two cotangents of one leaf (float0 ones, of integer or bool leaves, stay as they are)."""
+    return a if a.dtype == jax.dtypes.float0 else a + b
 
 
 def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, strategy, select):
@@ -351,8 +369,9 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
     iterations (unrolled).  Returns (EMOutput, StartsInfo).
 
     The forward values are those of :func:`aniso_cpd_jax.em.run_starts` in every mode; only the
-    derivative differs.  The statistics and the objective are recomputed at theta* by ordinary
-    autodiff, so d(objective) includes the explicit dependence on the data.
+    derivative differs.  The statistics and the objective are those of the E-step at theta*
+    (the loop's last one; recomputed after the scan in the unrolled mode), differentiated with
+    theta*, so d(objective) includes the explicit dependence on the data.
     """
     mode = as_grad_mode(grad_mode)
     if theta0 is None:
@@ -360,13 +379,14 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
     args = (prob, theta0, max_iter, mode, limits, strategy, select)
     if isinstance(mode, Unrolled):
         theta, info = _unrolled(*args)
+        est = prob.e_step(theta)
     elif mode.rule == "jvp":
-        theta, info = _fixed_point_root(*args)
+        theta, est, info = _fixed_point_root(*args)
     else:
-        theta, info = _fixed_point_vjp(*args)
+        theta, est, info = _fixed_point_vjp(*args)
     n_iter, converged, status, history, objs, iters, k, fb, fbo = info
     params, Sigma = theta
-    T, st, E = prob.e_step(theta)
+    T, st, E = est
     out = EMOutput(params=params, aux=prob.aux, Sigma=Sigma, T=T, stats=st, objective=E,
                    history=history, n_iter=n_iter, converged=converged, status=status,
                    sigma2_init=prob.sigma2_init)

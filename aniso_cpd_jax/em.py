@@ -46,6 +46,7 @@ from .noise import NoiseModel, initial_sigma2, relative_floor
 from .percov import estep_cov
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
+           "run_loop", "loop_output", "choose_output", "chosen_output", "em_update",
            "run_starts", "StartsInfo", "Snapshot", "Chosen", "choose", "select_start",
            "candidates", "bic_penalty", "loop_status", "start_limits", "initial_states",
            "SELECTIONS", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
@@ -70,6 +71,10 @@ class EMState(NamedTuple):
     warm: Any = None  # bool: the last M-step was a warm-up step (None: no warm-up)
     warm_limit: Any = None  # int: this run's cap on warm-up iterations (None: no warm-up)
     snap: Any = None  # Snapshot of the converged warm-up phase (None: no warm-up)
+    # the while-loop engine's last pass (run_problem): (T, EStats, E) at the returned parameters,
+    # from the same E-step as every iteration's; ``done`` ends the loop.  None in the scan form
+    fin: Any = None
+    done: Any = None
 
 
 class Snapshot(NamedTuple):
@@ -81,6 +86,8 @@ class Snapshot(NamedTuple):
     E: jax.Array  # objective at (params, Sigma)
     it: jax.Array  # iterations completed when it was taken
     ok: jax.Array  # bool: the warm-up converged by its own test (not by its cap)
+    T: Any = None  # (M, d) moved points at params (while-loop engine only)
+    stats: Any = None  # EStats at (params, Sigma) (while-loop engine only)
 
 
 def warm_phase(prob, s: EMState, E):
@@ -262,9 +269,13 @@ def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max
     return run_problem(prob, max_iter=max_iter)
 
 
-def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None) -> EMState:
+def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None, *,
+               final: bool = False) -> EMState:
     """The loop's initial state.  Every carry is built from the data (no bare constants): safe
     under vmap and sharding.
+
+    ``final``: also carry the E-step's outputs (T, statistics, E) for :func:`run_problem`'s last
+    pass (placeholders of the right shapes until then), and for a warm-up snapshot.
 
     ``warm_limit`` (int, may be traced): cap on the warm-up phase of a noise model with
     ``warm_iters > 0``; None takes ``warm_iters``; 0 means no warm-up at all (a cold start).
@@ -275,6 +286,10 @@ def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None) -> EMSta
     if has_warm:
         limit = prob.nmodel.warm_iters if warm_limit is None else warm_limit
         limit = jnp.zeros((), jnp.int32) + jnp.asarray(limit, jnp.int32)
+    fin = None
+    if final:  # shapes only (no E-step enters the program here)
+        fin = jax.tree_util.tree_map(lambda a: _placeholder(a, zero),
+                                     jax.eval_shape(prob.e_step, theta0))
     return EMState(
         params=params0,
         Sigma=Sigma0,
@@ -288,36 +303,56 @@ def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None) -> EMSta
         warm=((zero < 1.0) & (limit > 0)) if has_warm else None,
         warm_limit=limit if has_warm else None,
         snap=Snapshot(params=params0, Sigma=Sigma0, E=zero + jnp.inf, it=jnp.zeros((), jnp.int32),
-                      ok=zero > 1.0) if has_warm else None,
+                      ok=zero > 1.0, T=None if fin is None else fin[0],
+                      stats=None if fin is None else fin[1]) if has_warm else None,
+        fin=fin,
+        done=None if fin is None else zero > 1.0,
     )
+
+
+def _placeholder(a, zero):
+    """Zeros of ``a``'s shape and dtype, built from the data scalar ``zero``."""
+    z = jnp.zeros(a.shape, a.dtype)
+    return z + zero.astype(a.dtype) if jnp.issubdtype(a.dtype, jnp.inexact) else z
 
 
 def em_step(prob: EMProblem, s: EMState) -> EMState:
     """One EM iteration on the loop state; a no-op once the state has converged or gone bad.
 
-    The single loop body of the engine: ``run_problem`` calls it inside ``lax.while_loop`` (where
-    it is only reached while active) and the unrolled gradient mode inside ``lax.scan`` (where the
-    freeze makes the trailing steps no-ops).
+    The loop body of the scan form (the unrolled gradient mode, where the freeze makes the
+    trailing steps no-ops); :func:`run_problem`'s while loop runs the same :func:`em_update`
+    after the same E-step.
     """
     T, st, E = prob.e_step((s.params, s.Sigma))
+    if prob.callback is not None:
+        report(prob, s, E, ~s.converged & ~s.bad)
+    return em_update(prob, s, T, st, E)
+
+
+def em_update(prob: EMProblem, s: EMState, T, st, E) -> EMState:
+    """The rest of an EM iteration, given its E-step at the state's parameters (T, statistics,
+    objective): warm-up phase, M-steps, the finiteness guard, convergence and the history."""
     warm, conv = warm_phase(prob, s, E)
     params, Sigma = prob.m_step((s.params, s.Sigma), T, st, warm=warm)
     ok = jnp.isfinite(E) & _all_finite((params, Sigma))
     active = ~s.converged & ~s.bad
-    if prob.callback is not None:
-        report(prob, s, E, active)
     upd = active & ok
     keep = lambda new, old: jnp.where(upd, new, old)  # noqa: E731
     hist = jnp.where(active, jnp.where(ok, E, jnp.nan), s.history[s.it])
     snap = s.snap
     if warm is not None:
         # the warm-up phase converged at this iteration (it ended before its cap): the state
-        # entering it is the warm model's fixed point, E its objective
+        # entering it is the warm model's fixed point, E its objective (and T, st its E-step)
         take = upd & s.warm & ~warm & (s.it < s.warm_limit)
         pick = lambda new, old: jnp.where(take, new, old)  # noqa: E731
+
+        def picks(new, old):
+            return None if old is None else jax.tree_util.tree_map(pick, new, old)
+
         snap = Snapshot(params=jax.tree_util.tree_map(pick, s.params, snap.params),
                         Sigma=pick(s.Sigma, snap.Sigma), E=pick(E, snap.E),
-                        it=pick(s.it, snap.it), ok=snap.ok | take)
+                        it=pick(s.it, snap.it), ok=snap.ok | take,
+                        T=picks(T, snap.T), stats=picks(st, snap.stats))
     return EMState(
         params=jax.tree_util.tree_map(keep, params, s.params),
         Sigma=keep(Sigma, s.Sigma),
@@ -329,6 +364,8 @@ def em_step(prob: EMProblem, s: EMState) -> EMState:
         warm=None if warm is None else keep(warm, s.warm),
         warm_limit=s.warm_limit,
         snap=snap,
+        fin=s.fin,
+        done=s.done,
     )
 
 
@@ -353,25 +390,51 @@ def loop_status(bad, converged):
     return jnp.where(bad, STATUS_NONFINITE, jnp.where(converged, STATUS_OK, STATUS_MAX_ITER))
 
 
-def finish(prob: EMProblem, s: EMState) -> EMOutput:
-    """E-step statistics and the objective at the final parameters, plus the loop's diagnostics."""
-    T, st, E = prob.e_step((s.params, s.Sigma))
-    status = loop_status(s.bad, s.converged)
-    return EMOutput(params=s.params, aux=prob.aux, Sigma=s.Sigma, T=T, stats=st, objective=E,
-                    history=s.history, n_iter=s.it, converged=s.converged, status=status,
-                    sigma2_init=prob.sigma2_init, snap=s.snap)
-
-
 def run_problem(prob: EMProblem, *, max_iter: int, theta0=None, warm_limit=None) -> EMOutput:
-    """The EM loop (``lax.while_loop`` over :func:`em_step`) on a prepared problem."""
+    """The EM loop on a prepared problem: ``lax.while_loop`` over E-step + :func:`em_update`.
+
+    The loop makes one pass more than it iterates: once the state has converged, gone bad or
+    run ``max_iter`` iterations, the next pass's E-step (at the parameters being returned) is
+    kept as the result's statistics and objective, and ends the loop.  The program so holds a
+    single E-step, compiled once; a separate final E-step would compile a second copy.
+    """
     theta0 = prob.theta0() if theta0 is None else theta0
+    s = run_loop(prob, init_state(prob, theta0, max_iter, warm_limit, final=True), max_iter)
+    return loop_output(prob, s)
 
-    def cond(s: EMState):
-        return (s.it < max_iter) & ~s.converged & ~s.bad
 
-    s = lax.while_loop(cond, lambda s: em_step(prob, s),
-                       init_state(prob, theta0, max_iter, warm_limit))
-    return finish(prob, s)
+def run_loop(prob: EMProblem, s: EMState, max_iter: int, stop_at=None) -> EMState:
+    """Advance a loop state (from ``init_state(..., final=True)``) until it is done, or, with
+    ``stop_at`` (int, may be traced), until it has run ``stop_at`` iterations: then it can be
+    resumed by another call, and the iterations are the same as in one call.  (This is how
+    ``register(callback=...)`` reports progress between compiled chunks of iterations.)"""
+
+    def stopped(s):
+        return (s.it >= max_iter) | s.converged | s.bad
+
+    def cond(s):
+        go = ~s.done
+        return go if stop_at is None else go & ((s.it < stop_at) | stopped(s))
+
+    def body(s: EMState) -> EMState:
+        T, st, E = prob.e_step((s.params, s.Sigma))
+        stop = stopped(s)
+        if prob.callback is not None:
+            report(prob, s, E, ~stop)
+        nxt = em_update(prob, s, T, st, E)
+        last = s._replace(fin=(T, st, E), done=s.done | stop)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), last, nxt)
+
+    return lax.while_loop(cond, body, s)
+
+
+def loop_output(prob: EMProblem, s: EMState) -> EMOutput:
+    """The EMOutput of a finished loop state (or of stacked ones)."""
+    T, st, E = s.fin
+    return EMOutput(params=s.params, aux=prob.aux, Sigma=s.Sigma, T=T, stats=st, objective=E,
+                    history=s.history, n_iter=s.it, converged=s.converged,
+                    status=loop_status(s.bad, s.converged), sigma2_init=prob.sigma2_init,
+                    snap=s.snap)
 
 
 class StartsInfo(NamedTuple):
@@ -478,6 +541,11 @@ class Chosen(NamedTuple):
     n_iter: jax.Array
     converged: jax.Array
     status: jax.Array
+    # the E-step at (params, Sigma): moved points, statistics and objective (while-loop engine;
+    # None from the scan form, whose caller computes them)
+    T: Any = None
+    stats: Any = None
+    objective: Any = None
 
 
 def choose(prob: EMProblem, runs: Chosen, objectives, snaps, select: str):
@@ -493,11 +561,15 @@ def choose(prob: EMProblem, runs: Chosen, objectives, snaps, select: str):
     if snaps is not None:
         sn = take_start(snaps, j)
         pick = lambda a, b: jnp.where(fb, a, b)  # noqa: E731
+        picks = lambda a, b: None if b is None else \
+            jax.tree_util.tree_map(pick, a, b)  # noqa: E731
         best = Chosen(params=jax.tree_util.tree_map(pick, sn.params, best.params),
                       Sigma=pick(sn.Sigma, best.Sigma),
                       history=pick(truncate_history(best.history, sn.it), best.history),
                       n_iter=pick(sn.it, best.n_iter), converged=fb | best.converged,
-                      status=pick(STATUS_OK, best.status))
+                      status=pick(STATUS_OK, best.status),
+                      T=picks(sn.T, best.T), stats=picks(sn.stats, best.stats),
+                      objective=picks(sn.E, best.objective))
         fb_obj = jnp.min(jnp.where(snaps.ok, snaps.E, jnp.inf))
     else:
         fb_obj = jnp.zeros((), objectives.dtype) + jnp.inf
@@ -523,13 +595,27 @@ def run_starts(prob: EMProblem, *, max_iter: int, limits: tuple, theta0=None,
 
     Candidates: every start's final state and, for a start whose warm-up converged, the state
     where it did (a fixed point of EM with isotropic noise, i.e. CPD's solution).  ``select``:
-    see :func:`candidates`.  Returns the chosen iterate and diagnostics (:class:`Chosen`); its
-    E-step statistics are the caller's to compute (``EMProblem.e_step``), once.
+    see :func:`candidates`.  Returns the chosen iterate, its E-step outputs (moved points,
+    statistics, objective: from the loop's own E-step) and diagnostics (:class:`Chosen`).
     """
     theta0 = prob.theta0() if theta0 is None else theta0
     start_theta = initial_states(prob, theta0, start_limits(limits)[1])
     outs = map_starts(lambda L, i: run_problem(prob, max_iter=max_iter, theta0=start_theta(i),
                                                warm_limit=L), limits, strategy)
+    return choose_output(prob, outs, select)
+
+
+def choose_output(prob: EMProblem, outs: EMOutput, select: str):
+    """:func:`choose` on the stacked EMOutputs of the starts."""
     runs = Chosen(params=outs.params, Sigma=outs.Sigma, history=outs.history,
-                  n_iter=outs.n_iter, converged=outs.converged, status=outs.status)
+                  n_iter=outs.n_iter, converged=outs.converged, status=outs.status,
+                  T=outs.T, stats=outs.stats, objective=outs.objective)
     return choose(prob, runs, outs.objective, outs.snap, select)
+
+
+def chosen_output(prob: EMProblem, best: Chosen) -> EMOutput:
+    """The EMOutput of a chosen candidate that carries its E-step (while-loop engine)."""
+    return EMOutput(params=best.params, aux=prob.aux, Sigma=best.Sigma, T=best.T,
+                    stats=best.stats, objective=best.objective, history=best.history,
+                    n_iter=best.n_iter, converged=best.converged, status=best.status,
+                    sigma2_init=prob.sigma2_init)
