@@ -1,0 +1,223 @@
+"""Time to first result: tracing, lowering and XLA compilation against the warm call, per
+configuration, each in a fresh process (empty in-memory caches; no persistent cache unless
+--cache DIR).
+
+    python benchmarks/compile.py                       # every configuration, markdown table
+    python benchmarks/compile.py --only defaults,grad  # a subset (names below)
+    python benchmarks/compile.py --list
+    python benchmarks/compile.py --float32
+    python benchmarks/compile.py --cache /tmp/acpd-cache --only defaults   # run twice: hits
+
+Columns: programs (XLA compilations in the first call), trace / lower / XLA seconds (JAX's
+monitoring events), first call, warm call (the same call again), first / warm, and the size of
+the StableHLO text of the first call's programs (KiB; a separate, dumped recompilation after
+the timed calls, so it does not touch the timings).  Machines and load differ: compare ratios
+within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+# name: (points, register keyword arguments, mode); modes: "forward" (register), "callback"
+# (register with a progress callback: the chunked programs), "grad" (jit(value_and_grad) of a
+# loss of the moved points w.r.t. Y), "vmap" / "vmap_grad" (8 pairs through jax.vmap(register),
+# max_iter=60, forward or jit(value_and_grad)), "batch" (register_batch of 8 pairs)
+CONFIGS = {
+    "defaults": (1000, {}, "forward"),
+    "cold": (1000, {"starts": ("cold",)}, "forward"),
+    "isotropic": (1000, {"noise": "isotropic"}, "forward"),
+    "diagonal": (1000, {"noise": "diagonal"}, "forward"),
+    "rigid": (1000, {"transform": "rigid"}, "forward"),
+    "affine": (1000, {"transform": "affine"}, "forward"),
+    "rigid+nonrigid": (1000, {"transform": "rigid+nonrigid"}, "forward"),
+    "low_rank": (1000, {"low_rank": 100}, "forward"),
+    "local": (1000, {"estep": "local"}, "forward"),
+    "x_cov": (1000, {"x_cov": "iso"}, "forward"),
+    "landmarks": (1000, {"landmarks": "some"}, "forward"),
+    "callback": (1000, {}, "callback"),
+    "grad": (400, {}, "grad"),
+    "grad_unrolled": (400, {"grad_mode": "unrolled", "max_iter": 40}, "grad"),
+    "vmap": (400, {"max_iter": 60}, "vmap"),
+    "vmap_grad": (400, {"max_iter": 60}, "vmap_grad"),
+    "batch": (400, {"max_iter": 60}, "batch"),
+    "large_5000_rank100": (5000, {"low_rank": 100}, "forward"),
+}
+QUICK = ("defaults", "cold", "isotropic", "rigid", "affine", "rigid+nonrigid", "low_rank", "local",
+         "callback", "grad", "vmap", "vmap_grad")
+
+
+def machine() -> str:
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return (f"{cpu}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
+            f"python {platform.python_version()}, jax {jax.__version__}, "
+            f"{jax.devices()[0].platform}")
+
+
+def child(name: str, float32: bool, cache: str | None) -> dict:
+    """One configuration in this (fresh) process."""
+    import jax
+
+    jax.config.update("jax_enable_x64", not float32)
+    from jax._src import monitoring
+
+    ev = {"trace": 0.0, "lower": 0.0, "xla": 0.0, "programs": 0, "cache_hits": 0}
+    keys = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+            "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+            "/jax/core/compile/backend_compile_duration": "xla"}
+
+    def on_duration(event, dur, **kw):
+        k = keys.get(event)
+        if k:
+            ev[k] += dur
+            ev["programs"] += k == "xla"
+
+    def on_event(event, **kw):
+        if event == "/jax/compilation_cache/cache_hits":
+            ev["cache_hits"] += 1
+
+    monitoring.register_event_duration_secs_listener(on_duration)
+    monitoring.register_event_listener(on_event)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import aniso_cpd_jax as acpd
+    from aniso_cpd_jax import datasets
+
+    if cache:
+        acpd.enable_compile_cache(cache, min_compile_seconds=0.0)
+    n, kw, mode = CONFIGS[name]
+    kw = dict(kw)
+    case = datasets.synthetic_case(n, stds=(0.01, 0.01, 0.05), seed=0)
+    X, Y = np.asarray(case.X), np.asarray(case.Y)
+    if kw.get("x_cov") == "iso":
+        kw["x_cov"] = np.full(n, 1e-4)
+    if kw.get("landmarks") == "some":
+        idx = np.arange(0, n, max(1, n // 10))
+        kw["landmarks"] = (idx, idx)
+        kw["landmark_alpha"] = 1e-4
+
+    if mode in ("forward", "callback"):
+        cb = (lambda *a: None) if mode == "callback" else None
+
+        def call():
+            r = acpd.register(X, Y, callback=cb, **kw)
+            return jax.block_until_ready(r.moved)
+    elif mode == "grad":
+        Xj, Yj = jnp.asarray(X), jnp.asarray(Y)
+
+        def loss(Yv):
+            r = acpd.register(Xj, Yv, **kw)
+            return jnp.mean((r.moved - Xj) ** 2)
+
+        f = jax.jit(jax.value_and_grad(loss))
+
+        def call():
+            return jax.block_until_ready(f(Yj))
+    else:  # 8 pairs
+        B = 8
+        cases = [datasets.synthetic_case(n, stds=(0.01, 0.01, 0.05), seed=s) for s in range(B)]
+        Xs = jnp.stack([jnp.asarray(c.X) for c in cases])
+        Ys = jnp.stack([jnp.asarray(c.Y) for c in cases])
+        if mode == "batch":
+            def call():
+                r = acpd.register_batch(list(np.asarray(Xs)), list(np.asarray(Ys)), **kw)
+                return jax.block_until_ready(r.result.moved)
+        else:
+            def moved(Xb, Yb):
+                return jax.vmap(lambda x, y: acpd.register(x, y, **kw).moved)(Xb, Yb)
+
+            if mode == "vmap":
+                f = jax.jit(moved)
+            else:
+                f = jax.jit(jax.value_and_grad(lambda Yb: jnp.mean((moved(Xs, Yb) - Xs) ** 2)))
+
+            def call():
+                return jax.block_until_ready(f(Ys) if mode == "vmap_grad" else f(Xs, Ys))
+
+    t0 = time.perf_counter()
+    call()
+    first = time.perf_counter() - t0
+    snap = dict(ev)
+    t0 = time.perf_counter()
+    call()
+    warm = time.perf_counter() - t0
+    # the programs' size: recompile with the StableHLO dumped (after the timings)
+    with tempfile.TemporaryDirectory() as d:
+        jax.clear_caches()
+        jax.config.update("jax_dump_ir_to", d)
+        jax.config.update("jax_dump_ir_modes", "stablehlo")
+        call()
+        jax.config.update("jax_dump_ir_to", "")
+        size = sum(os.path.getsize(os.path.join(d, f)) for f in os.listdir(d))
+    return {"name": name, "n": n, "mode": mode, "first": first, "warm": warm,
+            "trace": snap["trace"], "lower": snap["lower"], "xla": snap["xla"],
+            "programs": snap["programs"], "cache_hits": snap["cache_hits"],
+            "hlo_kib": size / 1024}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only", default=None, help="comma-separated configuration names")
+    ap.add_argument("--all", action="store_true", help="every configuration (default: quick set)")
+    ap.add_argument("--list", action="store_true", help="list the configurations")
+    ap.add_argument("--float32", action="store_true", help="JAX's default dtype (else float64)")
+    ap.add_argument("--cache", default=None, help="persistent compilation cache folder")
+    ap.add_argument("--repeat", type=int, default=1, help="fresh processes per configuration")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--json", default=None, help="also write the rows to this file")
+    a = ap.parse_args()
+    if a.child:
+        print(json.dumps(child(a.child, a.float32, a.cache)))
+        return
+    if a.list:
+        for k, (n, kw, mode) in CONFIGS.items():
+            print(f"{k:20s} n={n:<6d} {mode:10s} {kw}")
+        return
+    names = a.only.split(",") if a.only else (list(CONFIGS) if a.all else list(QUICK))
+    for nm in names:
+        if nm not in CONFIGS:
+            sys.exit(f"unknown configuration {nm!r}; --list shows them")
+    print(f"# compile time, {'float32' if a.float32 else 'float64'}; {machine()}")
+    print("| configuration | n | programs | trace s | lower s | XLA s | first s | warm s | "
+          "first/warm | HLO KiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for nm in names:
+        for _ in range(a.repeat):
+            cmd = [sys.executable, __file__, "--child", nm]
+            if a.float32:
+                cmd.append("--float32")
+            if a.cache:
+                cmd += ["--cache", a.cache]
+            out = subprocess.run(cmd, capture_output=True, text=True)
+            if out.returncode != 0:
+                print(f"| {nm} | failed: {out.stderr.strip().splitlines()[-1][:80]} |")
+                continue
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            rows.append(r)
+            hits = f" ({r['cache_hits']} cache hits)" if a.cache else ""
+            print(f"| {nm}{hits} | {r['n']} | {r['programs']} | {r['trace']:.2f} | "
+                  f"{r['lower']:.2f} | {r['xla']:.2f} | {r['first']:.2f} | {r['warm']:.2f} | "
+                  f"{r['first'] / r['warm']:.1f}x | {r['hlo_kib']:.0f} |", flush=True)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
