@@ -62,6 +62,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.flatten_util import ravel_pytree
 
 from .em import (
     Chosen,
@@ -79,7 +80,7 @@ from .em import (
     start_limits,
 )
 
-__all__ = ["GMRES", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
+__all__ = ["GMRES", "gmres", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
            "solve_problem"]
 
 
@@ -94,16 +95,24 @@ def _tree_dot(a, b):
 
 @dataclass(frozen=True)
 class GMRES:
-    """Restarted GMRES (``jax.scipy.sparse.linalg.gmres``), matrix-free.
+    """Restarted GMRES(m), matrix-free, with the operator traced once.
 
     ``tol`` is relative to |b|; None picks 1e-8 (float64) or 1e-4 (float32): the operator is
     applied with a relative rounding error of ~1e-9 in float64 (the kernel coefficients W are
     large where G is ill-conditioned), so tighter tolerances only burn iterations.  The operator
     of the EM fixed point is I - J with J's spectral radius EM's local convergence rate < 1, so
     GMRES converges in a few to a few tens of products, where plain fixed-point iteration needs
-    as many as EM itself did.  ``solve_method="incremental"`` (Givens rotations) because the
-    Krylov space of I - J saturates early when G is numerically low-rank, and the "batched"
-    variant returns NaN at such a (happy) breakdown.
+    as many as EM itself did.  ``restart`` is m, the Krylov basis per cycle; ``maxiter`` the
+    number of cycles.
+
+    The whole solve is one ``lax.while_loop`` whose body applies the operator once (to the
+    iterate at the start of a cycle, for the true residual, else to the newest basis vector), so
+    a program holds one copy of it -- each copy is a linearised (or, in reverse mode, transposed)
+    EM iteration, and ``jax.scipy.sparse.linalg.gmres`` traces five per solve.  Arnoldi with
+    classical Gram-Schmidt applied twice, Givens rotations on the Hessenberg column (the
+    "incremental" form: a happy breakdown, which the Krylov space of I - J reaches early when G
+    is numerically low-rank, ends the cycle with the exact solution instead of a NaN).
+    ``solve_method`` names that form; "incremental" is the only one.
     """
 
     tol: float | None = None
@@ -111,16 +120,95 @@ class GMRES:
     maxiter: int = 5
     solve_method: str = "incremental"
 
+    def __post_init__(self):
+        if self.solve_method != "incremental":
+            raise ValueError(f"GMRES.solve_method: only 'incremental' is implemented, got "
+                             f"{self.solve_method!r}")
+        for nm in ("restart", "maxiter"):
+            v = getattr(self, nm)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"GMRES.{nm}: must be a positive integer, got {v!r}")
+
     def solve(self, A, b):
         dt = jax.tree_util.tree_leaves(b)[0].dtype
         tol = self.tol if self.tol is not None else (1e-8 if dt == jnp.float64 else 1e-4)
-        # x0 from shapes only: a zeros_like(b) would make the solve's constants depend on b,
-        # which custom_linear_solve cannot transpose
-        x0 = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), b)
-        x, _ = jax.scipy.sparse.linalg.gmres(A, b, x0, tol=tol, atol=0.0, restart=self.restart,
-                                             maxiter=self.maxiter,
-                                             solve_method=self.solve_method)
-        return x
+        return gmres(A, b, tol=tol, restart=self.restart, maxiter=self.maxiter)
+
+
+def gmres(A, b, *, tol: float, restart: int = 20, maxiter: int = 5):
+    """x with |A x - b| <= tol |b| (or the best after ``maxiter`` cycles of ``restart`` steps),
+    from x0 = 0, for a linear operator A on pytrees like b.  See :class:`GMRES`."""
+    bf, unravel = ravel_pytree(b)
+    n = bf.shape[0]
+    dt = bf.dtype
+    m = int(max(1, min(restart, n)))
+
+    def Af(v):
+        return ravel_pytree(A(unravel(v)))[0].astype(dt)
+
+    # every carry from shapes only (a zeros_like(b) would make the solve's constants depend on
+    # b, which custom_linear_solve cannot transpose)
+    thresh = tol * jnp.linalg.norm(bf)
+    idx = jnp.arange(m + 1)
+    eye = jnp.eye(m, dtype=dt)
+    i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
+    init = (jnp.zeros((n,), dt), jnp.zeros((m + 1, n), dt), jnp.zeros((m + 1, m), dt),
+            jnp.zeros((m + 1,), dt), jnp.zeros((m,), dt), jnp.zeros((m,), dt), i32(0), i32(0),
+            jnp.zeros((), bool))
+
+    def cond(s):
+        return ~s[-1]
+
+    def body(s):
+        x, V, H, g, cs, sn, j, cycles, _ = s
+        start = j == 0
+        w = Af(jnp.where(start, x, V[jnp.maximum(j - 1, 0)]))
+        # a cycle starts: the true residual of x, the first basis vector
+        r = bf - w
+        beta = jnp.linalg.norm(r)
+        V0 = jnp.zeros_like(V).at[0].set(r / jnp.where(beta > 0, beta, 1.0))
+        g0 = jnp.zeros_like(g).at[0].set(beta)
+        done0 = (beta <= thresh) | (cycles >= maxiter)
+        # an Arnoldi step: column c = j - 1 of the Hessenberg matrix, basis vector j
+        c = jnp.maximum(j - 1, 0)
+        mask = (idx < j).astype(dt)
+        h = (V @ w) * mask
+        w = w - V.T @ h
+        h2 = (V @ w) * mask
+        w = w - V.T @ h2
+        h = h + h2
+        hn = jnp.linalg.norm(w)
+        V1 = V.at[j].set(w / jnp.where(hn > 0, hn, 1.0))
+        col = h.at[j].set(hn)
+
+        def rotate(i, col):  # the cycle's earlier rotations, i < c
+            a, bb = col[i], col[i + 1]
+            on = i < c
+            return col.at[i].set(jnp.where(on, cs[i] * a + sn[i] * bb, a)).at[i + 1].set(
+                jnp.where(on, -sn[i] * a + cs[i] * bb, bb))
+
+        col = lax.fori_loop(0, m, rotate, col)
+        a, bb = col[c], col[c + 1]
+        den = jnp.sqrt(a * a + bb * bb)
+        ck = jnp.where(den > 0, a / jnp.where(den > 0, den, 1.0), 1.0)
+        sk = jnp.where(den > 0, bb / jnp.where(den > 0, den, 1.0), 0.0)
+        col = col.at[c].set(den).at[c + 1].set(0.0)
+        H1 = H.at[:, c].set(col)
+        gc = g[c]
+        g1 = g.at[c].set(ck * gc).at[c + 1].set(-sk * gc)
+        end = (jnp.abs(g1[c + 1]) <= thresh) | (j >= m) | (hn <= 0)
+        on = idx[:m] < j
+        R = jnp.where(on[:, None] & on[None, :], H1[:m, :m], eye)
+        y = jax.scipy.linalg.solve_triangular(R, jnp.where(on, g1[:m], 0.0), lower=False)
+        x1 = jnp.where(end, x + V1[:m].T @ y, x)
+        sel = lambda a0, a1: jnp.where(start, a0, a1)  # noqa: E731
+        return (sel(x, x1), sel(V0, V1), sel(jnp.zeros_like(H), H1), sel(g0, g1),
+                sel(jnp.zeros_like(cs), cs.at[c].set(ck)), sel(jnp.zeros_like(sn), sn.at[c].set(sk)),
+                sel(i32(1), jnp.where(end, 0, j + 1)).astype(jnp.int32),
+                sel(cycles, cycles + end.astype(jnp.int32)), start & done0)
+
+    x = lax.while_loop(cond, body, init)[0]
+    return unravel(x)
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,9 @@ def configurations(quick: bool):
     yield from extras[: 2 if quick else None]
 
 
+_JITTED = {}  # one jitted function per configuration, reused by its seeds (as a pipeline would)
+
+
 def run_one(kind, n, kw, seed):
     case = datasets.synthetic_case(n, stds=(0.01, 0.01, 0.05), seed=seed)
     kw = dict(kw)
@@ -74,14 +77,20 @@ def run_one(kind, n, kw, seed):
         ok = np.all(np.isfinite(out)) and int(r.status) in (0, 1)
     elif kind == "grad":
         X, Y = jnp.asarray(case.X), jnp.asarray(case.Y)
-        f = jax.jit(jax.value_and_grad(lambda Yv: jnp.mean((acpd.register(X, Yv, **kw).moved - X) ** 2)))
-        v, g = f(Y)
+        key = (kind, n, repr(sorted(kw.items())))
+        if key not in _JITTED:
+            _JITTED[key] = jax.jit(jax.value_and_grad(
+                lambda Yv, Xv: jnp.mean((acpd.register(Xv, Yv, **kw).moved - Xv) ** 2)))
+        v, g = _JITTED[key](Y, X)
         ok = bool(np.isfinite(float(v)) and np.all(np.isfinite(np.asarray(g))))
     else:  # vmap of 4 pairs
         cs = [datasets.synthetic_case(n, seed=seed + k) for k in range(4)]
         Xs = jnp.stack([jnp.asarray(c.X) for c in cs])
         Ys = jnp.stack([jnp.asarray(c.Y) for c in cs])
-        out = jax.jit(jax.vmap(lambda x, y: acpd.register(x, y, **kw).moved))(Xs, Ys)
+        key = (kind, n, repr(sorted(kw.items())))
+        if key not in _JITTED:
+            _JITTED[key] = jax.jit(jax.vmap(lambda x, y: acpd.register(x, y, **kw).moved))
+        out = _JITTED[key](Xs, Ys)
         ok = bool(np.all(np.isfinite(np.asarray(out))))
     return ok
 
@@ -109,6 +118,7 @@ def main():
             failed += not run_one(kind, n, kw, s)
         if a.clear_every and i % a.clear_every == 0:
             jax.clear_caches()
+            _JITTED.clear()
         if i % group == 0 or i == len(cfgs):
             r = rss_mib()
             first_rss = r if first_rss is None else first_rss

@@ -8,6 +8,7 @@ import sys
 import textwrap
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -225,3 +226,67 @@ def test_progress_programs_stay_in_the_persistent_cache(tmp_path):
     assert first["hits"] == 0
     assert again["hits"] >= 3 and near["hits"] >= 3, (again, near)  # prepare, advance, conclude
     assert again["moved0"] == first["moved0"]
+
+
+# --- the adjoint's GMRES: one operator application per program --------------------------------
+
+def _system(n, rho, seed):
+    rng = np.random.default_rng(seed)
+    J = rng.normal(size=(n, n))
+    J = rho * J / np.max(np.abs(np.linalg.eigvals(J)))
+    return np.eye(n) - J, rng.normal(size=n)
+
+
+@pytest.mark.parametrize("n,restart,maxiter", [(3, 20, 5), (30, 20, 5), (40, 8, 30)])
+def test_gmres_solves_against_numpy(n, restart, maxiter):
+    from aniso_cpd_jax.diff import gmres
+
+    A, b = _system(n, 0.8, n)
+    x = gmres(lambda v: jnp.asarray(A) @ v, jnp.asarray(b), tol=1e-11, restart=restart,
+              maxiter=maxiter)
+    x_ref = np.linalg.solve(A, b)
+    assert np.linalg.norm(A @ np.asarray(x) - b) <= 1e-10 * np.linalg.norm(b)
+    assert np.max(np.abs(np.asarray(x) - x_ref)) <= 1e-9 * np.max(np.abs(x_ref))
+
+
+def test_gmres_happy_breakdown_pytree_vmap():
+    """A low-rank J (the Krylov space saturates after 3 steps) gives the exact solution, not
+    NaN; pytrees and vmap work."""
+    from aniso_cpd_jax.diff import gmres
+
+    rng = np.random.default_rng(1)
+    U = rng.normal(size=(50, 3))
+    A = np.eye(50) - 0.5 * U @ np.linalg.pinv(U)
+    b = rng.normal(size=50)
+    x = gmres(lambda v: jnp.asarray(A) @ v, jnp.asarray(b), tol=1e-13)
+    assert np.all(np.isfinite(np.asarray(x)))
+    assert np.linalg.norm(A @ np.asarray(x) - b) <= 1e-12 * np.linalg.norm(b)
+
+    def op(v):
+        return {"a": 2.0 * v["a"], "b": v["b"] - 0.5 * v["a"][:2]}
+
+    bs = {"a": jnp.ones((4, 2)), "b": jnp.arange(4.0)[:, None] * jnp.ones((4, 2))}
+    out = jax.vmap(lambda bb: gmres(op, bb, tol=1e-12))(bs)
+    np.testing.assert_allclose(np.asarray(out["a"]), 0.5, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(out["b"]), np.asarray(bs["b"]) + 0.25, rtol=1e-12)
+
+
+def test_gradient_program_traces_the_adjoint_operator_twice(case, monkeypatch):
+    """jit(value_and_grad) through register traces the fixed-point operator once per solve (the
+    tangent solve and its transpose), where jax.scipy's GMRES traced it five times each."""
+    from aniso_cpd_jax import diff
+
+    orig = diff.gmres
+    calls = []
+
+    def counting(A, b, **kw):
+        def A2(v):
+            calls.append(1)
+            return A(v)
+        return orig(A2, b, **kw)
+
+    monkeypatch.setattr(diff, "gmres", counting)
+    X, Y = jnp.asarray(case.X), jnp.asarray(case.Y)
+    f = jax.jit(jax.value_and_grad(lambda Yv: jnp.mean((acpd.register(X, Yv).moved - X) ** 2)))
+    f.trace(Y)
+    assert len(calls) == 2
