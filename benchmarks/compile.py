@@ -7,6 +7,8 @@ configuration, each in a fresh process (empty in-memory caches; no persistent ca
     python benchmarks/compile.py --list
     python benchmarks/compile.py --float32
     python benchmarks/compile.py --cache /tmp/acpd-cache --only defaults   # run twice: hits
+    git worktree add /tmp/before <commit>                        # an earlier version of the package
+    python benchmarks/compile.py --compare /tmp/before --repeat 2   # before/after, interleaved
 
 Columns: programs (XLA compilations in the first call), trace / lower / XLA seconds (JAX's
 monitoring events), first call, warm call (the same call again), first / warm, and the size of
@@ -18,6 +20,7 @@ within one run.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -180,6 +183,9 @@ def main():
     ap.add_argument("--repeat", type=int, default=1, help="fresh processes per configuration")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", default=None, help="also write the rows to this file")
+    ap.add_argument("--compare", default=None, metavar="DIR",
+                    help="a checkout of another version: each configuration runs with its package "
+                    "(PYTHONPATH=DIR, rows 'before') and with this one, interleaved")
     a = ap.parse_args()
     if a.child:
         print(json.dumps(child(a.child, a.float32, a.cache)))
@@ -197,21 +203,28 @@ def main():
           "first/warm | HLO KiB |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
+    versions = [("before", a.compare), ("", None)] if a.compare else [("", None)]
     for nm in names:
-        for _ in range(a.repeat):
+        for _, (tag, path) in itertools.product(range(a.repeat), versions):
             cmd = [sys.executable, __file__, "--child", nm]
             if a.float32:
                 cmd.append("--float32")
             if a.cache:
                 cmd += ["--cache", a.cache]
-            out = subprocess.run(cmd, capture_output=True, text=True)
+            env = dict(os.environ)
+            if path:
+                env["PYTHONPATH"] = os.path.abspath(path) + os.pathsep + env.get("PYTHONPATH", "")
+            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            label = f"{nm} ({tag})" if tag else nm
             if out.returncode != 0:
-                print(f"| {nm} | failed: {out.stderr.strip().splitlines()[-1][:80]} |")
+                err = (out.stderr.strip().splitlines() or ["?"])[-1][:80]
+                print(f"| {label} | failed: {err} |")
                 continue
             r = json.loads(out.stdout.strip().splitlines()[-1])
+            r["version"] = tag or "this"
             rows.append(r)
             hits = f" ({r['cache_hits']} cache hits)" if a.cache else ""
-            print(f"| {nm}{hits} | {r['n']} | {r['programs']} | {r['trace']:.2f} | "
+            print(f"| {label}{hits} | {r['n']} | {r['programs']} | {r['trace']:.2f} | "
                   f"{r['lower']:.2f} | {r['xla']:.2f} | {r['first']:.2f} | {r['warm']:.2f} | "
                   f"{r['first'] / r['warm']:.1f}x | {r['hlo_kib']:.0f} |", flush=True)
     if a.json:

@@ -7,8 +7,12 @@ without crashing, with its memory reported.
     python benchmarks/soak.py --quick            # a smaller run (CI smoke)
 
 Prints, per group of configurations, the registrations run, the resident memory (RSS) now and
-its peak, the compiled programs held by register's jit cache and the elapsed time; at the end
-the RSS growth after the first group (the process's fixed start-up cost excluded).  Every
+its peak, the compiled programs held by register's jit cache, the process's memory mappings and
+the elapsed time; at the end the RSS growth after the first group (the process's fixed start-up
+cost excluded).  Every compiled program keeps ~300 (forward) to ~1000 (gradient) mappings
+alive, against Linux's default limit of 65530 per process: a process that keeps compiling new
+programs crashes inside XLA's compiler once it is reached ("LLVM compilation error: Cannot
+allocate memory", then a segfault).  ``--clear-every`` shows the remedy (``jax.clear_caches()``).  Every
 result is checked for finiteness and convergence status, so a silent failure is counted too.
 """
 
@@ -37,6 +41,17 @@ def rss_mib() -> float:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
     except OSError:
         return peak_mib()
+
+
+def n_maps() -> int:
+    """Memory mappings of this process (Linux; -1 elsewhere).  Each compiled XLA:CPU program
+    keeps its kernels' code mapped, and Linux allows 65530 mappings per process
+    (vm.max_map_count): past it, XLA's LLVM JIT fails and the process crashes."""
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return -1
 
 
 def peak_mib() -> float:
@@ -107,7 +122,7 @@ def main():
     print(f"soak: {len(cfgs)} configurations x {seeds} seeds; jax {jax.__version__}; "
           f"clear every {a.clear_every or 'never'}")
     print(f"{'configs':>7} {'runs':>5} {'failed':>6} {'RSS MiB':>8} {'peak MiB':>8} "
-          f"{'jit cache':>9} {'s':>7}")
+          f"{'jit cache':>9} {'mappings':>8} {'s':>7}")
     t0 = time.perf_counter()
     runs = failed = 0
     first_rss = None
@@ -123,10 +138,12 @@ def main():
             r = rss_mib()
             first_rss = r if first_rss is None else first_rss
             print(f"{i:>7d} {runs:>5d} {failed:>6d} {r:>8.0f} {peak_mib():>8.0f} "
-                  f"{api._register_impl._cache_size():>9d} {time.perf_counter() - t0:>7.1f}",
+                  f"{api._register_impl._cache_size():>9d} {n_maps():>8d} "
+                  f"{time.perf_counter() - t0:>7.1f}",
                   flush=True)
     print(f"done: {runs} registrations over {len(cfgs)} configurations, {failed} failed; RSS grew "
-          f"{rss_mib() - first_rss:.0f} MiB after the first group (peak {peak_mib():.0f} MiB)")
+          f"{rss_mib() - first_rss:.0f} MiB after the first group (peak {peak_mib():.0f} MiB); "
+          f"{n_maps()} memory mappings (the limit: vm.max_map_count)")
     raise SystemExit(1 if failed else 0)
 
 

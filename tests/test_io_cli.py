@@ -92,23 +92,32 @@ def test_saved_result_transforms_like_the_original(tmp_path, case, opts):
 
 @pytest.mark.slow
 def test_progress_callback(case):
+    """Concrete inputs: the hook is called between compiled chunks with increasing iterations,
+    the history's objective at each and the last iteration of every start; under grad (traced
+    inputs) once per iteration from inside the program."""
     calls = []
 
     def hook(it, E, std):
         calls.append((it, E, np.asarray(std)))
 
     r = acpd.register(case.X, case.Y, callback=hook, starts=("cold",))
-    assert [c[0] for c in calls] == list(range(int(r.n_iter)))
-    np.testing.assert_allclose([c[1] for c in calls], np.asarray(r.history)[: int(r.n_iter)])
+    its = [c[0] for c in calls]
+    assert its == sorted(set(its)) and its[-1] == int(r.n_iter) - 1
+    np.testing.assert_allclose([c[1] for c in calls], np.asarray(r.history)[its])
     assert calls[-1][2].shape == (3,) and np.all(np.diff(calls[-1][2]) >= 0)
     calls.clear()
     both = acpd.register(case.X, case.Y, callback=hook)  # two starts: two runs reported
-    assert len(calls) == int(np.sum(np.asarray(both.start_iters)))
+    its = [c[0] for c in calls]
+    ends = [its[k] for k in range(len(its)) if k + 1 == len(its) or its[k + 1] <= its[k]]
+    assert ends == [int(n) - 1 for n in np.asarray(both.start_iters)]
     # the result does not depend on the hook, and gradients still work
     np.testing.assert_array_equal(np.asarray(both.moved), np.asarray(acpd.register(case.X, case.Y).moved))
+    calls.clear()
     g = jax.grad(lambda X: jnp.sum(acpd.register(X, case.Y, callback=hook, max_iter=10,
                                                  starts=("cold",)).moved))(jnp.asarray(case.X))
     assert np.all(np.isfinite(np.asarray(g)))
+    n10 = int(acpd.register(case.X, case.Y, max_iter=10, starts=("cold",)).n_iter)
+    assert [c[0] for c in calls] == list(range(n10))
     with pytest.raises(ValueError, match="callback"):
         acpd.register(case.X, case.Y, callback=3)
 
