@@ -617,8 +617,8 @@ def _chunk_conclude(su, prob, states, opts):
     return _conclude(su, em.chosen_output(prob, best), sinfo, **opts)
 
 
-#: the chunks of ``register(callback=...)`` aim at this many seconds each (the first chunk is
-#: one iteration, which also compiles the loop program)
+#: the chunks of ``register(callback=...)`` aim at this many seconds each (the first chunk of
+#: each start is one iteration, which times an iteration)
 CHUNK_SECONDS = 0.25
 
 
@@ -809,7 +809,9 @@ def register(
         of 16 sizes per doubling, :func:`bucket_size`: at most ~7 % more points, typically
         2-3 %) or to the given size, so that one compiled program (in memory or in the
         persistent cache) serves every size in the bucket.  The result is cut back to the real
-        points.  With ``downsample=K`` a set of at most K points is padded to at most K.
+        points.  With ``downsample=K`` a set of at most K points is padded to at most K, and
+        the random draw of a larger set is over the padded set: another, equally uniform,
+        sample of its real points than the unpadded run's.
       landmarks: None, or known correspondences ``(y_index, x_index)`` -- integer arrays of
         equal length K: model point ``y_index[k]`` should land on observed point
         ``x_index[k]`` -- or ``(y_index, x_index, confidence)`` with a non-negative weight per

@@ -156,3 +156,27 @@ def test_second_order_raises_clearly(problem):
                                             grad_mode=mode).moved ** 2)
         with pytest.raises(NotImplementedError, match="not differentiable"):
             jax.hessian(f)(1.5)
+
+
+@pytest.mark.parametrize("rule", ["jvp", pytest.param("vjp", marks=pytest.mark.slow)])
+def test_grad_through_the_result_statistics(problem, rule):
+    """The objective and the posterior sums come from the loop's last E-step and carry the
+    E-step's derivative at the solution (jvp rule: its JVP; vjp rule: its VJP added to the
+    adjoint's right side): d/dX of objective + a weighted P1 + |moved|^2 against central
+    finite differences, and the two rules against each other."""
+    X, Y, _, _, dirs = problem
+    wts = jnp.linspace(0.0, 1.0, Y.shape[0])
+
+    def loss(Xv, mode):
+        # tol=0: run to the fixed point (machine precision), as the other checks here
+        r = acpd.register(Xv, Y, grad_mode=mode, tol=0.0, max_iter=80, w=0.1, starts=("cold",))
+        return r.objective + jnp.sum(r.P1 * wts) + jnp.sum(r.moved ** 2)
+
+    g = jax.jit(jax.grad(lambda Xv: loss(Xv, diff.Implicit(rule=rule))))(X)
+    v = dirs["X"]
+    f = jax.jit(lambda Xv: loss(Xv, "implicit"))
+    fd = (f(X + H * v) - f(X - H * v)) / (2 * H)
+    assert rel(float(jnp.vdot(g, v)), float(fd)) < 1e-5
+    if rule == "vjp":
+        g_jvp = jax.jit(jax.grad(lambda Xv: loss(Xv, diff.Implicit(rule="jvp"))))(X)
+        assert float(jnp.max(jnp.abs(g - g_jvp))) <= 1e-7 * float(jnp.max(jnp.abs(g_jvp)))
