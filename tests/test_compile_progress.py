@@ -207,6 +207,7 @@ CACHE_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_progress_programs_stay_in_the_persistent_cache(tmp_path):
     """A second process with a progress callback, and one on a nearby size (same bucket), load
     every program of the registration from the persistent cache."""
