@@ -1020,7 +1020,9 @@ def _pad_set(P, wts, size):
 def check_cov(name, C, n, d, dt):
     """Validate per-point covariances at the Python boundary and return them as (n, d, d):
     (n,) isotropic variances, (n, d) per-axis variances or (n, d, d) symmetric PSD matrices;
-    finite, non-negative (values are not checked when traced)."""
+    finite, non-negative (values are not checked when traced).  Symmetry and the smallest
+    eigenvalue are checked to max(1e-8, 64 eps) of the largest entry, eps the input's own
+    precision (float32 rounding leaves PSD matrices slightly indefinite)."""
     if C is None:
         return None
     if isinstance(C, (list, tuple)):
@@ -1041,12 +1043,17 @@ def check_cov(name, C, n, d, dt):
             raise ValueError(f"{name}: variances must be non-negative, min {a.min():.3g}")
         if a.ndim == 3 and n:
             scale = max(float(np.max(np.abs(a))), 1e-300)
+            # rounding of the input's own precision: a float32 covariance built as
+            # U diag(l) U^T has eigenvalues down to a few eps32 * |C| below zero
+            in_dt = jnp.result_type(C)
+            eps = float(jnp.finfo(in_dt).eps) if jnp.issubdtype(in_dt, jnp.floating) else 0.0
+            rtol = max(1e-8, 64 * eps)
             asym = float(np.max(np.abs(a - np.swapaxes(a, 1, 2))))
-            if asym > 1e-8 * scale:
+            if asym > rtol * scale:
                 raise ValueError(f"{name}: covariances must be symmetric (max |C - C^T| = "
                                  f"{asym:.3g})")
             lo = float(np.min(np.linalg.eigvalsh(0.5 * (a + np.swapaxes(a, 1, 2)))))
-            if lo < -1e-8 * scale:
+            if lo < -rtol * scale:
                 raise ValueError(f"{name}: covariances must be positive semi-definite "
                                  f"(smallest eigenvalue {lo:.3g})")
     C = jnp.asarray(C, dt)

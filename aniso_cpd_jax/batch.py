@@ -51,7 +51,9 @@ def pad_points(sets: Sequence, size: int | None = None, weights: Sequence | None
     size = int(sizes.max()) if size is None else int(size)
     if size < sizes.max():
         raise ValueError(f"pad size {size} is smaller than the largest set ({sizes.max()})")
-    dtype = dtype or jnp.result_type(*[a.dtype for a in arrs], float)
+    # the inputs' floating type as JAX will run it (float32 unless x64 is on), without JAX's
+    # "float64 requested ... truncated" warning that jnp.result_type would print
+    dtype = dtype or jax.dtypes.canonicalize_dtype(np.result_type(*[a.dtype for a in arrs], float))
     out = np.empty((len(arrs), size, d), dtype)
     wts = np.zeros((len(arrs), size), dtype)
     for i, a in enumerate(arrs):

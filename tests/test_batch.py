@@ -268,3 +268,24 @@ def test_vmap_of_grad_with_factored_solve(monkeypatch):
             # batched adjoint is solved a little further than the single one: 1e-6, not 1e-12
             np.testing.assert_allclose(a[i], b, rtol=0, atol=1e-6 * scale)
     jax.clear_caches()
+
+
+def test_float32_batch_and_shape_model_print_no_dtype_warning():
+    """JAX's default dtype (x64 off, a fresh process): register_batch and build_shape_model on
+    float64 NumPy inputs run in float32 without JAX's "float64 requested ... truncated"
+    warning (warnings are errors in the child)."""
+    code = textwrap.dedent("""
+        import numpy as np
+        import aniso_cpd_jax as acpd
+        from aniso_cpd_jax import datasets, shape_model as sm
+        c = datasets.synthetic_case(60, seed=0)
+        r = acpd.register_batch([c.X, c.X[:50]], c.Y, max_iter=3)
+        assert r.moved.dtype == np.float32, r.moved.dtype
+        fam = datasets.shape_family(n_shapes=6, n=40, n_modes=2)
+        sm.build_shape_model(fam.shapes, fam.template)
+        print("ok")
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    out = subprocess.run([sys.executable, "-W", "error::UserWarning", "-c", code],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]

@@ -288,6 +288,28 @@ def test_x_cov_validation():
         ac.register_batch([c.X, c.X], [c.Y, c.Y], x_cov=[c.x_cov, c.x_cov[:-1]])
 
 
+def test_x_cov_check_at_the_inputs_precision():
+    """float32 covariances built as U diag(l) U^T (surface_covariances in float32) are PSD to
+    float32 rounding: accepted (their smallest eigenvalue was -4e-7 of the largest entry here,
+    a few eps32); a clearly indefinite one is still refused in float32, and the float64 check
+    stays at 1e-8 of the largest entry."""
+    c = datasets.synthetic_case(200, stds=(0.01, 0.01, 0.05), seed=0)
+    X32 = np.asarray(c.X, np.float32)
+    C32 = np.asarray(ac.surface_covariances(X32, tangent_scale=0.5))
+    assert C32.dtype == np.float32
+    r = ac.register(X32, np.asarray(c.Y, np.float32), x_cov=C32, max_iter=3)
+    assert r.moved.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(r.moved)))
+    scale = float(np.abs(C32).max())
+    bad = C32.copy()
+    bad[0] -= 1e-3 * scale * np.eye(3, dtype=np.float32)  # eigenvalues pushed below zero
+    with pytest.raises(ValueError, match="semi-definite"):
+        ac.register(X32, np.asarray(c.Y, np.float32), x_cov=bad)
+    C64 = C32.astype(np.float64)
+    C64[0] -= 1e-6 * scale * np.eye(3)  # 1e-6 of the scale: refused in float64
+    with pytest.raises(ValueError, match="semi-definite"):
+        ac.register(c.X, c.Y, x_cov=C64)
+
+
 @pytest.mark.slow
 def test_float32_and_downsample():
     c = datasets.heteroscedastic_case(n=200, seed=5)
