@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import em
-from .diff import as_grad_mode, run_em_diff
+from .diff import as_grad_mode, run_em_diff, solve_problem
 from .em import start_limits
 from .estep_local import ESTEPS, resolve_estep
 from .landmarks import check_landmarks, make_landmarks, n_landmark_points
@@ -334,8 +334,8 @@ def memory_budget() -> int:
 
 
 def exact_kernel_bytes(M: int, itemsize: int) -> int:
-    """Memory of the exact kernel: the M x M matrix G, plus 10 % (measured: 7 GiB at M = 30 000
-    in float64, G alone being 6.7 GiB)."""
+    """Memory of the exact kernel: the M x M matrix G plus 10 % for the solve's work space
+    (the figure at M = 30 000 is in the user guide's page on large point sets)."""
     return int(1.1 * M * M * itemsize)
 
 
@@ -575,12 +575,9 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
     """The whole registration as one program (options static, see :func:`register`)."""
     su = _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks, landmark_alpha, x_cov,
                 **opts)
-    out, sinfo = run_em_diff(su["Xn"], su["Yn"], su["x_weights"], su["y_weights"], su["tmodel"],
-                             su["nmodel"], su["hyper"], max_iter=opts["max_iter"],
-                             order=opts["order"], block=opts["block"],
-                             grad_mode=opts["grad_mode"], limits=opts["limits"],
-                             strategy=opts["starts_strategy"], select=opts["select"],
-                             callback=opts["callback"], estep_mode=opts["estep"])
+    out, sinfo = solve_problem(_problem(su, **opts), max_iter=opts["max_iter"],
+                               grad_mode=opts["grad_mode"], limits=opts["limits"],
+                               strategy=opts["starts_strategy"], select=opts["select"])
     return _conclude(su, out, sinfo, **opts)
 
 
@@ -803,15 +800,14 @@ def register(
         /``grad`` (traced inputs) ``f`` is instead called once per iteration from inside the
         program (``jax.debug.callback``; static: pass the same function object to reuse a
         compilation; such programs are not cached across processes).
-      pad_to: None (default), ``"bucket"`` or an int.  Pad X and Y with weight-0 points (exact
-        in the model: only the rounding of differently shaped sums differs, measured 1e-15 to
-        6e-11 on the moved points in float64 after EM's iterations) up to a size bucket (the next
-        of 16 sizes per doubling, :func:`bucket_size`: at most ~7 % more points, typically
-        2-3 %) or to the given size, so that one compiled program (in memory or in the
-        persistent cache) serves every size in the bucket.  The result is cut back to the real
-        points.  With ``downsample=K`` a set of at most K points is padded to at most K, and
-        the random draw of a larger set is over the padded set: another, equally uniform,
-        sample of its real points than the unpadded run's.
+      pad_to: None (default), ``"bucket"`` or an int.  Pad X and Y with weight-0 points up to
+        a size bucket (the next of 16 sizes per doubling, :func:`bucket_size`) or to the given
+        size, so that one compiled program (in memory or in the persistent cache) serves every
+        size in the bucket.  Exact in the model: every count, mean and sum is weighted, so only
+        the rounding of differently shaped sums differs (figures: docs/benchmarks.md).  The
+        result is cut back to the real points.  With ``downsample=K`` a set of at most K
+        points is padded to at most K, and the random draw of a larger set is over the padded
+        set: another, equally uniform, sample of its real points than the unpadded run's.
       landmarks: None, or known correspondences ``(y_index, x_index)`` -- integer arrays of
         equal length K: model point ``y_index[k]`` should land on observed point
         ``x_index[k]`` -- or ``(y_index, x_index, confidence)`` with a non-negative weight per
@@ -824,8 +820,7 @@ def register(
       landmark_alpha: the landmark residuals' variance alpha, in X's squared units (small =
         trusted; ECPD's ``e_alpha``, default 1e-8).  Traced (differentiable).  In float32 prefer
         alpha >= 1e-6 of X's squared scale: smaller values (the default included) ill-condition
-        the M-step systems (measured: float32 results matched float64, but E rose slightly in
-        a few iterations).
+        the M-step systems, and E can rise slightly in a few iterations.
 
       init: where the starts begin (static).  ``"identity"`` (default): the identity transform.
         ``"pca"`` (rigid and rigid+nonrigid): also from each rotation that takes Y's principal
@@ -930,8 +925,8 @@ def register(
         estep = resolve_estep(estep, M_real, N_real, X.shape[1])
         Np_ = _padded_size("pad_to", pad_to, N_real, downsample)
         Mp_ = _padded_size("pad_to", pad_to, M_real, downsample)
-        X, x_weights = _pad_set(X, x_weights, Np_)
-        Y, y_weights = _pad_set(Y, y_weights, Mp_)
+        X, x_weights = pad_set(X, x_weights, Np_)
+        Y, y_weights = pad_set(Y, y_weights, Mp_)
         if x_cov is not None and Np_ > N_real:
             x_cov = jnp.concatenate([x_cov, jnp.zeros((Np_ - N_real,) + x_cov.shape[1:], dt)])
     scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
@@ -1007,8 +1002,10 @@ def _padded_size(name, pad_to, n, downsample):
     return size
 
 
-def _pad_set(P, wts, size):
-    """P (n, d) and its weights padded to ``size`` rows: copies of the weighted mean, weight 0."""
+def pad_set(P, wts, size):
+    """P (n, d) and its weights padded to ``size`` rows: copies of the weighted mean (finite,
+    inside the data's range), weight 0.  Works on traced arrays (``register(pad_to=...)``
+    under jit) and backs :func:`aniso_cpd_jax.batch.pad_points`."""
     n = P.shape[0]
     if size == n:
         return P, wts

@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .api import RegistrationResult, check_cov, register, unpad_result
+from .api import RegistrationResult, check_cov, pad_set, register, unpad_result
 from .landmarks import check_landmarks
 
 __all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result"]
@@ -54,16 +54,15 @@ def pad_points(sets: Sequence, size: int | None = None, weights: Sequence | None
     # the inputs' floating type as JAX will run it (float32 unless x64 is on), without JAX's
     # "float64 requested ... truncated" warning that jnp.result_type would print
     dtype = dtype or jax.dtypes.canonicalize_dtype(np.result_type(*[a.dtype for a in arrs], float))
-    out = np.empty((len(arrs), size, d), dtype)
-    wts = np.zeros((len(arrs), size), dtype)
+    out, wts = [], []
     for i, a in enumerate(arrs):
         wi = np.ones(len(a)) if weights is None or weights[i] is None else np.asarray(weights[i], float)
         if wi.shape != (len(a),):
             raise ValueError(f"weights {i}: expected shape ({len(a)},), got {wi.shape}")
-        out[i, : len(a)] = a
-        out[i, len(a):] = (wi @ a) / max(wi.sum(), 1e-300)
-        wts[i, : len(a)] = wi
-    return out, wts, sizes
+        P, w = pad_set(jnp.asarray(a, dtype), jnp.asarray(wi, dtype), size)
+        out.append(np.asarray(P))
+        wts.append(np.asarray(w))
+    return np.stack(out), np.stack(wts), sizes
 
 
 def batch_mesh(devices=None):
@@ -270,8 +269,8 @@ def register_batch(
       strategy: how the items run inside the one compiled program.  ``"vmap"``: vectorised, one
         EM loop for the whole batch that runs until the slowest item converges (converged items
         are frozen), best on accelerators.  ``"map"``: ``lax.map`` over the items, each EM loop
-        stopping at its own convergence, best on CPU (measured, 40 face50 registrations, 2-core
-        CPU: "vmap" took 2.7x the time of "map"; benchmarks/bench_batch.py).  ``"auto"``
+        stopping at its own convergence, best on CPU (a vectorised loop runs the slowest item's
+        iterations for every item; figures in docs/benchmarks.md).  ``"auto"``
         (default): "map" when the devices are CPUs, else "vmap".  Results agree to rounding;
         with sharding, "map" maps over the items of each device.
       landmarks: None, one ``(y_index, x_index[, confidence])`` tuple for every item, or a list

@@ -15,11 +15,12 @@ import os
 __all__ = ["enable_compile_cache", "default_cache_dir"]
 
 
-def default_cache_dir() -> str:
-    """``$ACPD_CACHE_DIR``, else ``$XDG_CACHE_HOME/aniso_cpd_jax/jax`` (``~/.cache/...``)."""
+def default_cache_dir() -> str | None:
+    """``$ACPD_CACHE_DIR``, else ``$XDG_CACHE_HOME/aniso_cpd_jax/jax`` (``~/.cache/...``); None
+    when ``ACPD_CACHE_DIR`` is ``off`` (or ``0``, ``none``, empty): the cache stays off."""
     env = os.environ.get("ACPD_CACHE_DIR")
-    if env:
-        return env
+    if env is not None:
+        return None if env.strip().lower() in ("", "off", "0", "none") else env
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "aniso_cpd_jax", "jax")
 
@@ -31,8 +32,9 @@ def enable_compile_cache(path: str | os.PathLike | None = None, *,
     not stored (JAX's ``jax_persistent_cache_min_compile_time_secs``).
 
     Returns the folder, or None when it cannot be created (a read-only home: JAX then compiles
-    as usual).  Programs with host callbacks are never stored by JAX; ``register(callback=...)``
-    with concrete inputs runs callback-free programs, so its progress reporting keeps the cache.
+    as usual) or when ``path`` is None and ``ACPD_CACHE_DIR=off``.  JAX never stores programs
+    with host callbacks; ``register(callback=...)`` with concrete inputs runs callback-free
+    programs, so its progress reporting keeps the cache.
     """
     import jax
 
@@ -40,6 +42,8 @@ def enable_compile_cache(path: str | os.PathLike | None = None, *,
             or min_compile_seconds < 0:
         raise ValueError(f"min_compile_seconds: must be a number >= 0, got {min_compile_seconds!r}")
     d = os.fspath(path) if path is not None else default_cache_dir()
+    if d is None:
+        return None
     try:
         os.makedirs(d, exist_ok=True)
         if not os.access(d, os.W_OK):
@@ -48,5 +52,4 @@ def enable_compile_cache(path: str | os.PathLike | None = None, *,
         return None
     jax.config.update("jax_compilation_cache_dir", d)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
-    # JAX also caches small entries by size; keep its default (0: every entry over the time bar)
     return d

@@ -13,12 +13,14 @@ persistent compilation cache (``ACPD_CACHE_DIR`` moves it; ``ACPD_CACHE_DIR=off`
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .cache import default_cache_dir as cache_dir  # the command line's cache folder (None: off)
+from .cache import enable_compile_cache
 
 __all__ = ["main", "demo"]
 
@@ -103,24 +105,12 @@ AUTO_DOWNSAMPLE_OVER = 20000
 AUTO_DOWNSAMPLE = 5000
 
 
-def cache_dir() -> str | None:
-    """The persistent compilation cache folder of the command line (None: disabled)."""
-    env = os.environ.get("ACPD_CACHE_DIR")
-    if env is not None and env.strip().lower() in ("", "off", "0", "none"):
-        return None
-    from .cache import default_cache_dir
-
-    return default_cache_dir()
-
-
 def _setup_jax(float32: bool):
     import jax
 
-    from .cache import enable_compile_cache
-
     if not float32:
         jax.config.update("jax_enable_x64", True)
-    d = cache_dir()
+    d = cache_dir()  # ACPD_CACHE_DIR moves it, =off disables it
     if d:
         enable_compile_cache(d)  # a read-only home: runs without the cache
     return jax
@@ -140,14 +130,12 @@ class Progress:
         self.quiet, self.stream, self.total = quiet, stream, total
         self.bar, self.name, self.t0, self.it = None, None, None, 0
         self.tty = hasattr(stream, "isatty") and stream.isatty()
-        self.times = {}
         self.t_line = 0.0
 
     def _end_phase(self):
         if self.name is None:
             return
         dt = time.perf_counter() - self.t0
-        self.times[self.name] = dt
         if self.bar is not None:  # the bar ends at the iterations actually run
             self.bar.total = max(self.bar.n, 1)
             self.bar.refresh()

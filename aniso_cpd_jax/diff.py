@@ -107,8 +107,8 @@ class GMRES:
 
     The whole solve is one ``lax.while_loop`` whose body applies the operator once (to the
     iterate at the start of a cycle, for the true residual, else to the newest basis vector), so
-    a program holds one copy of it -- each copy is a linearised (or, in reverse mode, transposed)
-    EM iteration, and ``jax.scipy.sparse.linalg.gmres`` traces five per solve.  Arnoldi with
+    a program holds one copy of it: each copy is a linearised (or, in reverse mode, transposed)
+    EM iteration, and a GMRES that calls the operator in several places compiles as many.  Arnoldi with
     classical Gram-Schmidt applied twice, Givens rotations on the Hessenberg column (the
     "incremental" form: a happy breakdown, which the Krylov space of I - J reaches early when G
     is numerically low-rank, ends the cycle with the exact solution instead of a NaN).

@@ -421,9 +421,9 @@ def run_loop(prob: EMProblem, s: EMState, max_iter: int, stop_at=None) -> EMStat
         stop = stopped(s)
         if prob.callback is not None:
             report(prob, s, E, ~stop)
-        nxt = em_update(prob, s, T, st, E)
-        last = s._replace(fin=(T, st, E), done=s.done | stop)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), last, nxt)
+        # the last pass keeps its E-step and skips the M-steps
+        return lax.cond(stop, lambda: s._replace(fin=(T, st, E), done=s.done | stop),
+                        lambda: em_update(prob, s, T, st, E))
 
     return lax.while_loop(cond, body, s)
 

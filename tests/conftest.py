@@ -42,13 +42,11 @@ def load_shared(rel: str) -> np.ndarray:
 def _release_compiled_programs():
     """Drop JAX's compiled programs after each test module.
 
-    Every compiled XLA:CPU program keeps its kernels' code mapped (about 300 memory mappings for
-    a forward registration, more for a gradient program), and Linux allows 65530 mappings per
-    process (vm.max_map_count).  A process that keeps compiling new programs -- all the slow
-    tests in one process -- reaches the limit after a few hundred, and XLA's LLVM JIT then fails
-    ("LLVM compilation error: Cannot allocate memory") and the process crashes.  Programs are
-    rarely shared between test files, so clearing the caches here costs little and keeps a
-    single pytest process well below the limit (benchmarks/soak.py measures both).
+    Every compiled XLA:CPU program keeps its kernels' code mapped, and Linux limits the memory
+    mappings of a process (vm.max_map_count): a process that keeps compiling new programs --
+    all the slow tests in one process -- reaches the limit, XLA's LLVM JIT then fails ("Cannot
+    allocate memory") and the process crashes.  Programs are rarely shared between test files,
+    so clearing the caches here costs little (figures: docs/benchmarks.md, benchmarks/soak.py).
     """
     yield
     jax.clear_caches()
