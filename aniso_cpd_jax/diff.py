@@ -442,7 +442,7 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, st
     ss, Es = map_starts(one, limits, strategy)
     runs = Chosen(params=ss.params, Sigma=ss.Sigma, history=lax.stop_gradient(ss.history),
                   n_iter=ss.it, converged=ss.converged, status=loop_status(ss.bad, ss.converged))
-    c, info = choose(prob, runs, Es, ss.snap, select)
+    c, info = choose(prob, runs, Es, ss.snap, select, ss.rise)
     return (c.params, c.Sigma), _loop_info(c, info)
 
 

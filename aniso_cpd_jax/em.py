@@ -9,7 +9,13 @@ A registration is (noise model) x (transform model) run by this engine.  One ite
    transform with the old Sigma, then Sigma from the new T.  ``order="paper"`` (Min et al.):
    Sigma from the old T, then the transform with the new Sigma.  Both are exact ECM sweeps, so E
    never increases;
-3. convergence: |E_k - E_{k-1}| <= tol |E_k| (CPD MATLAB's relative test).
+3. convergence: |E_k - E_{k-1}| <= max(tol |E_k|, r) -- CPD MATLAB's relative test, with a floor
+   at the run's rounding level r: the largest increase of E seen so far (0 until one is seen).
+   Exact EM never increases E, so an increase measures the error of this run's arithmetic (in
+   float32 mainly the M-step solves, whose kernel systems are ill-conditioned), and a change at
+   or below it is noise that more iterations cannot reduce.  In float64 r stays far below
+   tol |E|; in float32 it ends the run where the objective stops carrying information.  With
+   tol = 0 (a fixed number of iterations) the floor is off.
 
 Warm-up (generic hook, :func:`warm_phase`): a noise model with ``warm_iters > 0`` (e.g.
 :class:`~aniso_cpd_jax.noise.WarmUp`) gets ``warm=True`` in ``update_at`` while the warm-up lasts:
@@ -71,6 +77,8 @@ class EMState(NamedTuple):
     warm: Any = None  # bool: the last M-step was a warm-up step (None: no warm-up)
     warm_limit: Any = None  # int: this run's cap on warm-up iterations (None: no warm-up)
     snap: Any = None  # Snapshot of the converged warm-up phase (None: no warm-up)
+    # the largest increase of E seen so far: this run's rounding level (see the module docstring)
+    rise: Any = None
     # the while-loop engine's last pass (run_problem): (T, EStats, E) at the returned parameters,
     # from the same E-step as every iteration's; ``done`` ends the loop.  None in the scan form
     fin: Any = None
@@ -99,16 +107,23 @@ def warm_phase(prob, s: EMState, E):
     of the final model.
     """
     change = jnp.abs(E - s.E_prev)
-    small = change <= prob.hyper["tol"] * jnp.abs(E)
+    tol = prob.hyper["tol"]
+    # the rounding-level floor (tol = 0 runs a fixed number of iterations: no floor)
+    level = jnp.where(tol > 0, rounding_level(s), 0.0)
+    small = change <= jnp.maximum(tol * jnp.abs(E), level)
     if s.warm is None:
         return None, small
     # tol = 0 runs a fixed number of iterations: the warm-up still ends, at WARM_TOL.  With
     # tol > 0 it ends at tol itself, so its end state (a candidate result, see run_starts) is
     # converged as tightly as the final one
-    tol = prob.hyper["tol"]
-    warm_done = change <= jnp.where(tol > 0, tol, WARM_TOL) * jnp.abs(E)
+    warm_done = change <= jnp.maximum(jnp.where(tol > 0, tol, WARM_TOL) * jnp.abs(E), level)
     warm = s.warm & ~warm_done & (s.it < s.warm_limit)
     return warm, small & ~s.warm
+
+
+def rounding_level(s: EMState):
+    """The run's rounding level: the largest increase of E seen so far (0 before any)."""
+    return jnp.zeros_like(s.E_prev) if s.rise is None else s.rise
 
 
 class EMOutput(NamedTuple):
@@ -124,6 +139,7 @@ class EMOutput(NamedTuple):
     status: jax.Array
     sigma2_init: jax.Array
     snap: Any = None  # the run's Snapshot (None: no warm-up)
+    rise: Any = None  # the run's rounding level (largest increase of E seen; see EMState)
 
 
 def scatter(X, T, stats: EStats):
@@ -305,6 +321,7 @@ def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None, *,
         snap=Snapshot(params=params0, Sigma=Sigma0, E=zero + jnp.inf, it=jnp.zeros((), jnp.int32),
                       ok=zero > 1.0, T=None if fin is None else fin[0],
                       stats=None if fin is None else fin[1]) if has_warm else None,
+        rise=zero,
         fin=fin,
         done=None if fin is None else zero > 1.0,
     )
@@ -339,6 +356,9 @@ def em_update(prob: EMProblem, s: EMState, T, st, E) -> EMState:
     upd = active & ok
     keep = lambda new, old: jnp.where(upd, new, old)  # noqa: E731
     hist = jnp.where(active, jnp.where(ok, E, jnp.nan), s.history[s.it])
+    # an accepted iteration whose objective rose above the previous one's (never in exact EM)
+    up = lax.stop_gradient(jnp.where(upd & jnp.isfinite(s.E_prev), E - s.E_prev, 0.0))
+    rise = None if s.rise is None else jnp.maximum(s.rise, up)
     snap = s.snap
     if warm is not None:
         # the warm-up phase converged at this iteration (it ended before its cap): the state
@@ -364,6 +384,7 @@ def em_update(prob: EMProblem, s: EMState, T, st, E) -> EMState:
         warm=None if warm is None else keep(warm, s.warm),
         warm_limit=s.warm_limit,
         snap=snap,
+        rise=rise,
         fin=s.fin,
         done=s.done,
     )
@@ -434,7 +455,7 @@ def loop_output(prob: EMProblem, s: EMState) -> EMOutput:
     return EMOutput(params=s.params, aux=prob.aux, Sigma=s.Sigma, T=T, stats=st, objective=E,
                     history=s.history, n_iter=s.it, converged=s.converged,
                     status=loop_status(s.bad, s.converged), sigma2_init=prob.sigma2_init,
-                    snap=s.snap)
+                    snap=s.snap, rise=s.rise)
 
 
 class StartsInfo(NamedTuple):
@@ -450,14 +471,16 @@ class StartsInfo(NamedTuple):
 SELECTIONS = ("bic", "objective")
 
 
-def select_start(objectives, tol):
+def select_start(objectives, tol, level=None):
     """Index of the chosen candidate: the first whose score is within the tie margin of the
     lowest finite one; 0 when none is finite.
 
-    Margin: max(tol, 1000 eps) |E_min|.  Objective differences below the stopping tolerance
-    carry no information (two starts that reach the same optimum differ there by rounding and
-    by where each loop stopped), so the earlier candidate wins such ties, which keeps the choice
-    stable under rounding changes (blocking, batching, devices).
+    Margin: max(tol |E_min|, 1000 eps |E_min|, level), ``level`` the runs' largest rounding
+    level (see :class:`EMState`; None: 0).  Objective differences below the stopping tolerance
+    or the arithmetic's own noise carry no information (two starts that reach the same optimum
+    differ there by rounding and by where each loop stopped), so the earlier candidate wins such
+    ties, which keeps the choice stable under rounding changes (dtype, blocking, batching,
+    devices).
     """
     obj = lax.stop_gradient(objectives)
     ok = jnp.isfinite(obj)
@@ -465,6 +488,9 @@ def select_start(objectives, tol):
     best = jnp.min(obj)
     eps = jnp.finfo(obj.dtype).eps
     margin = jnp.maximum(lax.stop_gradient(tol), 1000 * eps) * jnp.abs(best)
+    if level is not None:
+        lv = lax.stop_gradient(jnp.max(jnp.where(jnp.isfinite(level), level, 0.0)))
+        margin = jnp.maximum(margin, jnp.where(tol > 0, lv, 0.0))
     win = ok & (obj <= best + margin)
     return jnp.where(jnp.any(win), jnp.argmax(win), 0).astype(jnp.int32)
 
@@ -479,7 +505,7 @@ def bic_penalty(prob: EMProblem):
     return 0.5 * k * jnp.log(jnp.maximum(n, 1.0))
 
 
-def candidates(prob: EMProblem, objectives, snaps, select: str):
+def candidates(prob: EMProblem, objectives, snaps, select: str, level=None):
     """Scores of the 2S candidates (every start's final state, then every start's converged
     warm-up state) and the chosen index.  ``"objective"``: the lowest E among the final states.
     ``"bic"``: the final states pay ``bic_penalty`` against the warm-up (isotropic) states, so
@@ -487,10 +513,10 @@ def candidates(prob: EMProblem, objectives, snaps, select: str):
     A staged transform's warm-up state (e.g. a similarity without its deformation) is not a fit
     of the same model and is never a candidate."""
     if snaps is None or select == "objective" or prob.tmodel.staged:
-        return select_start(objectives, prob.hyper["tol"])
+        return select_start(objectives, prob.hyper["tol"], level)
     snap_E = jnp.where(snaps.ok, snaps.E, jnp.inf)
     scores = jnp.concatenate([objectives + bic_penalty(prob), snap_E])
-    return select_start(scores, prob.hyper["tol"])
+    return select_start(scores, prob.hyper["tol"], level)
 
 
 def start_limits(limits):
@@ -548,13 +574,13 @@ class Chosen(NamedTuple):
     objective: Any = None
 
 
-def choose(prob: EMProblem, runs: Chosen, objectives, snaps, select: str):
+def choose(prob: EMProblem, runs: Chosen, objectives, snaps, select: str, level=None):
     """Pick the candidate among stacked runs (leading axis: the S starts) and their warm-up
     snapshots (see :func:`candidates`).  A snapshot candidate carries its own iteration count
     and the history up to it.  Returns (Chosen, StartsInfo).  Used by the while-loop engine
     (:func:`run_starts`) and by the unrolled gradient mode alike."""
     S = objectives.shape[0]
-    k = candidates(prob, objectives, snaps, select)
+    k = candidates(prob, objectives, snaps, select, level)
     j = (k % S).astype(jnp.int32)
     best = take_start(runs, j)
     fb = k >= S
@@ -610,7 +636,7 @@ def choose_output(prob: EMProblem, outs: EMOutput, select: str):
     runs = Chosen(params=outs.params, Sigma=outs.Sigma, history=outs.history,
                   n_iter=outs.n_iter, converged=outs.converged, status=outs.status,
                   T=outs.T, stats=outs.stats, objective=outs.objective)
-    return choose(prob, runs, outs.objective, outs.snap, select)
+    return choose(prob, runs, outs.objective, outs.snap, select, outs.rise)
 
 
 def chosen_output(prob: EMProblem, best: Chosen) -> EMOutput:
