@@ -37,6 +37,8 @@ def procrustes(A: Float[Array, "M d"], B: Float[Array, "M d"], scale: bool = Tru
 
     Returns (s, R, t) with B ~ s A R^T + t, R a proper rotation (det +1).
     """
+    # NumPy inputs become JAX arrays of the default float type (float32 unless x64 is on)
+    A, B = jnp.asarray(A), jnp.asarray(B)
     ma, mb = A.mean(0), B.mean(0)
     Ac, Bc = A - ma, B - mb
     H = Ac.T @ Bc  # d x d
@@ -161,6 +163,7 @@ class ShapeModel(eqx.Module):
 
     def align(self, shape: Float[Array, "M d"]):
         """(aligned shape, (s, R, t)) mapping a corresponded shape onto the mean's frame."""
+        shape = jnp.asarray(shape, self.mean.dtype)
         s, R, t = procrustes(shape, self.mean, self.scale)
         a = _apply(shape, s, R, t)
         if self.scale and self.tangent:

@@ -6,15 +6,14 @@ float64 (``jax_enable_x64`` on before the first block).  Python warnings are err
 that runs but warns (a dtype truncation, a deprecation) fails too.
 
 * README.md: its Python blocks in order, in one namespace (the features continue from the quick
-  start), then the ``aniso-cpd`` lines of its shell blocks on generated PLY files (when the
-  ``[io]`` extra is installed).
+  start); the ``aniso-cpd`` lines of its shell blocks on generated PLY files.
 * docs/index.md and each page of docs/guide/: each page in its own namespace, seeded with the
   README's quick start (the guide says its examples run once ``X`` and ``Y`` are point arrays;
   a page that sets up its own data overrides them).
 
 The quick set runs the README's quick start alone in the default dtype and checks the
 convergence promise (status 0 in at most 1.5x the float64 iterations, RMSE within 1.2x); the
-rest is slow (about a minute per dtype).
+rest is slow (about two minutes per dtype).
 """
 
 from __future__ import annotations
@@ -66,8 +65,9 @@ def cli_lines(path: Path):
 
 # runs in the child process: argv[1] the JSON job, argv[2] "64" or "32"
 RUNNER = r"""
-import json, sys, traceback, warnings
-job = json.load(open(sys.argv[1]))
+import json, sys, time, traceback, warnings
+with open(sys.argv[1]) as f:
+    job = json.load(f)
 if sys.argv[2] == "64":
     import jax
     jax.config.update("jax_enable_x64", True)
@@ -76,19 +76,25 @@ base = {"__name__": "__main__"}
 for line, code in job["seed"]:
     exec(compile(code, f"{job['seed_file']}:{line}", "exec"), base)
 for page in job["pages"]:
+    t0 = time.time()
+    if sys.argv[2] == "64" or "jax" in sys.modules:  # a page may switch x64 on: back to the run's
+        import jax
+        jax.config.update("jax_enable_x64", sys.argv[2] == "64")
     ns = dict(base) if page["seeded"] else {"__name__": "__main__"}
     for line, code in page["blocks"]:
+        tb = time.time()
         try:
             exec(compile(code, f"{page['file']}:{line}", "exec"), ns)
         except BaseException:
             print(f"FAILED: the block at {page['file']}:{line}", file=sys.stderr)
             traceback.print_exc()
             sys.exit(1)
-    print(f"ok {page['file']} ({len(page['blocks'])} blocks)")
+        print(f"  {page['file']}:{line} {time.time() - tb:.1f} s")
+    print(f"ok {page['file']} ({len(page['blocks'])} blocks, {time.time() - t0:.1f} s)")
 """
 
 
-def _run(tmp_path, pages, x64: bool, seed=(), timeout=900):
+def _run(tmp_path, pages, x64: bool, seed=(), timeout=900, fast_compile=False):
     job = {"seed_file": "README.md", "seed": list(seed), "pages": pages}
     jf = tmp_path / "job.json"
     jf.write_text(json.dumps(job))
@@ -96,9 +102,13 @@ def _run(tmp_path, pages, x64: bool, seed=(), timeout=900):
     rf.write_text(RUNNER)
     env = dict(os.environ, PYTHONWARNINGS="error")
     env.pop("JAX_ENABLE_X64", None)
+    env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)
+    if fast_compile:
+        env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
     r = subprocess.run([sys.executable, str(rf), str(jf), "64" if x64 else "32"], cwd=tmp_path,
                        env=env, capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-6000:]
+    print(r.stdout)
     return r.stdout
 
 
@@ -177,22 +187,18 @@ def _write_cli_files(folder: Path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("x64", [False, True], ids=["float32", "float64"])
-def test_readme_blocks_run(tmp_path, x64):
-    """Every Python block of the README, in order, in one namespace, without a warning."""
-    out = _run(tmp_path, [{"file": "README.md", "seeded": False,
-                           "blocks": code_blocks(README)}], x64)
-    assert "ok README.md" in out
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("x64", [False, True], ids=["float32", "float64"])
-def test_guide_blocks_run(tmp_path, x64):
-    """Every Python block of docs/index.md and the guide pages, each page in its own namespace
-    seeded with the README's quick start."""
+def test_readme_and_guide_blocks_run(tmp_path, x64):
+    """Every Python block of the README (in order, one namespace), then of docs/index.md and
+    each guide page (each in its own namespace seeded with the README's quick start), in one
+    fresh process per dtype, without an exception or a warning.  The child compiles with XLA's
+    optimisations mostly off, as the quick suite does (what is checked here is that the blocks
+    run as written, not their speed; the quick start's numbers are checked at full optimisation
+    above)."""
     _write_cli_files(tmp_path)  # the files the command-line page reads
-    pages = [{"file": _rel(p), "seeded": True, "blocks": code_blocks(p)}
-             for p in GUIDE if code_blocks(p)]
-    out = _run(tmp_path, pages, x64, seed=code_blocks(README)[:1])
+    pages = [{"file": "README.md", "seeded": False, "blocks": code_blocks(README)}]
+    pages += [{"file": _rel(p), "seeded": True, "blocks": code_blocks(p)}
+              for p in GUIDE if code_blocks(p)]
+    out = _run(tmp_path, pages, x64, seed=code_blocks(README)[:1], fast_compile=True)
     for p in pages:
         assert f"ok {p['file']}" in out
 
