@@ -80,6 +80,7 @@ class RegistrationResult(eqx.Module):
         iterations and the final objective of the kept points' stage (None otherwise);
         ``n_iter``, ``objective`` and ``history`` are then the full-resolution stage's.
       starts: the start names that ran (static), e.g. ``("cold", "isotropic")``.
+      noise: the noise model's name (static), e.g. ``"anisotropic"``.
       P1: (M,) posterior mass of each model point at the returned parameters.
       Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
       params: the transform's own parameters (normalised frame), e.g. ``params.W`` for nonrigid.
@@ -121,6 +122,7 @@ class RegistrationResult(eqx.Module):
     coarse_objective: Any = None
     tmodel: Any = eqx.field(static=True, default=None)
     starts: tuple = eqx.field(static=True, default=("cold",))
+    noise: str | None = eqx.field(static=True, default=None)
 
     def save(self, path) -> None:
         """Write this result to an ``.npz`` file; :func:`aniso_cpd_jax.load_result` reads it
@@ -566,6 +568,7 @@ def _conclude(su, out, sinfo, *, noise, refine=0, order, block, grad_mode="impli
         coarse_objective=None if coarse is None else coarse.objective,
         tmodel=tmodel,
         starts=starts,
+        noise=noise,
     )
 
 

@@ -13,6 +13,7 @@ persistent compilation cache (``ACPD_CACHE_DIR`` moves it; ``ACPD_CACHE_DIR=off`
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -55,7 +56,7 @@ def demo(n: int = 1000, seed: int = 0, out: str | None = "demo.png", stds=(0.01,
     p(f"true noise std (ascending): {np.array2string(true_std, precision=4)}")
     p("")
     hdr = (f"{'noise model':<12} {'RMSE to truth':>13} {'est. noise std (ascending)':>28} "
-           f"{'major-axis err':>14} {'iters':>5} {'cold s':>7} {'warm s':>7}")
+           f"{'major-axis err':>14} {'iters':>5} {'1st run s':>9} {'2nd run s':>9}")
     p(hdr)
     p("-" * len(hdr))
     results = {}
@@ -63,11 +64,11 @@ def demo(n: int = 1000, seed: int = 0, out: str | None = "demo.png", stds=(0.01,
         t0 = time.perf_counter()
         res = register(case.X, case.Y, noise=noise, beta=beta, lam=lam)
         jax.block_until_ready(res.moved)
-        cold = time.perf_counter() - t0
+        first = time.perf_counter() - t0  # compilation included
         t0 = time.perf_counter()
         res = register(case.X, case.Y, noise=noise, beta=beta, lam=lam)
         jax.block_until_ready(res.moved)
-        warm = time.perf_counter() - t0
+        again = time.perf_counter() - t0  # the compiled program reused
         mv = np.asarray(res.moved, dtype=float)
         rmse = float(np.sqrt(np.mean(np.sum((mv - case.X_clean) ** 2, axis=1))))
         est_std, est_axes = res.noise_axes
@@ -75,12 +76,14 @@ def demo(n: int = 1000, seed: int = 0, out: str | None = "demo.png", stds=(0.01,
         ang = ("n/a" if noise == "isotropic"
                else f"{_angle_deg(np.asarray(est_axes)[:, -1], major_true):.2f} deg")
         p(f"{noise:<12} {rmse:>13.5f} {np.array2string(est_std, precision=4):>28} {ang:>14} "
-          f"{int(res.n_iter):>5d} {cold:>7.2f} {warm:>7.2f}")
+          f"{int(res.n_iter):>5d} {first:>9.2f} {again:>9.2f}")
         results[noise] = res
     r_iso = np.sqrt(np.mean(np.sum((np.asarray(results['isotropic'].moved) - case.X_clean) ** 2, 1)))
     r_an = np.sqrt(np.mean(np.sum((np.asarray(results['anisotropic'].moved) - case.X_clean) ** 2, 1)))
     p("")
     p(f"anisotropic / isotropic RMSE = {r_an / r_iso:.3f}")
+    p("(RMSE and noise std in the shape's units, its RMS radius = 1; 1st run: compilation "
+      "included, 2nd run: the compiled program reused)")
     if out:
         try:
             from .plot import plot_registration
@@ -116,6 +119,24 @@ def _setup_jax(float32: bool):
     return jax
 
 
+#: one line per phase of a registration, as the progress display explains them
+PHASE_TEXT = {
+    "compiling": "XLA builds the programs for these sizes and options; later runs of the "
+                 "same or nearby sizes load them from the cache",
+    "finishing": "choosing among the starts, mapping every point through the fit",
+}
+START_TEXT = {"cold": "the noise model from the first iteration",
+              "isotropic": "CPD's isotropic noise until that phase converges, then the model's"}
+
+
+def _start_text(name: str) -> str:
+    """What a start's name means (``'cold+pca2'``: the cold start from principal-axes
+    alignment 2)."""
+    base, _, pca = name.partition("+pca")
+    text = START_TEXT.get(base, "")
+    return text + (f", from principal-axes alignment {pca}" if pca else "")
+
+
 class Progress:
     """The registration's progress display: its phases with their times and, per start, the
     iterations (a tqdm bar on a terminal, plain lines otherwise).
@@ -126,7 +147,8 @@ class Progress:
     the lower objective wins) and "finishing" (choosing among the starts, the full-resolution
     stage of --refine, mapping the points)."""
 
-    def __init__(self, total: int, quiet: bool, stream=sys.stderr):
+    def __init__(self, total: int, quiet: bool, stream=None):
+        stream = sys.stderr if stream is None else stream  # the current one (may be redirected)
         self.quiet, self.stream, self.total = quiet, stream, total
         self.bar, self.name, self.t0, self.it = None, None, None, 0
         self.tty = hasattr(stream, "isatty") and stream.isatty()
@@ -142,11 +164,19 @@ class Progress:
             self.bar.close()
             self.bar = None
         if not self.quiet:
-            what = f" ({self.it} iterations)" if self.name.startswith("start") else ""
+            what = f" ({PHASE_TEXT[self.name]})" if self.name in PHASE_TEXT else ""
+            m = re.match(r"start \d+/\d+ '(.*)'$", self.name)
+            if m:
+                told = _start_text(m.group(1))
+                what = f" ({self.it} iterations{'; ' + told if told else ''})"
             print(f"  {self.name}: {dt:.1f} s{what}", file=self.stream, flush=True)
 
     def phase(self, name: str):
         self._end_phase()
+        m = re.match(r"start 1/(\d+) ", name)
+        if m and int(m.group(1)) > 1 and not self.quiet:
+            print(f"  EM runs from {m.group(1)} starts, one after the other; the fit with the "
+                  f"lower objective is kept", file=self.stream, flush=True)
         self.name, self.t0, self.it = name, time.perf_counter(), 0
         self.t_line = self.t0
         if self.quiet or not name.startswith("start") or not self.tty:
@@ -272,8 +302,17 @@ def _register_files(args) -> int:
     from . import io
     from .api import register
 
+    _check_outputs(args, [("-o/--output", args.output, "points"),
+                          ("--save-result", args.save_result, "result"),
+                          ("--plot", args.plot, "figure")],
+                   inputs=[args.fixed, args.moving, args.landmarks, args.x_cov],
+                   like=args.moving)
     X = io.load_points(args.fixed)
-    Y = io.load_points(args.moving, dim=X.shape[1])
+    Y = io.load_points(args.moving)
+    if X.shape[1] != Y.shape[1]:
+        raise io.PointFileError(f"FIXED {args.fixed} has {X.shape[1]}-D points, MOVING "
+                                f"{args.moving} {Y.shape[1]}-D: both sets need the same "
+                                f"dimension")
     low_rank, downsample = _size_rule(len(Y), len(X), args.low_rank, args.downsample)
     if args.transform not in ("nonrigid", "rigid+nonrigid"):
         low_rank = None
@@ -315,10 +354,21 @@ def _register_files(args) -> int:
     finally:
         prog.close()
     dt = time.perf_counter() - t0
-    io.save_points(args.output, moved, like=args.moving if Path(args.output).suffix.lower()
-                   in io.MESH and Path(args.moving).suffix.lower() in io.MESH else None)
-    if args.save_result:
-        res.save(args.save_result)
+    with io.Outputs() as out:  # all outputs or none
+        io.save_points(out.stage(args.output), moved, like=_like(args.output, args.moving))
+        if args.save_result:
+            meta = {"fixed": str(args.fixed), "moving": str(args.moving),
+                    "options": {k: _jsonable(v) for k, v in opts.items()
+                                if k not in ("landmarks", "x_cov")}}
+            if args.landmarks:
+                meta["landmarks"] = str(args.landmarks)
+            if args.x_cov:
+                meta["x_cov"] = str(args.x_cov)
+            io.save_result(out.stage(args.save_result), res, meta=meta)
+        if args.plot:
+            from .plot import plot_registration
+
+            plot_registration(X, Y, {"registered": res}, path=out.stage(args.plot))
     std, _ = res.noise_axes
     stage = "" if res.coarse_n_iter is None else \
         f"{int(res.coarse_n_iter)} iterations on {downsample} points, then "
@@ -335,25 +385,58 @@ def _register_files(args) -> int:
         print(f"aniso-cpd: warning: did not converge in {args.max_iter} iterations "
               f"(status {int(res.status)}); raise --max-iter or loosen --tol", file=sys.stderr)
     say(f"moved points written to {args.output}"
-        + (f"; registration saved to {args.save_result}" if args.save_result else ""))
-    if args.plot:
-        try:
-            from .plot import plot_registration
-        except ImportError:
-            raise RuntimeError("--plot needs matplotlib (pip install 'aniso_cpd_jax[plot]')") from None
-        plot_registration(X, Y, {"registered": res}, path=args.plot)
-        say(f"figure written to {args.plot}")
+        + (f"; registration saved to {args.save_result}" if args.save_result else "")
+        + (f"; figure written to {args.plot}" if args.plot else ""))
     return 0
+
+
+def _like(output, source):
+    """The mesh whose faces a mesh output keeps (None for point formats)."""
+    from . import io
+
+    mesh = lambda p: Path(p).suffix.lower() in io.MESH  # noqa: E731
+    return source if mesh(output) and mesh(source) else None
+
+
+def _jsonable(v):
+    if isinstance(v, tuple):
+        return [_jsonable(a) for a in v]
+    return v if isinstance(v, (str, int, float, bool, type(None))) else str(v)
+
+
+def _check_outputs(args, outputs, inputs, like=None):
+    """Every output path checked before any work (writable, a known format, distinct from the
+    inputs and from each other), so that a bad path fails in a second, not after the
+    registration."""
+    from . import io
+
+    seen = {}
+    for flag, path, kind in outputs:
+        if not path:
+            continue
+        p = Path(path).resolve()
+        for src in inputs:
+            if src and Path(src).resolve() == p:
+                raise io.PointFileError(f"{path}: {flag} would overwrite the input {src}")
+        if p in seen:
+            raise io.PointFileError(f"{path}: given to both {seen[p]} and {flag}")
+        seen[p] = flag
+        io.check_output(path, kind, like=_like(path, like) if like else None)
+    return seen
 
 
 def _transform_file(args) -> int:
     from . import io
 
+    _check_outputs(args, [("-o/--output", args.output, "points")],
+                   inputs=[args.fit, args.points], like=args.points)
     res = io.load_result(args.fit)
-    Z = io.load_points(args.points, dim=res.moved.shape[1])
+    Z = io.load_points(args.points)
+    if Z.shape[1] != res.moved.shape[1]:
+        raise io.PointFileError(f"{args.points}: {Z.shape[1]}-D points, but the registration "
+                                f"{args.fit} maps {res.moved.shape[1]}-D points")
     out = np.asarray(res.transform(Z))
-    io.save_points(args.output, out, like=args.points if Path(args.output).suffix.lower()
-                   in io.MESH and Path(args.points).suffix.lower() in io.MESH else None)
+    io.save_points(args.output, out, like=_like(args.output, args.points))
     if not args.quiet:
         print(f"{len(Z)} points mapped by {args.fit} written to {args.output}", file=sys.stderr)
     return 0
@@ -362,6 +445,9 @@ def _transform_file(args) -> int:
 def _info_file(args) -> int:
     from . import io
 
+    if Path(args.file).suffix.lower() == ".npz" and io.is_saved_result(args.file):
+        print(io.describe_result(args.file))
+        return 0
     P = io.load_points(args.file)
     lo, hi = P.min(0), P.max(0)
     c = P.mean(0)
@@ -453,9 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("points", metavar="POINTS", help="point file in MOVING's frame")
     t.add_argument("-o", "--output", required=True, help="where to write the mapped points")
     t.add_argument("-q", "--quiet", action="store_true", help="no summary output")
-    i = sub.add_parser("info", help="count, dimension and bounds of a point file",
-                       formatter_class=fmt)
-    i.add_argument("file", metavar="FILE", help="point file")
+    i = sub.add_parser("info", help="count, dimension and bounds of a point file, or the "
+                       "summary of a saved registration (FIT.npz)", formatter_class=fmt)
+    i.add_argument("file", metavar="FILE", help="point file or saved registration")
     return ap
 
 
@@ -464,6 +550,10 @@ def main(argv=None) -> int:
     try:
         _setup_jax(args.float32)
         if args.cmd == "demo":
+            if args.out:
+                from . import io
+
+                io.check_output(args.out, "figure")
             demo(n=args.n, seed=args.seed, out=args.out or None)
             return 0
         if args.cmd == "register":

@@ -18,7 +18,12 @@ the point order that ``like=`` relies on); open3d is a several-hundred-MB binary
 maintained PCD reader/writer (pypcd is unmaintained).
 
 Every failure -- a missing or unreadable file, an unknown extension, no points, NaN or inf, the
-wrong shape -- raises :class:`PointFileError` (a ``ValueError``) naming the file.
+wrong shape -- raises :class:`PointFileError` (a ``ValueError``) naming the file and the cause.
+
+Writing is safe: every file is written to a temporary file in its own folder and renamed into
+place once complete, so a failure (a full disk, an interrupted run) never leaves a truncated
+file.  :func:`check_output` finds an unwritable path before any work is done, and
+:class:`Outputs` writes several files as one unit (all or none), as the command line does.
 
 ``save_result(path, res)`` / ``load_result(path)`` store a :class:`RegistrationResult` in one
 ``.npz`` file (arrays and a JSON header; no pickle), so that ``load_result(path).transform(Z)``
@@ -31,17 +36,23 @@ import contextlib
 import dataclasses
 import io as _pyio
 import json
+import os
+import re
+import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 
 __all__ = ["PointFileError", "load_points", "save_points", "load_result", "save_result",
-           "POINT_FORMATS"]
+           "POINT_FORMATS", "FIGURE_FORMATS", "check_output", "Outputs", "is_saved_result",
+           "describe_result"]
 
 TEXT = (".txt", ".xyz", ".pts", ".asc")
 MESH = (".ply", ".obj", ".stl", ".off")
 POINT_FORMATS = TEXT + (".csv", ".npy", ".npz") + MESH + (".pcd",)
+#: what matplotlib writes without extra packages (``--plot``)
+FIGURE_FORMATS = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
 RESULT_VERSION = 1
 
 
@@ -63,11 +74,127 @@ def _need(module: str, path):
 
 @contextlib.contextmanager
 def _quiet():
-    """Silence a reader's own prints and warnings (meshio prints, and even exits, on bad files)."""
-    with warnings.catch_warnings(), contextlib.redirect_stdout(_pyio.StringIO()), \
-            contextlib.redirect_stderr(_pyio.StringIO()):
+    """Silence a reader's own prints and warnings (meshio prints, and even exits, on bad files);
+    yields the buffer that received them (the reader's own account of a failure)."""
+    buf = _pyio.StringIO()
+    with warnings.catch_warnings(), contextlib.redirect_stdout(buf), \
+            contextlib.redirect_stderr(buf):
         warnings.simplefilter("ignore")
-        yield
+        yield buf
+
+
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
+
+
+class Outputs:
+    """Files written as one unit: each is written to a temporary file in its own folder and all
+    are renamed into place only when every one is complete; on any failure none is left behind
+    (neither a partial file nor an orphan of a unit that failed later).
+
+        with Outputs() as out:
+            save_points(out.stage("moved.ply"), P)
+            res.save(out.stage("fit.npz"))
+
+    A temporary file keeps its target's extension (the writers choose the format by it) and
+    gets the permissions a new file would (0666 less the umask).
+    """
+
+    def __init__(self):
+        self._staged: list[tuple[Path, Path]] = []
+
+    def stage(self, path) -> Path:
+        """A temporary path to write ``path``'s content to (created empty, in its folder)."""
+        target = Path(path)
+        folder = target.parent
+        try:
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{target.name}.",
+                                       suffix=target.suffix)
+        except OSError as e:
+            raise PointFileError(f"{path}: cannot write in the folder {str(folder) or '.'} "
+                                 f"({e.strerror or e})") from None
+        os.close(fd)
+        self._staged.append((Path(tmp), target))
+        return Path(tmp)
+
+    def commit(self) -> None:
+        mode = 0o666 & ~_umask()
+        try:
+            for tmp, target in self._staged:
+                if tmp.stat().st_size == 0:  # a writer that wrote nothing failed silently
+                    raise PointFileError(f"{target}: nothing was written")
+                os.chmod(tmp, mode)
+            for tmp, target in self._staged:
+                os.replace(tmp, target)
+        except OSError as e:
+            self.discard()
+            raise PointFileError(f"{target}: cannot write ({e.strerror or e})") from None
+        except BaseException:
+            self.discard()
+            raise
+        self._staged = []
+
+    def discard(self) -> None:
+        for tmp, _ in self._staged:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        self._staged = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.commit()
+        else:
+            self.discard()
+        return False
+
+
+def _kind_formats(kind: str):
+    return {"points": POINT_FORMATS, "result": (".npz",), "figure": FIGURE_FORMATS}[kind]
+
+
+def check_output(path, kind: str = "points", *, like=None) -> Path:
+    """Fail now, with a :class:`PointFileError` naming ``path`` and the cause, if ``path`` cannot
+    be written as ``kind`` ("points", "result" or "figure"): an extension that kind has no
+    writer for, a missing optional package, a path that is a folder, a folder that does not
+    exist or where no file can be created.  The check creates and removes an empty temporary
+    file in the folder, the same operation the real write starts with.  Returns the path."""
+    p = Path(path)
+    if p.is_dir():
+        raise PointFileError(f"{path}: is a folder, not a file name")
+    ext = _ext(p)
+    formats = _kind_formats(kind)
+    if ext not in formats:
+        what = {"points": "point file", "result": "saved registration",
+                "figure": "figure"}[kind]
+        raise PointFileError(f"{path}: a {what} must end in one of {', '.join(formats)}"
+                             f"{'' if ext else ' (no extension given)'}")
+    if kind == "points" and ext in MESH:
+        _need("meshio", path)
+        if ext == ".stl" and like is None:
+            raise PointFileError(f"{path}: STL stores triangles only; write .ply, .obj or .off "
+                                 f"for points, or register a mesh to keep its faces")
+    if kind == "points" and ext == ".pcd":
+        _need("pypcd4", path)
+    if kind == "figure":
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise PointFileError(f"{path}: a figure needs matplotlib "
+                                 f"(pip install 'aniso_cpd_jax[plot]')") from None
+    folder = p.parent
+    if not folder.is_dir():
+        raise PointFileError(f"{path}: the folder {folder} does not exist")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise PointFileError(f"{path}: the file exists and is not writable")
+    probe = Outputs()
+    probe.stage(p)
+    probe.discard()
+    return p
 
 
 def _read_text(path, delimiter):
@@ -80,7 +207,40 @@ def _read_text(path, delimiter):
                 return np.loadtxt(path, delimiter=delim, ndmin=2, skiprows=skip)
             except ValueError:
                 continue
-    raise PointFileError(f"{path}: not a table of numbers")
+    raise PointFileError(f"{path}: not a table of numbers: {_text_problem(path, delimiter)}")
+
+
+def _text_problem(path, delimiter) -> str:
+    """The first line that breaks the table (for the error message)."""
+    split = (lambda ln: ln.replace(",", " ").split()) if delimiter is None else \
+        (lambda ln: [f.strip() for f in ln.split(delimiter)])
+    width, first = None, None
+    with open(path, errors="replace") as f:
+        for k, line in enumerate(f, 1):
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            fields = split(line)
+            try:
+                [float(v) for v in fields]
+            except ValueError:
+                if first is None and k == 1:  # one header line is allowed
+                    continue
+                bad = next(v for v in fields if not _is_number(v))
+                return f"line {k}: {bad[:30]!r} is not a number"
+            if width is None:
+                width, first = len(fields), k
+            elif len(fields) != width:
+                return f"line {k} has {len(fields)} values, line {first} had {width}"
+    return "no rows of numbers"
+
+
+def _is_number(v: str) -> bool:
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
 
 
 def _read(path):
@@ -102,7 +262,14 @@ def _read(path):
                                  f"one named 'points'")
     if ext in MESH:
         meshio = _need("meshio", path)
-        return meshio.read(str(path)).points
+        pts = meshio.read(str(path)).points
+        if ext == ".ply":
+            n = _ply_vertex_count(path)
+            if n is not None and n != len(pts):
+                raise PointFileError(f"{path}: cannot read it as a .ply file: its header declares "
+                                     f"{n} vertices, the file holds {len(pts)} (a truncated or "
+                                     f"corrupt file)")
+        return pts
     if ext == ".pcd":
         pypcd4 = _need("pypcd4", path)
         pc = pypcd4.PointCloud.from_path(str(path))
@@ -114,6 +281,22 @@ def _read(path):
                          f"{', '.join(POINT_FORMATS)}")
 
 
+def _ply_vertex_count(path) -> int | None:
+    """The vertex count a PLY header declares (None if the header cannot be read)."""
+    with open(path, "rb") as f:
+        for _ in range(200):
+            line = f.readline()
+            if not line or line.strip() == b"end_header":
+                return None
+            words = line.split()
+            if len(words) == 3 and words[:2] == [b"element", b"vertex"]:
+                try:
+                    return int(words[2])
+                except ValueError:
+                    return None
+    return None
+
+
 def load_points(path, *, dim: int | None = None) -> np.ndarray:
     """Read an (n, d) float64 array of points from ``path`` (format by extension, see module).
 
@@ -121,16 +304,18 @@ def load_points(path, *, dim: int | None = None) -> np.ndarray:
     stored in 3-D with a zero third column are returned as they are (d = 3).
     """
     p = Path(path)
-    if not p.is_file():
-        raise PointFileError(f"{path}: no such file")
+    _check_input(p)
+    if p.suffix.lower() == ".npz" and is_saved_result(p):
+        raise PointFileError(f"{path}: a saved registration, not a point file (use it with "
+                             f"'aniso-cpd transform' or load_result)")
     try:
-        with _quiet():
+        with _quiet() as said:
             A = _read(p)
     except PointFileError:
         raise
     except (Exception, SystemExit) as e:  # noqa: BLE001 - any reader failure: one clear error
-        why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-        raise PointFileError(f"{path}: cannot read the {p.suffix} file ({why})") from None
+        raise PointFileError(f"{path}: cannot read it as a {p.suffix} file: "
+                             f"{_reader_failure(e, said.getvalue())}") from None
     A = np.asarray(A)
     if A.dtype.kind not in "fiu":
         raise PointFileError(f"{path}: not numeric point data (dtype {A.dtype})")
@@ -147,15 +332,47 @@ def load_points(path, *, dim: int | None = None) -> np.ndarray:
     return A
 
 
+def _check_input(p: Path) -> None:
+    if p.is_dir():
+        raise PointFileError(f"{p}: is a folder, not a file")
+    if not p.exists():
+        raise PointFileError(f"{p}: no such file")
+    if not os.access(p, os.R_OK):
+        raise PointFileError(f"{p}: not readable (permission denied)")
+
+
+def _reader_failure(e: BaseException, said: str) -> str:
+    """One line on why a reader failed, without the reader's internals."""
+    lines = [ln.strip() for ln in said.splitlines() if ln.strip()]
+    if isinstance(e, SystemExit) or not str(e):  # meshio explains on stdout, then exits
+        told = [ln for ln in lines if not ln.lower().startswith("error: couldn't read")]
+        return (told[0] if told else "not a file of this format").rstrip(".")
+    msg = str(e).splitlines()[0]
+    if re.search(r"buffer size must be a multiple|cannot reshape|not enough|unexpected end",
+                 msg, re.I):
+        return "its data are shorter than its header says (a truncated or corrupt file)"
+    return msg
+
+
 def save_points(path, P, *, like=None) -> None:
     """Write the (n, d) points P to ``path`` (format by extension, see module).
 
     like: for mesh formats, a mesh file with the same vertices in the same order (e.g. the
     moving mesh that was registered): its faces are written with the new vertices.
+
+    The file is written to a temporary file in the same folder and renamed when complete.
     """
     P = np.asarray(P, dtype=np.float64)
     if P.ndim != 2 or P.shape[0] == 0:
         raise PointFileError(f"{path}: expected (n, d) points to write, got shape {P.shape}")
+    if _ext(path) not in POINT_FORMATS:
+        raise PointFileError(f"{path}: unknown point-file extension {_ext(path)!r}; known: "
+                             f"{', '.join(POINT_FORMATS)}")
+    with Outputs() as out:
+        _write_points(out.stage(path), P, like, name=path)
+
+
+def _write_points(path, P, like, name) -> None:
     ext = _ext(path)
     try:
         if ext in TEXT:
@@ -167,33 +384,35 @@ def save_points(path, P, *, like=None) -> None:
         elif ext == ".npz":
             np.savez(path, points=P)
         elif ext in MESH:
-            meshio = _need("meshio", path)
+            meshio = _need("meshio", name)
             cells = []  # vertices only
             if like is None and ext == ".stl":
-                raise PointFileError(f"{path}: STL stores triangles only; pass like=<mesh file> "
+                raise PointFileError(f"{name}: STL stores triangles only; pass like=<mesh file> "
                                      f"with the faces, or use .ply / .obj / .off for points")
             if like is not None:
                 with _quiet():
                     src = meshio.read(str(like))
                 if len(src.points) != len(P):
-                    raise PointFileError(f"{path}: {len(P)} points but the mesh {like} has "
+                    raise PointFileError(f"{name}: {len(P)} points but the mesh {like} has "
                                          f"{len(src.points)} vertices")
                 cells = [(c.type, c.data) for c in src.cells]
             pts = P if P.shape[1] == 3 else np.pad(P, ((0, 0), (0, 3 - P.shape[1])))
             with _quiet():
                 meshio.write(str(path), meshio.Mesh(pts, cells))
         elif ext == ".pcd":
-            pypcd4 = _need("pypcd4", path)
+            pypcd4 = _need("pypcd4", name)
             if P.shape[1] != 3:
-                raise PointFileError(f"{path}: .pcd needs 3-D points, got d = {P.shape[1]}")
+                raise PointFileError(f"{name}: .pcd needs 3-D points, got d = {P.shape[1]}")
             pypcd4.PointCloud.from_xyz_points(P).save(str(path))
         else:
-            raise PointFileError(f"{path}: unknown point-file extension {ext!r}; known: "
+            raise PointFileError(f"{name}: unknown point-file extension {ext!r}; known: "
                                  f"{', '.join(POINT_FORMATS)}")
     except PointFileError:
         raise
+    except OSError as e:
+        raise PointFileError(f"{name}: cannot write ({e.strerror or e})") from None
     except (Exception, SystemExit) as e:  # noqa: BLE001
-        raise PointFileError(f"{path}: cannot write ({type(e).__name__}: {e})") from None
+        raise PointFileError(f"{name}: cannot write ({type(e).__name__}: {e})") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -234,33 +453,74 @@ def _unpack(prefix, arrays, meta, classes):
     return jnp.asarray(arrays[prefix])
 
 
-def save_result(path, res) -> None:
-    """Store a :class:`~aniso_cpd_jax.RegistrationResult` in an ``.npz`` file (no pickle)."""
+def save_result(path, res, *, meta: dict | None = None) -> None:
+    """Store a :class:`~aniso_cpd_jax.RegistrationResult` in an ``.npz`` file (no pickle).
+
+    meta: JSON-serialisable facts to keep with it (the command line stores its input files and
+    options there; ``aniso-cpd info`` and :func:`describe_result` show them).  Written to a
+    temporary file in the same folder and renamed when complete.
+    """
     from .api import RegistrationResult
 
     if not isinstance(res, RegistrationResult):
         raise TypeError(f"save_result: expected a RegistrationResult, got {type(res).__name__}")
-    arrays, meta = {}, {}
+    p = Path(path)
+    if p.suffix.lower() != ".npz":
+        raise PointFileError(f"{path}: a saved registration is an .npz file")
+    arrays, fields = {}, {}
     for f in dataclasses.fields(res):
-        if f.name in ("tmodel", "starts"):
+        if f.name in ("tmodel", "starts", "noise"):
             continue
         v = getattr(res, f.name)
         if f.name == "frame":
             for g in dataclasses.fields(v):
-                _pack(f"frame.{g.name}", getattr(v, g.name), arrays, meta)
+                _pack(f"frame.{g.name}", getattr(v, g.name), arrays, fields)
         else:
-            _pack(f.name, v, arrays, meta)
+            _pack(f.name, v, arrays, fields)
     tm = res.tmodel
-    header = {"version": RESULT_VERSION, "fields": meta, "starts": list(res.starts),
-              "tmodel": {"cls": type(tm).__name__, "options": dataclasses.asdict(tm)}}
-    arrays["__header__"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-    p = Path(path)
-    if p.suffix.lower() != ".npz":
-        raise PointFileError(f"{path}: a saved registration is an .npz file")
+    header = {"version": RESULT_VERSION, "fields": fields, "starts": list(res.starts),
+              "noise": res.noise,
+              "tmodel": {"cls": type(tm).__name__, "options": dataclasses.asdict(tm)},
+              "meta": dict(meta or {})}
     try:
-        np.savez(p, **arrays)
+        blob = json.dumps(header).encode()
+    except TypeError as e:
+        raise TypeError(f"save_result: meta must be JSON-serialisable ({e})") from None
+    arrays["__header__"] = np.frombuffer(blob, dtype=np.uint8)
+    try:
+        with Outputs() as out:
+            np.savez(out.stage(p), **arrays)
     except OSError as e:
-        raise PointFileError(f"{path}: cannot write ({e})") from None
+        raise PointFileError(f"{path}: cannot write ({e.strerror or e})") from None
+
+
+def is_saved_result(path) -> bool:
+    """Whether ``path`` is an ``.npz`` written by :func:`save_result`."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            return "__header__.npy" in z.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def _read_saved(path):
+    p = Path(path)
+    _check_input(p)
+    if not is_saved_result(p):
+        kind = "an .npz of other arrays" if _ext(p) == ".npz" else f"a {p.suffix or 'plain'} file"
+        raise PointFileError(f"{path}: not a saved registration ({kind}; a saved registration "
+                             f"is the .npz that --save-result or RegistrationResult.save wrote)")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.keys()}
+        header = json.loads(bytes(arrays.pop("__header__")).decode())
+    except Exception as e:  # noqa: BLE001
+        raise PointFileError(f"{path}: a damaged saved registration ({type(e).__name__})") from None
+    if header.get("version") != RESULT_VERSION:
+        raise PointFileError(f"{path}: saved by an incompatible version ({header.get('version')})")
+    return arrays, header
 
 
 def load_result(path):
@@ -271,17 +531,7 @@ def load_result(path):
     from .transforms.rigid import Rigid
     from .transforms.rigid_nonrigid import RigidNonrigid
 
-    p = Path(path)
-    if not p.is_file():
-        raise PointFileError(f"{path}: no such file")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.keys()}
-        header = json.loads(bytes(arrays.pop("__header__")).decode())
-    except Exception as e:  # noqa: BLE001
-        raise PointFileError(f"{path}: not a saved registration ({type(e).__name__}: {e})") from None
-    if header.get("version") != RESULT_VERSION:
-        raise PointFileError(f"{path}: saved by an incompatible version ({header.get('version')})")
+    arrays, header = _read_saved(path)
     meta, classes = header["fields"], _namedtuples()
     tms = {c.__name__: c for c in (Nonrigid, Rigid, Affine, RigidNonrigid)}
     tm = header["tmodel"]
@@ -290,4 +540,61 @@ def load_result(path):
     vals = {n: _unpack(n, arrays, meta, classes) for n in names if n != "frame"}
     frame = Frame(**{g.name: _unpack(f"frame.{g.name}", arrays, meta, classes)
                      for g in dataclasses.fields(Frame)})
-    return RegistrationResult(frame=frame, tmodel=tmodel, starts=tuple(header["starts"]), **vals)
+    return RegistrationResult(frame=frame, tmodel=tmodel, starts=tuple(header["starts"]),
+                              noise=header.get("noise"), **vals)
+
+
+STATUS_TEXT = {0: "converged", 1: "stopped at the iteration limit (max_iter) before converging",
+               2: "stopped: an iteration produced NaN or inf and was rejected"}
+
+
+def describe_result(path) -> str:
+    """A readable summary of a saved registration: the model, the noise covariance and its
+    axes, iterations and convergence, the sizes and the stored options (what ``aniso-cpd info
+    FIT.npz`` prints)."""
+    res = load_result(path)
+    meta = _read_saved(path)[1].get("meta", {})
+    f = lambda a: np.array2string(np.asarray(a, dtype=float), precision=6,  # noqa: E731
+                                  suppress_small=False)
+    tm = res.tmodel
+    kern = ""
+    if getattr(tm, "low_rank", "none") != "none":
+        kern = ", exact kernel" if tm.low_rank is None else f", rank-{tm.low_rank} kernel"
+    M, d = np.asarray(res.moved).shape
+    N = np.asarray(res.Pt1).shape[0]
+    std, axes = (np.asarray(a, dtype=float) for a in res.noise_axes)
+    st = int(res.status)
+    out = [f"{path}: a saved registration (aniso_cpd_jax)",
+           f"  transform   {tm.name}{kern}",
+           f"  noise model {res.noise or 'not recorded'}",
+           f"  points      {M} moving (model), {N} fixed, dimension {d}"
+           + ("" if res.y_index is None else
+              f"; {len(np.asarray(res.y_index))} moving points registered, the rest mapped")]
+    out.append(f"  iterations  {int(res.n_iter)}"
+               + ("" if res.coarse_n_iter is None else
+                  f" at full resolution after {int(res.coarse_n_iter)} on the subsample")
+               + f"; {STATUS_TEXT.get(st, f'status {st}')}")
+    objs = ", ".join(f"{n} {float(e):.8g}" for n, e in zip(res.starts, np.asarray(
+        res.start_objectives)))
+    out.append(f"  start       '{res.start_name}' chosen (objectives: {objs})"
+               + ("; the isotropic (CPD) fit kept: the anisotropic one did not pay for its "
+                  "parameters" if bool(res.isotropic_fallback) else ""))
+    out.append(f"  objective   {float(res.objective):.10g}")
+    out.append(f"  noise std   {f(std)} (ascending, fixed set's units)")
+    for k in range(d - 1, -1, -1):
+        out.append(f"    axis {k}    {f(axes[:, k])}  std {std[k]:.6g}")
+    out.append("  Sigma       " + f(res.cov).replace("\n", "\n              "))
+    if res.tmodel.name in ("rigid", "rigid+nonrigid"):
+        out.append(f"  scale s     {float(res.s):.8g}")
+        out.append("  rotation R  " + f(res.R).replace("\n", "\n              "))
+        out.append(f"  t           {f(res.t)}")
+    elif res.tmodel.name == "affine":
+        out.append("  B           " + f(res.B).replace("\n", "\n              "))
+        out.append(f"  t           {f(res.t)}")
+    for key, val in meta.items():
+        if isinstance(val, dict):
+            out.append(f"  {key}:")
+            out += [f"    {k:<14} {v}" for k, v in val.items()]
+        else:
+            out.append(f"  {key:<11} {val}")
+    return "\n".join(out)
