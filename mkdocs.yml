@@ -69,9 +69,13 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
 
-extra_javascript:
-  - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+# the formulas are pre-rendered to MathML at build time (docs/_hooks/math.py): no script and
+# no network needed to read them
+hooks:
+  - docs/_hooks/math.py
+
+exclude_docs: |
+  _hooks/
 
 plugins:
   - search
@@ -81,6 +85,9 @@ plugins:
         python:
           paths: [.]
           options:
+            # Sphinx roles in the docstrings become links (docs/_hooks/sphinx_roles.py)
+            extensions:
+              - docs/_hooks/sphinx_roles.py:SphinxRoles
             docstring_style: google
             # the docstrings document grouped parameters ("beta, lam, w, tol: ...") and leave
             # types to the signatures' annotations

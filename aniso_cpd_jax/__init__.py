@@ -1,8 +1,10 @@
 """aniso_cpd_jax: Coherent Point Drift with an anisotropic noise model, in JAX.
 
->>> import aniso_cpd_jax as acpd
->>> res = acpd.register(X, Y)            # doctest: +SKIP
->>> res.moved, res.cov, res.transform(Z)  # doctest: +SKIP
+Usage, with X (N, d) the fixed points and Y (M, d) the moving ones::
+
+    import aniso_cpd_jax as acpd
+    res = acpd.register(X, Y)
+    res.moved, res.cov, res.transform(Z)
 """
 
 from .api import NOISES, ORDERS, TRANSFORMS, RegistrationResult, register
