@@ -90,10 +90,13 @@ def demo(n: int = 1000, seed: int = 0, out: str | None = "demo.png", stds=(0.01,
 
             err = {k: np.sqrt(np.mean(np.sum((np.asarray(v.moved) - case.X_clean) ** 2, 1)))
                    for k, v in results.items()}
-            plot_registration(case.X, case.Y, {f"{k} (RMSE {err[k]:.4f})": v
+            plot_registration(case.X, case.Y, {f"{k} noise (RMSE {err[k]:.4f})": v
                                                for k, v in results.items()},
-                              path=out, truth=case.X_clean,
-                              title="CPD with isotropic vs anisotropic noise (colour: error to truth)")
+                              path=out, truth=case.X_clean, true_cov=case.cov,
+                              units="shape radius = 1",
+                              title="CPD's isotropic noise model against the anisotropic one, "
+                                    "on rotated anisotropic noise (colour: error to the true "
+                                    "position)")
             p(f"figure written to {out}")
         except ImportError:
             p("matplotlib not installed: no figure (pip install '.[plot]')")
@@ -368,7 +371,11 @@ def _register_files(args) -> int:
         if args.plot:
             from .plot import plot_registration
 
-            plot_registration(X, Y, {"registered": res}, path=out.stage(args.plot))
+            plot_registration(X, Y, {f"{Path(args.moving).name} registered": res},
+                              path=out.stage(args.plot),
+                              title=f"{Path(args.moving).name} onto {Path(args.fixed).name}, "
+                                    f"along the fixed set's principal axes; colour: each moved "
+                                    f"point's distance to its match")
     std, _ = res.noise_axes
     stage = "" if res.coarse_n_iter is None else \
         f"{int(res.coarse_n_iter)} iterations on {downsample} points, then "

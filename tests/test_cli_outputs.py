@@ -197,3 +197,33 @@ def test_progress_explains_the_phases(files, capsys):
     assert "start 1/2 'cold'" in err and "the noise model from the first iteration" in err
     assert "start 2/2 'isotropic'" in err and "CPD's isotropic noise" in err
     assert "finishing:" in err
+
+
+def test_registration_figure_panels(case):
+    """The figure: before, one panel per result, a colour bar beside the results (not over a
+    panel), the noise-ellipsoid panel; labels carry the units; the view is X's principal
+    frame (orthonormal, right-handed, widest axis first)."""
+    matplotlib = pytest.importorskip("matplotlib")
+    matplotlib.use("Agg")
+    from aniso_cpd_jax.plot import plot_registration, principal_frame
+
+    res = acpd.register(case.X, case.Y, max_iter=20)
+    fig = plot_registration(case.X, case.Y, {"a": res, "b": res}, truth=case.X_clean,
+                            true_cov=case.cov, units="mm")
+    axes = fig.axes
+    assert len(axes) == 5  # before, a, b, colour bar, noise
+    cbar = axes[3]
+    assert "error to the true position (mm)" in cbar.get_ylabel()
+    assert axes[4].get_title() == "noise: 1-std ellipsoids (mm)"
+    assert [t.get_text() for t in axes[4].get_legend().get_texts()] == ["true", "a", "b"]
+    fig.canvas.draw()
+    boxes = [a.get_window_extent() for a in axes]
+    for k in (0, 1, 2, 4):
+        assert not boxes[3].overlaps(boxes[k]), k
+    rng = np.random.default_rng(0)
+    P = rng.standard_normal((500, 3)) * np.array([0.2, 3.0, 1.0])  # widest along y
+    c, A = principal_frame(P)
+    np.testing.assert_allclose(A.T @ A, np.eye(3), atol=1e-12)
+    assert np.linalg.det(A) > 0 and abs(A[1, 0]) > 0.99
+    spread = ((P - c) @ A).std(0)
+    assert spread[0] > spread[1] > spread[2]
