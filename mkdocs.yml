@@ -29,6 +29,7 @@ nav:
   - User guide:
       - guide/index.md
       - Registering point sets: guide/register.md
+      - Choosing parameters and troubleshooting: guide/troubleshooting.md
       - Robust starts: guide/starts.md
       - Noise models: guide/noise.md
       - Rigid and affine: guide/rigid-affine.md

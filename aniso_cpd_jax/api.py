@@ -56,10 +56,13 @@ class RegistrationResult(eqx.Module):
       moved: (M, d) T(Y), the moved model points, in X's frame.
       cov: (d, d) the estimated noise covariance Sigma, in X's frame.
       n_iter: number of EM iterations run.
-      converged: whether the relative change of the objective fell below ``tol``.
+      converged: whether the relative change of the objective fell below ``tol`` or below the
+        run's rounding level (the largest increase of the objective seen; exact EM never
+        increases it, so in float32 this ends a run whose changes have become rounding noise).
       objective: the objective E (negative log-likelihood plus penalty) at the returned
         parameters, in the normalised frame where ``normalize=True``.
-      history: (max_iter,) E at the start of each iteration (NaN past ``n_iter``); non-increasing.
+      history: (max_iter,) E at the start of each iteration (NaN past ``n_iter``); non-increasing
+        up to rounding (in float32 the last iterations may rise by the run's rounding level).
         With ``refine`` > 0: (refine,), the full-resolution stage's.
       status: 0 converged, 1 reached ``max_iter``, 2 stopped because an iteration went non-finite.
       start: index (into ``starts``) of the start whose result this is: the one with the lowest
@@ -742,7 +745,9 @@ def register(
       lam: regularisation weight lambda (pycpd's ``alpha``).
       w: weight of the uniform outlier component, in [0, 1).
       max_iter: maximum number of EM iterations (static: sets the history length).
-      tol: stop when |E_k - E_{k-1}| <= tol |E_k|; 0 runs exactly ``max_iter`` iterations.
+      tol: stop when |E_k - E_{k-1}| <= max(tol |E_k|, r), r the run's rounding level (the
+        largest increase of E seen so far, 0 until one is seen); 0 runs exactly ``max_iter``
+        iterations.
       normalize: centre and scale X and Y separately (CPD MATLAB); outputs are mapped back to X's
         frame.
       low_rank: None for the exact kernel, or K for the top-K kernel eigenpairs (Woodbury solve).
