@@ -75,5 +75,8 @@ def affine():
 
 
 if __name__ == "__main__":
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
     rigid()
     affine()

@@ -91,9 +91,10 @@ def test_chunked_refine_and_landmarks(case):
     ({"transform": "affine", "noise": "diagonal"}, 1e-12, 1e-11),
     ({"low_rank": 20}, 1e-12, 1e-11),
     ({"transform": "rigid+nonrigid", "noise": "isotropic"}, 1e-12, 1e-11),
-    # per-point covariances: the coupled solve amplifies the rounding of the padded sums more
-    # (measured: moved 3e-12, Sigma 1.2e-11, P1 6e-9 at 200 points)
-    ({"x_cov": np.full(200, 1e-4)}, 1e-10, 1e-8),
+    # per-point covariances: the GEMM form of the quadratic x'Ax - 2t'Ax + t'At cancels, and the
+    # padded blocks round differently (measured at 200 points: moved <= 3e-11, Sigma up to 5.4e-10
+    # with XLA's optimisations off as in the quick suite, 1.8e-10 with them on; P1 up to 2.5e-8)
+    ({"x_cov": np.full(200, 1e-4)}, 2e-9, 1e-7),
 ])
 def test_pad_to_equals_unpadded(case, kw, tol, stol):
     """Moved points, Sigma, the transform of new points to ``tol``; the posterior statistics

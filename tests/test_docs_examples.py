@@ -26,6 +26,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -216,3 +217,56 @@ def test_readme_command_lines_run(tmp_path):
         for flag in ("-o", "--save-result"):
             if flag in args:
                 assert (tmp_path / args[args.index(flag) + 1]).is_file(), (line, flag)
+
+
+BENCH_REF = re.compile(r"benchmarks/([A-Za-z0-9_]+\.py)")
+BENCH_CMD = re.compile(r"python (?:-m )?benchmarks/([A-Za-z0-9_]+\.py)")
+
+
+def _doc_files():
+    return [README, *sorted((ROOT / "docs").rglob("*.md"))]
+
+
+def test_every_benchmark_the_docs_name_exists():
+    """Claims are traceable: every ``benchmarks/*.py`` the README or the docs name is in the
+    repository (a renamed or deleted script fails here)."""
+    named = {m for p in _doc_files() for m in BENCH_REF.findall(p.read_text())}
+    assert len(named) >= 15
+    missing = sorted(n for n in named if not (ROOT / "benchmarks" / n).is_file())
+    assert not missing, missing
+
+
+@pytest.mark.slow
+def test_every_benchmark_command_in_the_docs_answers_help():
+    """Every ``python benchmarks/X.py`` command of the README and the docs starts and prints its
+    usage (``--help``: its arguments parse, its imports resolve)."""
+    named = sorted({m for p in _doc_files() for m in BENCH_CMD.findall(p.read_text())})
+    assert len(named) >= 15
+    for n in named:
+        r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / n), "--help"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0 and "usage" in r.stdout.lower(), (n, r.stderr[-2000:])
+
+
+@pytest.mark.slow
+def test_the_readme_demo_runs(tmp_path):
+    """The README's first command, ``python -m aniso_cpd_jax demo``, at a small size: it prints
+    the table and writes the figure, and the anisotropic model recovers the demo's rotated noise
+    (stds 0.01, 0.01, 0.05) to 15 % and its axes to 5 degrees (at 300 points the two models'
+    RMSE are within a few per cent of each other, so RMSE is not the claim checked here)."""
+    pytest.importorskip("matplotlib")
+    setup = [c for _, c in code_blocks(README, ("bash",)) if "aniso_cpd_jax demo" in c]
+    assert setup, "the README's set-up command changed"
+    env = dict(os.environ, ACPD_CACHE_DIR="off")
+    r = subprocess.run([sys.executable, "-m", "aniso_cpd_jax", "demo", "-n", "300", "-o",
+                        "demo.png"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "demo.png").stat().st_size > 10_000
+    assert any(ln.startswith("anisotropic / isotropic RMSE") for ln in r.stdout.splitlines())
+    row = [ln for ln in r.stdout.splitlines() if ln.startswith("anisotropic ")]
+    assert row, r.stdout
+    stds = np.array([float(v) for v in row[0].split("[")[1].split("]")[0].split()])
+    angle = float(row[0].split("]")[1].split()[0])
+    assert np.allclose(np.sort(stds), [0.01, 0.01, 0.05], rtol=0.15), row[0]
+    assert angle < 5.0, row[0]
