@@ -47,6 +47,7 @@ nav:
   - Architecture: architecture.md
   - API reference:
       - api/index.md
+      - aniso_cpd_jax.result: api/result.md
       - aniso_cpd_jax.io: api/io.md
       - aniso_cpd_jax.datasets: api/datasets.md
       - aniso_cpd_jax.shape_model: api/shape_model.md

@@ -7,12 +7,13 @@ Usage, with X (N, d) the fixed points and Y (M, d) the moving ones::
     res.moved, res.cov, res.transform(Z)
 """
 
-from .api import NOISES, ORDERS, TRANSFORMS, RegistrationResult, register
+from .api import NOISES, ORDERS, TRANSFORMS, register
 from .batch import BatchResult, register_batch
 from .cache import enable_compile_cache
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
-from .io import PointFileError, load_points, load_result, save_points
+from .io import PointFileError, load_points, save_points
+from .result import RegistrationResult, load_result, save_result
 from .surface import surface_covariances
 
 __version__ = "0.1.0"
@@ -25,6 +26,7 @@ __all__ = [
     "load_points",
     "save_points",
     "load_result",
+    "save_result",
     "PointFileError",
     "BatchResult",
     "EStats",

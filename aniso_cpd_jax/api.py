@@ -6,7 +6,6 @@ import numbers
 import os
 import time
 from functools import partial
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -19,15 +18,16 @@ from .diff import as_grad_mode, run_em_diff, solve_problem
 from .em import start_limits
 from .estep_local import ESTEPS, resolve_estep
 from .landmarks import check_landmarks, make_landmarks, n_landmark_points
-from .noise import NOISE_MODELS, WarmUp
-from .transforms import make_transform
+from .noise import NOISE_MODELS
+from .result import Frame, RegistrationResult, unpad_result
+from .transforms import TRANSFORM_MODELS, make_transform, transform_class
 
 __all__ = ["register", "RegistrationResult", "bucket_size", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
            "STARTS_STRATEGIES", "SELECTIONS"]
 
-TRANSFORMS = ("nonrigid", "rigid", "affine", "rigid+nonrigid")
+TRANSFORMS = tuple(TRANSFORM_MODELS)
 #: transforms with a Gaussian-kernel displacement field (low_rank applies, the kernel costs M^2)
-KERNEL_TRANSFORMS = ("nonrigid", "rigid+nonrigid")
+KERNEL_TRANSFORMS = tuple(n for n, c in TRANSFORM_MODELS.items() if c.kernel)
 NOISES = tuple(NOISE_MODELS)
 ORDERS = ("cpd", "paper")
 #: start names of ``register(starts=...)``: "cold" = the noise model from the first iteration;
@@ -38,192 +38,6 @@ STARTS_STRATEGIES = ("auto", "map", "vmap")
 SELECTIONS = ("bic", "objective")
 #: where the starts begin (``register(init=...)``)
 INITS = ("identity", "pca")
-
-
-class Frame(eqx.Module):
-    """Affine normalisation z_n = (z - mean) / scale for X and for Y (CPD MATLAB's cpd_normalize)."""
-
-    x_mean: Array
-    x_scale: Array
-    y_mean: Array
-    y_scale: Array
-
-
-class RegistrationResult(eqx.Module):
-    """Result of :func:`register` (a pytree: it passes through ``jit`` and ``vmap``).
-
-    Attributes:
-      moved: (M, d) T(Y), the moved model points, in X's frame.
-      cov: (d, d) the estimated noise covariance Sigma, in X's frame.
-      n_iter: number of EM iterations run.
-      converged: whether the relative change of the objective fell below ``tol`` or below the
-        run's rounding level (the largest increase of the objective seen; exact EM never
-        increases it, so in float32 this ends a run whose changes have become rounding noise).
-      objective: the objective E (negative log-likelihood plus penalty) at the returned
-        parameters, in the normalised frame where ``normalize=True``.
-      history: (max_iter,) E at the start of each iteration (NaN past ``n_iter``); non-increasing
-        up to rounding (in float32 the last iterations may rise by the run's rounding level).
-        With ``refine`` > 0: (refine,), the full-resolution stage's.
-      status: 0 converged, 1 reached ``max_iter``, 2 stopped because an iteration went non-finite.
-      start: index (into ``starts``) of the start whose result this is: the one with the lowest
-        final objective.  ``start_name`` gives its name.
-      start_objectives: (S,) final objective of every start (same frame as ``objective``).
-      start_iters: (S,) EM iterations every start ran (``n_iter`` is the chosen one's).
-      isotropic_fallback: True when the result is the isotropic (CPD) fit at the end of the
-        ``"isotropic"`` start's warm-up, chosen by ``select="bic"`` because the anisotropic fits
-        did not improve the objective by more than the price of their extra parameters;
-        ``cov`` is then sigma^2 I (with ``refine`` > 0 it describes the kept points' stage,
-        and ``cov`` is the full-resolution stage's fit of ``noise``'s model).
-      fallback_objective: E of that isotropic fit (inf when no warm-up converged).
-      y_index, x_index: with ``downsample``, the indices of the kept model / observed points
-        (None otherwise).  ``P1``, ``PX`` and ``params`` then refer to the kept model points,
-        ``Pt1`` to the kept observed points; ``moved`` is every model point mapped by the field.
-        With ``refine`` > 0 they refer to all points (the full-resolution stage's).
-      coarse_n_iter, coarse_objective: with ``downsample`` and ``refine`` > 0, the EM
-        iterations and the final objective of the kept points' stage (None otherwise);
-        ``n_iter``, ``objective`` and ``history`` are then the full-resolution stage's.
-      starts: the start names that ran (static), e.g. ``("cold", "isotropic")``.
-      noise: the noise model's name (static), e.g. ``"anisotropic"``.
-      P1: (M,) posterior mass of each model point at the returned parameters.
-      Pt1: (N,) posterior mass of each observed point (1 - its outlier probability).
-      params: the transform's own parameters (normalised frame), e.g. ``params.W`` for nonrigid.
-      R, s, t: (rigid) rotation (det +1), scale and translation in the original frames:
-        ``moved = s * Y @ R.T + t``.  B, t: (affine) ``moved = Y @ B.T + t``.  (rigid+nonrigid)
-        R, s, t and V: ``moved = s * (Y + v(Y)) @ R.T + t``.
-      V: (nonrigid, rigid+nonrigid) the displacement's kernel coefficients in Y's units,
-        v(y) = sum_m exp(-|y - y_m|^2 / (2 (beta y_scale)^2)) V_m, centred on the (kept) model
-        points (``Y[res.y_index]`` with ``downsample``, so V then has K rows; all M with
-        ``refine`` > 0).  rigid+nonrigid:
-        ``moved = s * (Y + v(Y)) @ R.T + t``; nonrigid: ``moved = x_mean + (x_scale / y_scale)
-        * (Y - y_mean + v(Y))`` with ``res.frame`` (the same when ``normalize=False``).  With a
-        rank-K kernel on more than 512 model points, ``transform`` evaluates the factor's own
-        (Nystrom) extension on its pivot points, the fitted field at every model point; this
-        sum over all model points agrees with it to the factor's truncation.
-    """
-
-    moved: Float[Array, "M d"]
-    cov: Float[Array, "d d"]
-    n_iter: Array
-    converged: Array
-    objective: Array
-    history: Array
-    status: Array
-    P1: Float[Array, " M"]
-    Pt1: Float[Array, " N"]
-    PX: Float[Array, "M d"]
-    params: Any
-    fitted: Any
-    frame: Frame
-    start: Array
-    start_objectives: Float[Array, " S"]
-    start_iters: Array
-    isotropic_fallback: Array
-    fallback_objective: Array
-    y_index: Any = None
-    x_index: Any = None
-    coarse_n_iter: Any = None
-    coarse_objective: Any = None
-    tmodel: Any = eqx.field(static=True, default=None)
-    starts: tuple = eqx.field(static=True, default=("cold",))
-    noise: str | None = eqx.field(static=True, default=None)
-
-    def save(self, path) -> None:
-        """Write this result to an ``.npz`` file; :func:`aniso_cpd_jax.load_result` reads it
-        back (its ``transform`` then equals this one's)."""
-        from .io import save_result
-
-        save_result(path, self)
-
-    @property
-    def start_name(self) -> str:
-        """Name of the chosen start (needs a concrete ``start``, i.e. outside jit)."""
-        return self.starts[int(self.start)]
-
-    @property
-    def noise_axes(self):
-        """Eigen-decomposition of ``cov``: (standard deviations ascending, axes as columns)."""
-        lam, U = jnp.linalg.eigh(self.cov)
-        return jnp.sqrt(jnp.maximum(lam, 0.0)), U
-
-    def _parameter(self, name):
-        p = self.tmodel.parameters(self.fitted, self.frame)
-        if name not in p:
-            raise AttributeError(f"{name}: the {self.tmodel.name!r} transform has no parameter "
-                                 f"{name!r} (it has {sorted(p) or 'none'})")
-        return p[name]
-
-    @property
-    def R(self) -> Float[Array, "d d"]:
-        """Rigid: rotation matrix (det +1), T(y) = s R y + t (rigid+nonrigid: s R (y + v(y)) + t)."""
-        return self._parameter("R")
-
-    @property
-    def s(self) -> Array:
-        """Rigid, rigid+nonrigid: scale factor in the original frames (1 with ``scale=False``)."""
-        return self._parameter("s")
-
-    @property
-    def t(self) -> Float[Array, " d"]:
-        """Rigid, affine, rigid+nonrigid: translation in X's frame."""
-        return self._parameter("t")
-
-    @property
-    def V(self) -> Float[Array, "M d"]:
-        """Non-rigid and rigid+nonrigid: the displacement's kernel coefficients in Y's units
-        (see the class doc)."""
-        return self._parameter("V")
-
-    @property
-    def B(self) -> Float[Array, "d d"]:
-        """Affine: linear part, T(y) = B y + t."""
-        return self._parameter("B")
-
-    def correspondences(self) -> Float[Array, "M d"]:
-        """Posterior-mean target of each model point, (PX)_m / P1_m, in X's frame.
-
-        Rows with (numerically) no posterior mass are NaN.
-        """
-        P1 = self.P1[:, None]
-        xbar = jnp.where(P1 > 0, self.PX / jnp.where(P1 > 0, P1, 1.0), jnp.nan)
-        return xbar * self.frame.x_scale + self.frame.x_mean
-
-    def transform(self, Z: Float[Array, "K d"]) -> Float[Array, "K d"]:
-        """Apply the fitted transform to new points Z given in Y's frame; returns X's frame."""
-        Z = jnp.asarray(Z, dtype=self.moved.dtype)
-        if Z.ndim != 2 or Z.shape[1] != self.moved.shape[1]:
-            raise ValueError(f"Z: expected shape (K, {self.moved.shape[1]}), got {Z.shape}")
-        return _transform_impl(self.tmodel, self.fitted, self.frame, Z)
-
-
-    def inverse_transform(self, Z: Float[Array, "K d"], *, iters: int = 20,
-                          return_residual: bool = False):
-        """Map points Z from X's frame back to Y's frame: the Y with ``transform(Y) = Z``.
-
-        Exact for rigid and affine.  Non-rigid: Newton's method on y + v(y) = z per point
-        (``iters`` steps from y = z - v(z), halving a step that does not lower the residual),
-        which converges where the field is invertible (|grad v| < 1, i.e. no folding).
-        return_residual: also return |transform(Y) - Z| per point (X's frame), to check it.
-        """
-        Z = jnp.asarray(Z, dtype=self.moved.dtype)
-        if Z.ndim != 2 or Z.shape[1] != self.moved.shape[1]:
-            raise ValueError(f"Z: expected shape (K, {self.moved.shape[1]}), got {Z.shape}")
-        if isinstance(iters, bool) or not isinstance(iters, numbers.Integral) or iters < 1:
-            raise ValueError(f"iters: must be a positive integer, got {iters!r}")
-        Y, res = _inverse_impl(self.tmodel, self.fitted, self.frame, Z, iters=int(iters))
-        return (Y, res) if return_residual else Y
-
-
-# one compiled program per transform model, shapes and dtype (not one per call)
-@partial(jax.jit, static_argnames=("tmodel",))
-def _transform_impl(tmodel, fitted, f, Z):
-    Zn = (Z - f.y_mean) / f.y_scale
-    return tmodel.apply_new(fitted, Zn) * f.x_scale + f.x_mean
-
-
-@partial(jax.jit, static_argnames=("tmodel", "iters"))
-def _inverse_impl(tmodel, fitted, f, Z, iters):
-    Yn, res = tmodel.inverse_new(fitted, (Z - f.x_mean) / f.x_scale, iters)
-    return Yn * f.y_scale + f.y_mean, res * f.x_scale
 
 
 # --------------------------------------------------------------------------------------------
@@ -273,8 +87,7 @@ def _check_scalar(name, v, *, lo=None, lo_open=True, hi=None, hi_open=True):
 
 
 def _check_options(transform, noise, max_iter, low_rank, order, block):
-    if transform not in TRANSFORMS:
-        raise ValueError(f"transform: must be one of {TRANSFORMS}, got {transform!r}")
+    tcls = transform_class(transform)
     if noise not in NOISES:
         raise ValueError(f"noise: must be one of {NOISES}, got {noise!r}")
     if order not in ORDERS:
@@ -284,7 +97,7 @@ def _check_options(transform, noise, max_iter, low_rank, order, block):
     if low_rank is not None:
         if isinstance(low_rank, bool) or not isinstance(low_rank, numbers.Integral) or low_rank < 1:
             raise ValueError(f"low_rank: must be None or a positive integer, got {low_rank!r}")
-        if transform not in KERNEL_TRANSFORMS:
+        if not tcls.kernel:
             raise ValueError(f"low_rank: only applies to transform in {KERNEL_TRANSFORMS}")
     if block is not None and (isinstance(block, bool) or not isinstance(block, numbers.Integral)
                               or block < 1):
@@ -292,29 +105,9 @@ def _check_options(transform, noise, max_iter, low_rank, order, block):
 
 
 def default_starts(transform: str, noise: str) -> tuple:
-    """The starts ``register`` runs when ``starts=None``.
-
-    rigid+nonrigid: both starts, whatever the noise model (its warm-up also holds the
-    deformation at zero, so the starts differ even under isotropic noise).
-    Isotropic noise: one start (every schedule is the same run).  Non-rigid with a
-    non-isotropic model: both starts, the lower final objective wins (on real faces the cold
-    start falls into a far worse optimum on some shapes, the isotropic warm-up on others).  Rigid
-    and affine: the isotropic warm-up alone -- anisotropy from the first iteration shrinks their
-    basin of convergence, and adding the cold start changed no result in our measurements
-    (rigid: 21/24 rotations found either way; affine: mean RMSE 0.1892 vs 0.1896) at twice the
-    cost.
-    """
-    if transform == "rigid+nonrigid":
-        # the "isotropic" start runs the similarity alone (rigid CPD) first, then the joint
-        # model; the cold start fits both from the first iteration.  Measured on the stretched
-        # blob of benchmarks/large_rotations.py (seed 0, 0 degrees): the isotropic start alone
-        # RMSE 0.116, both starts 0.0089; both starts were never worse in 10 such cases
-        return ("cold", "isotropic")
-    if noise == "isotropic":
-        return ("cold",)
-    if transform in ("rigid", "affine"):
-        return ("isotropic",)
-    return ("cold", "isotropic")
+    """The starts ``register`` runs when ``starts=None``: the transform model's own choice
+    (:meth:`aniso_cpd_jax.transforms.TransformModel.default_starts`)."""
+    return transform_class(transform).default_starts(noise)
 
 
 def memory_budget() -> int:
@@ -348,7 +141,7 @@ def _check_memory(transform, low_rank, M, dtype, percov_d=None):
     """``percov_d``: d when per-point covariances are given: the exact kernel's M-step then
     compiles a dense fallback for its M d x M d system (the matrix, its factor and the product
     that builds it, 3 (M d)^2 numbers), used when the kernel's factor does not resolve G."""
-    if transform not in KERNEL_TRANSFORMS or low_rank is not None:
+    if not transform_class(transform).kernel or low_rank is not None:
         return
     isz = jnp.dtype(dtype).itemsize
     need = exact_kernel_bytes(M, isz)
@@ -367,8 +160,9 @@ def _check_memory(transform, low_rank, M, dtype, percov_d=None):
 def _scale_option(transform, scale):
     if not isinstance(scale, (bool, np.bool_)):
         raise ValueError(f"scale: must be True or False, got {scale!r}")
-    if not scale and transform not in ("rigid", "rigid+nonrigid"):
-        raise ValueError("scale: scale=False only applies to transform='rigid' or 'rigid+nonrigid'")
+    if not scale and not transform_class(transform).scale_option:
+        with_scale = tuple(n for n, c in TRANSFORM_MODELS.items() if c.scale_option)
+        raise ValueError(f"scale: scale=False only applies to transform in {with_scale}")
     return bool(scale)
 
 
@@ -404,7 +198,7 @@ def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strate
                              "drop it from starts or give iso_iters > 0")
     # a staged transform's warm-up also restricts the transform (rigid+nonrigid: the similarity
     # first), so its starts differ even under isotropic noise
-    staged = transform == "rigid+nonrigid"
+    staged = transform_class(transform).warm_update is not None
     if noise == "isotropic" and not staged:
         names = names[:1]  # every schedule is the same run under isotropic noise
     cap = max(1, max_iter // 2) if iso_iters in (None, 0) else int(iso_iters)
@@ -504,9 +298,8 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
                                  w=jnp.where(y_index[pos] == lm.idx, lm.w, 0.0))
     tmodel = make_transform(transform, low_rank=low_rank, scale=scale)
     nmodel = NOISE_MODELS[noise]
-    warm_caps = start_limits(limits)[0]
-    if max(warm_caps) > 0:  # an isotropic start: the warm-up machinery, capped per start
-        nmodel = WarmUp(main=nmodel, warm_iters=max(warm_caps))
+    # an isotropic start: the warm-up machinery, its longest phase (each start caps its own)
+    warm_iters = max(start_limits(limits)[0])
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
              "rms_ratio": rms_ratio,
              "scale_ratio": frame.y_scale / frame.x_scale,  # s of a scale-free rigid motion
@@ -517,14 +310,15 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
         hyper["x_cov"] = Cn
     return dict(frame=frame, full=full, Yn_all=Yn_all, Xn=Xn, Yn=Yn, x_weights=x_weights,
                 y_weights=y_weights, lm_full=lm_full, Cn_full=Cn_full, y_index=y_index,
-                x_index=x_index, tmodel=tmodel, nmodel=nmodel, hyper=hyper)
+                x_index=x_index, tmodel=tmodel, nmodel=nmodel, warm_iters=warm_iters,
+                hyper=hyper)
 
 
 def _problem(su, *, order, block, estep, callback=None, **_):
     """The EM problem of the (kept) sets of a ``_setup``."""
     return em.make_problem(su["Xn"], su["Yn"], su["x_weights"], su["y_weights"], su["tmodel"],
                            su["nmodel"], su["hyper"], order=order, block=block,
-                           callback=callback, estep_mode=estep)
+                           callback=callback, estep_mode=estep, warm_iters=su["warm_iters"])
 
 
 def _conclude(su, out, sinfo, *, noise, refine=0, order, block, grad_mode="implicit",
@@ -883,8 +677,9 @@ def register(
     if init not in INITS:
         raise ValueError(f"init: must be one of {INITS}, got {init!r}")
     if init == "pca":
-        if transform not in ("rigid", "rigid+nonrigid"):
-            raise ValueError("init: 'pca' applies to transform='rigid' or 'rigid+nonrigid'")
+        if not transform_class(transform).rotation_init:
+            with_rot = tuple(n for n, c in TRANSFORM_MODELS.items() if c.rotation_init)
+            raise ValueError(f"init: 'pca' applies to transform in {with_rot}")
         n_cand = 1 + 2 ** (X.shape[1] - 1)
         starts = tuple(nm if j == 0 else f"{nm}+pca{j}" for j in range(n_cand) for nm in starts)
         limits = tuple((L, j) for j in range(n_cand) for L in limits)
@@ -958,24 +753,6 @@ def register(
     if (X.shape[0], Y.shape[0]) != (N_real, M_real):
         res = unpad_result(res, N_real, M_real)
     return res
-
-
-def unpad_result(res: RegistrationResult, n_x: int, n_y: int) -> RegistrationResult:
-    """Drop padding rows from one (unbatched) result: arrays whose leading axis is the padded M or
-    N (moved, P1, PX, Pt1, and the transform's per-point parameters) are cut to n_y / n_x."""
-    M = res.moved.shape[0]
-    N = res.Pt1.shape[0]
-
-    def cut_m(a):
-        return a[:n_y] if hasattr(a, "ndim") and a.ndim >= 1 and a.shape[0] == M else a
-
-    return eqx.tree_at(
-        lambda r: (r.moved, r.P1, r.PX, r.Pt1, r.params, r.fitted),
-        res,
-        (res.moved[:n_y], res.P1[:n_y], res.PX[:n_y], res.Pt1[:n_x] if N else res.Pt1,
-         jax.tree_util.tree_map(cut_m, res.params), jax.tree_util.tree_map(cut_m, res.fitted)),
-        is_leaf=lambda x: x is None,
-    )
 
 
 def bucket_size(n: int) -> int:

@@ -28,8 +28,9 @@ import numpy as np
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .api import RegistrationResult, check_cov, pad_set, register, unpad_result
+from .api import check_cov, pad_set, register
 from .landmarks import check_landmarks
+from .result import RegistrationResult, unpad_result
 
 __all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result"]
 

@@ -22,6 +22,8 @@ import numpy as np
 
 from .cache import default_cache_dir as cache_dir  # the command line's cache folder (None: off)
 from .cache import enable_compile_cache
+from .noise import NOISE_MODELS
+from .transforms import TRANSFORM_MODELS, transform_class
 
 __all__ = ["main", "demo"]
 
@@ -302,7 +304,7 @@ def _nonneg_int(v):
 
 
 def _register_files(args) -> int:
-    from . import io
+    from . import io, result
     from .api import register
 
     _check_outputs(args, [("-o/--output", args.output, "points"),
@@ -317,7 +319,7 @@ def _register_files(args) -> int:
                                 f"{args.moving} {Y.shape[1]}-D: both sets need the same "
                                 f"dimension")
     low_rank, downsample = _size_rule(len(Y), len(X), args.low_rank, args.downsample)
-    if args.transform not in ("nonrigid", "rigid+nonrigid"):
+    if not transform_class(args.transform).kernel:
         low_rank = None
     starts = None if args.starts is None else tuple(args.starts.split(","))
     opts = dict(transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
@@ -367,7 +369,7 @@ def _register_files(args) -> int:
                 meta["landmarks"] = str(args.landmarks)
             if args.x_cov:
                 meta["x_cov"] = str(args.x_cov)
-            io.save_result(out.stage(args.save_result), res, meta=meta)
+            result.save_result(out.stage(args.save_result), res, meta=meta)
         if args.plot:
             from .plot import plot_registration
 
@@ -433,11 +435,11 @@ def _check_outputs(args, outputs, inputs, like=None):
 
 
 def _transform_file(args) -> int:
-    from . import io
+    from . import io, result
 
     _check_outputs(args, [("-o/--output", args.output, "points")],
                    inputs=[args.fit, args.points], like=args.points)
-    res = io.load_result(args.fit)
+    res = result.load_result(args.fit)
     Z = io.load_points(args.points)
     if Z.shape[1] != res.moved.shape[1]:
         raise io.PointFileError(f"{args.points}: {Z.shape[1]}-D points, but the registration "
@@ -450,10 +452,10 @@ def _transform_file(args) -> int:
 
 
 def _info_file(args) -> int:
-    from . import io
+    from . import io, result
 
-    if Path(args.file).suffix.lower() == ".npz" and io.is_saved_result(args.file):
-        print(io.describe_result(args.file))
+    if Path(args.file).suffix.lower() == ".npz" and result.is_saved_result(args.file):
+        print(result.describe_result(args.file))
         return 0
     P = io.load_points(args.file)
     lo, hi = P.min(0), P.max(0)
@@ -487,11 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", required=True, help="where to write the moved MOVING "
                    "points (a mesh format keeps MOVING's faces when MOVING is a mesh)")
     r.add_argument("-t", "--transform", default="nonrigid",
-                   choices=("nonrigid", "rigid", "affine", "rigid+nonrigid"),
+                   choices=tuple(TRANSFORM_MODELS),
                    help="transformation model (rigid+nonrigid: a similarity and a deformation "
                    "fitted jointly, for large rotations)")
     r.add_argument("-n", "--noise", default="anisotropic",
-                   choices=("isotropic", "diagonal", "anisotropic"), help="noise model")
+                   choices=tuple(NOISE_MODELS), help="noise model")
     r.add_argument("--init", default="identity", choices=("identity", "pca"),
                    help="rigid, rigid+nonrigid: 'pca' also starts from the principal-axes "
                    "alignments (large rotations; about 5x the cost in 3-D)")

@@ -295,7 +295,7 @@ def _warm_flag(prob: EMProblem, fallback):
     """The ``warm`` argument of the fixed-point map at the chosen candidate: True (traced) when
     it is a converged warm-up state (a fixed point of the isotropic EM map); None when the
     problem has no warm-up."""
-    return None if prob.nmodel.warm_iters == 0 else fallback
+    return None if prob.warm_iters == 0 else fallback
 
 
 def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str, select: str):

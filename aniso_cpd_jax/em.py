@@ -17,13 +17,15 @@ A registration is (noise model) x (transform model) run by this engine.  One ite
    tol |E|; in float32 it ends the run where the objective stops carrying information.  With
    tol = 0 (a fixed number of iterations) the floor is off.
 
-Warm-up (generic hook, :func:`warm_phase`): a noise model with ``warm_iters > 0`` (e.g.
-:class:`~aniso_cpd_jax.noise.WarmUp`) gets ``warm=True`` in ``update_at`` while the warm-up lasts:
-from the start until the warm-up phase itself has converged (relative change of E <=
-tol, or WARM_TOL when tol = 0) or the run's ``warm_limit`` iterations have run; then
-``warm=False`` for
-good.  A limit of 0 is a cold start.  Convergence is declared only after an M-step of the final
-model.  ``fixed_point_map`` (``warm=None``) always uses the final model.
+Warm-up (:func:`warm_phase`): a problem with ``warm_iters > 0`` holds a second noise model,
+``warm_noise`` (isotropic: CPD's update), whose step replaces the main model's while the
+warm-up lasts, and a staged transform model swaps in its ``warm_update`` for the same
+iterations: from the start until the warm-up phase itself has converged (relative change of E
+<= tol, or WARM_TOL when tol = 0) or the run's ``warm_limit`` iterations have run; then the
+main models for good.  A limit of 0 is a cold start.  Convergence is declared only after an
+M-step of the final model.  ``fixed_point_map`` (``warm=None``) always uses the final model.
+Both phases minimise the same objective (a constrained Sigma is a feasible full one) with exact
+conditional steps, so EM stays monotone across the switch.
 
 Several starts (:func:`run_starts`): the same problem run once per warm-up limit (``lax.map`` or
 ``vmap`` over the limits) and, optionally, per initial state (:func:`start_limits`,
@@ -48,7 +50,7 @@ from jax import lax
 from .estep import EStats, estep
 from .estep_local import estep_local, resolve_estep
 from .landmarks import landmark_energy
-from .noise import NoiseModel, initial_sigma2, relative_floor
+from .noise import Isotropic, NoiseModel, initial_sigma2, relative_floor
 from .percov import estep_cov
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
@@ -186,9 +188,12 @@ class EMProblem(NamedTuple):
     order: str
     block: Any
     callback: Any = None  # progress hook f(iteration, objective, noise_std) or None
-    # --- E-step choice (issue 10 item 3): "dense" (estep.estep) or "local" (estep_local:
-    # neighbouring grid cells, dense fallback inside jit); "auto" is resolved in make_problem
+    # the E-step: "dense" (estep.estep) or "local" (estep_local: neighbouring grid cells, dense
+    # fallback inside jit); "auto" is resolved in make_problem
     estep_mode: str = "dense"
+    # the warm-up: its longest phase (0: none) and its noise model (see the module doc)
+    warm_iters: int = 0
+    warm_noise: Any = None
 
     def theta0(self):
         params0 = self.tmodel.init(self.Y, self.aux)
@@ -216,6 +221,21 @@ class EMProblem(NamedTuple):
         E = st.nll + self.tmodel.penalty(params, self.aux, self.hyper)
         return T, st, E + landmark_energy(T, self.hyper.get("lm"))
 
+    def noise_step(self, S, Np, warm):
+        """Sigma's closed-form M-step from the scatter S: the warm-up model's while ``warm``."""
+        Sigma = self.nmodel.update(S, Np, self.floor)
+        if warm is None or self.warm_iters == 0:
+            return Sigma
+        return jnp.where(warm, self.warm_noise.update(S, Np, self.floor), Sigma)
+
+    def noise_step_percov(self, Sigma, Sn, Pt1, C, Np, warm):
+        """The noise M-step with per-point covariances C_n (``NoiseModel.update_percov``)."""
+        new = self.nmodel.update_percov(Sigma, Sn, Pt1, C, Np, self.floor)
+        if warm is None or self.warm_iters == 0:
+            return new
+        return jnp.where(warm, self.warm_noise.update_percov(Sigma, Sn, Pt1, C, Np, self.floor),
+                         new)
+
     def m_step(self, theta, T, st, *, warm=None):
         """The M-steps of one iteration; ``warm`` (see :func:`warm_phase`) goes to the noise model."""
         params, Sigma = theta
@@ -223,12 +243,12 @@ class EMProblem(NamedTuple):
         if h.get("x_cov") is not None:
             return self._m_step_percov(theta, T, st, warm)
         if self.order == "cpd":
-            params = tm.update_at(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
+            params = tm.step(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
             T = tm.apply(params, self.aux, self.Y)
-            Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, warm)
+            Sigma = self.noise_step(scatter(self.X, T, st), st.Np, warm)
         else:  # "paper"
-            Sigma = nm.update_at(scatter(self.X, T, st), st.Np, self.floor, warm)
-            params = tm.update_at(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
+            Sigma = self.noise_step(scatter(self.X, T, st), st.Np, warm)
+            params = tm.step(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
         return params, Sigma
 
     def _m_step_percov(self, theta, T, st, warm):
@@ -245,14 +265,14 @@ class EMProblem(NamedTuple):
         C = h["x_cov"]
         args = (self.X, T, Sigma, C, h["w"], self.x_weights, self.y_weights, self.block)
         if self.order == "cpd":
-            params = tm.update_at(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
+            params = tm.step(params, self.aux, self.Y, self.X, st, Sigma, nm, h, warm)
             Tn = tm.apply(params, self.aux, self.Y)
             sc = estep_cov(*args, rows=False, cols=True, T_stats=Tn)
-            Sigma = nm.update_percov_at(Sigma, sc.Sn, sc.Pt1, C, sc.Np, self.floor, warm)
+            Sigma = self.noise_step_percov(Sigma, sc.Sn, sc.Pt1, C, sc.Np, warm)
         else:  # "paper": the noise first (from this E-step's scatter), then the transform
-            Sigma_n = nm.update_percov_at(Sigma, st.Sn, st.Pt1, C, st.Np, self.floor, warm)
+            Sigma_n = self.noise_step_percov(Sigma, st.Sn, st.Pt1, C, st.Np, warm)
             sr = estep_cov(*args, rows=True, cols=False, Sigma_rows=Sigma_n)
-            params = tm.update_at(params, self.aux, self.Y, self.X, sr, Sigma_n, nm, h, warm)
+            params = tm.step(params, self.aux, self.Y, self.X, sr, Sigma_n, nm, h, warm)
             Sigma = Sigma_n
         return params, Sigma
 
@@ -264,24 +284,31 @@ class EMProblem(NamedTuple):
 
 def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *,
                  order: str = "cpd", block: int | None = None, callback=None,
-                 estep_mode: str = "dense") -> EMProblem:
+                 estep_mode: str = "dense", warm_iters: int = 0,
+                 warm_noise: NoiseModel | None = None) -> EMProblem:
+    """The problem of one registration.  ``warm_iters`` > 0: a warm-up phase of at most that
+    many iterations (each start may cap it lower) under ``warm_noise`` (default isotropic)."""
     aux = tmodel.prepare(Y, y_weights, hyper)
     s2 = initial_sigma2(X, Y, x_weights, y_weights)
     floor = s2 * relative_floor(X.dtype)
     return EMProblem(X=X, Y=Y, x_weights=x_weights, y_weights=y_weights, hyper=hyper, aux=aux,
                      floor=floor, sigma2_init=s2, tmodel=tmodel, nmodel=nmodel, order=order,
                      block=block, callback=callback,
-                     estep_mode=resolve_estep(estep_mode, Y.shape[0], X.shape[0], X.shape[1]))
+                     estep_mode=resolve_estep(estep_mode, Y.shape[0], X.shape[0], X.shape[1]),
+                     warm_iters=int(warm_iters),
+                     warm_noise=(Isotropic() if warm_noise is None else warm_noise)
+                     if warm_iters > 0 else None)
 
 
 def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max_iter: int,
-           order: str = "cpd", block: int | None = None) -> EMOutput:
+           order: str = "cpd", block: int | None = None, warm_iters: int = 0) -> EMOutput:
     """Run EM to convergence (or ``max_iter``).  Pure and jittable; options are static.
 
-    ``hyper`` is a dict of traced scalars: beta, lam, w, tol.
+    ``hyper`` is a dict of traced scalars: beta, lam, w, tol.  ``warm_iters``: an isotropic
+    warm-up of at most that many iterations (see :func:`make_problem`).
     """
     prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
-                        block=block)
+                        block=block, warm_iters=warm_iters)
     return run_problem(prob, max_iter=max_iter)
 
 
@@ -293,14 +320,14 @@ def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None, *,
     ``final``: also carry the E-step's outputs (T, statistics, E) for :func:`run_problem`'s last
     pass (placeholders of the right shapes until then), and for a warm-up snapshot.
 
-    ``warm_limit`` (int, may be traced): cap on the warm-up phase of a noise model with
+    ``warm_limit`` (int, may be traced): cap on the warm-up phase of a problem with
     ``warm_iters > 0``; None takes ``warm_iters``; 0 means no warm-up at all (a cold start).
     """
     params0, Sigma0 = theta0
     zero = jnp.zeros((), prob.X.dtype) * lax.stop_gradient(prob.sigma2_init)
-    has_warm = prob.nmodel.warm_iters > 0
+    has_warm = prob.warm_iters > 0
     if has_warm:
-        limit = prob.nmodel.warm_iters if warm_limit is None else warm_limit
+        limit = prob.warm_iters if warm_limit is None else warm_limit
         limit = jnp.zeros((), jnp.int32) + jnp.asarray(limit, jnp.int32)
     fin = None
     if final:  # shapes only (no E-step enters the program here)

@@ -1,4 +1,4 @@
-"""Point-cloud files in and out, and saved registrations.
+"""Point-cloud files in and out, and safe writing of every output file.
 
 ``load_points(path)`` / ``save_points(path, P)`` by file extension:
 
@@ -25,17 +25,15 @@ place once complete, so a failure (a full disk, an interrupted run) never leaves
 file.  :func:`check_output` finds an unwritable path before any work is done, and
 :class:`Outputs` writes several files as one unit (all or none), as the command line does.
 
-``save_result(path, res)`` / ``load_result(path)`` store a :class:`RegistrationResult` in one
-``.npz`` file (arrays and a JSON header; no pickle), so that ``load_result(path).transform(Z)``
-equals ``res.transform(Z)``.
+Saved registrations (``save_result`` / ``load_result``) are in :mod:`aniso_cpd_jax.result`,
+which writes them with this module's :class:`Outputs`; this module imports nothing of the
+package's.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io as _pyio
-import json
 import os
 import re
 import tempfile
@@ -44,16 +42,24 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PointFileError", "load_points", "save_points", "load_result", "save_result",
-           "POINT_FORMATS", "FIGURE_FORMATS", "check_output", "Outputs", "is_saved_result",
-           "describe_result"]
+__all__ = ["PointFileError", "load_points", "save_points", "POINT_FORMATS", "FIGURE_FORMATS",
+           "check_output", "Outputs", "is_saved_result"]
 
 TEXT = (".txt", ".xyz", ".pts", ".asc")
 MESH = (".ply", ".obj", ".stl", ".off")
 POINT_FORMATS = TEXT + (".csv", ".npy", ".npz") + MESH + (".pcd",)
 #: what matplotlib writes without extra packages (``--plot``)
 FIGURE_FORMATS = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
-RESULT_VERSION = 1
+#: names that moved to :mod:`aniso_cpd_jax.result` (see ``__getattr__``)
+_MOVED = ("save_result", "load_result", "describe_result", "STATUS_TEXT", "RESULT_VERSION")
+
+
+def __getattr__(name):
+    if name in _MOVED:
+        raise AttributeError(f"aniso_cpd_jax.io.{name} moved to aniso_cpd_jax.result.{name} "
+                             f"(load_result and save_result are also aniso_cpd_jax.load_result "
+                             f"and aniso_cpd_jax.save_result)")
+    raise AttributeError(f"module 'aniso_cpd_jax.io' has no attribute {name!r}")
 
 
 class PointFileError(ValueError):
@@ -415,85 +421,6 @@ def _write_points(path, P, like, name) -> None:
         raise PointFileError(f"{name}: cannot write ({type(e).__name__}: {e})") from None
 
 
-# ---------------------------------------------------------------------------------------------
-# saved registrations
-# ---------------------------------------------------------------------------------------------
-
-def _pack(prefix, x, arrays, meta):
-    if x is None:
-        meta[prefix] = {"kind": "none"}
-    elif isinstance(x, tuple) and hasattr(x, "_fields"):
-        meta[prefix] = {"kind": "namedtuple", "cls": type(x).__name__, "fields": list(x._fields)}
-        for f in x._fields:
-            _pack(f"{prefix}.{f}", getattr(x, f), arrays, meta)
-    else:
-        arrays[prefix] = np.asarray(x)
-        meta[prefix] = {"kind": "array"}
-
-
-def _namedtuples():
-    from .transforms.affine import AffineParams
-    from .transforms.nonrigid import NonrigidFitted, NonrigidParams
-    from .transforms.rigid import RigidParams
-    from .transforms.rigid_nonrigid import RigidNonrigidFitted, RigidNonrigidParams
-
-    return {c.__name__: c for c in (AffineParams, NonrigidFitted, NonrigidParams, RigidParams,
-                                    RigidNonrigidFitted, RigidNonrigidParams)}
-
-
-def _unpack(prefix, arrays, meta, classes):
-    import jax.numpy as jnp
-
-    m = meta[prefix]
-    if m["kind"] == "none":
-        return None
-    if m["kind"] == "namedtuple":
-        cls = classes[m["cls"]]
-        return cls(**{f: _unpack(f"{prefix}.{f}", arrays, meta, classes) for f in m["fields"]})
-    return jnp.asarray(arrays[prefix])
-
-
-def save_result(path, res, *, meta: dict | None = None) -> None:
-    """Store a :class:`~aniso_cpd_jax.RegistrationResult` in an ``.npz`` file (no pickle).
-
-    meta: JSON-serialisable facts to keep with it (the command line stores its input files and
-    options there; ``aniso-cpd info`` and :func:`describe_result` show them).  Written to a
-    temporary file in the same folder and renamed when complete.
-    """
-    from .api import RegistrationResult
-
-    if not isinstance(res, RegistrationResult):
-        raise TypeError(f"save_result: expected a RegistrationResult, got {type(res).__name__}")
-    p = Path(path)
-    if p.suffix.lower() != ".npz":
-        raise PointFileError(f"{path}: a saved registration is an .npz file")
-    arrays, fields = {}, {}
-    for f in dataclasses.fields(res):
-        if f.name in ("tmodel", "starts", "noise"):
-            continue
-        v = getattr(res, f.name)
-        if f.name == "frame":
-            for g in dataclasses.fields(v):
-                _pack(f"frame.{g.name}", getattr(v, g.name), arrays, fields)
-        else:
-            _pack(f.name, v, arrays, fields)
-    tm = res.tmodel
-    header = {"version": RESULT_VERSION, "fields": fields, "starts": list(res.starts),
-              "noise": res.noise,
-              "tmodel": {"cls": type(tm).__name__, "options": dataclasses.asdict(tm)},
-              "meta": dict(meta or {})}
-    try:
-        blob = json.dumps(header).encode()
-    except TypeError as e:
-        raise TypeError(f"save_result: meta must be JSON-serialisable ({e})") from None
-    arrays["__header__"] = np.frombuffer(blob, dtype=np.uint8)
-    try:
-        with Outputs() as out:
-            np.savez(out.stage(p), **arrays)
-    except OSError as e:
-        raise PointFileError(f"{path}: cannot write ({e.strerror or e})") from None
-
-
 def is_saved_result(path) -> bool:
     """Whether ``path`` is an ``.npz`` written by :func:`save_result`."""
     import zipfile
@@ -503,98 +430,3 @@ def is_saved_result(path) -> bool:
             return "__header__.npy" in z.namelist()
     except (OSError, zipfile.BadZipFile):
         return False
-
-
-def _read_saved(path):
-    p = Path(path)
-    _check_input(p)
-    if not is_saved_result(p):
-        kind = "an .npz of other arrays" if _ext(p) == ".npz" else f"a {p.suffix or 'plain'} file"
-        raise PointFileError(f"{path}: not a saved registration ({kind}; a saved registration "
-                             f"is the .npz that --save-result or RegistrationResult.save wrote)")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.keys()}
-        header = json.loads(bytes(arrays.pop("__header__")).decode())
-    except Exception as e:  # noqa: BLE001
-        raise PointFileError(f"{path}: a damaged saved registration ({type(e).__name__})") from None
-    if header.get("version") != RESULT_VERSION:
-        raise PointFileError(f"{path}: saved by an incompatible version ({header.get('version')})")
-    return arrays, header
-
-
-def load_result(path):
-    """Read a registration written by :func:`save_result` / ``RegistrationResult.save``."""
-    from .api import Frame, RegistrationResult
-    from .transforms.affine import Affine
-    from .transforms.nonrigid import Nonrigid
-    from .transforms.rigid import Rigid
-    from .transforms.rigid_nonrigid import RigidNonrigid
-
-    arrays, header = _read_saved(path)
-    meta, classes = header["fields"], _namedtuples()
-    tms = {c.__name__: c for c in (Nonrigid, Rigid, Affine, RigidNonrigid)}
-    tm = header["tmodel"]
-    tmodel = tms[tm["cls"]](**tm["options"])
-    names = {k.split(".")[0] for k in meta}
-    vals = {n: _unpack(n, arrays, meta, classes) for n in names if n != "frame"}
-    frame = Frame(**{g.name: _unpack(f"frame.{g.name}", arrays, meta, classes)
-                     for g in dataclasses.fields(Frame)})
-    return RegistrationResult(frame=frame, tmodel=tmodel, starts=tuple(header["starts"]),
-                              noise=header.get("noise"), **vals)
-
-
-STATUS_TEXT = {0: "converged", 1: "stopped at the iteration limit (max_iter) before converging",
-               2: "stopped: an iteration produced NaN or inf and was rejected"}
-
-
-def describe_result(path) -> str:
-    """A readable summary of a saved registration: the model, the noise covariance and its
-    axes, iterations and convergence, the sizes and the stored options (what ``aniso-cpd info
-    FIT.npz`` prints)."""
-    res = load_result(path)
-    meta = _read_saved(path)[1].get("meta", {})
-    f = lambda a: np.array2string(np.asarray(a, dtype=float), precision=6,  # noqa: E731
-                                  suppress_small=False)
-    tm = res.tmodel
-    kern = ""
-    if getattr(tm, "low_rank", "none") != "none":
-        kern = ", exact kernel" if tm.low_rank is None else f", rank-{tm.low_rank} kernel"
-    M, d = np.asarray(res.moved).shape
-    N = np.asarray(res.Pt1).shape[0]
-    std, axes = (np.asarray(a, dtype=float) for a in res.noise_axes)
-    st = int(res.status)
-    out = [f"{path}: a saved registration (aniso_cpd_jax)",
-           f"  transform   {tm.name}{kern}",
-           f"  noise model {res.noise or 'not recorded'}",
-           f"  points      {M} moving (model), {N} fixed, dimension {d}"
-           + ("" if res.y_index is None else
-              f"; {len(np.asarray(res.y_index))} moving points registered, the rest mapped")]
-    out.append(f"  iterations  {int(res.n_iter)}"
-               + ("" if res.coarse_n_iter is None else
-                  f" at full resolution after {int(res.coarse_n_iter)} on the subsample")
-               + f"; {STATUS_TEXT.get(st, f'status {st}')}")
-    objs = ", ".join(f"{n} {float(e):.8g}" for n, e in zip(res.starts, np.asarray(
-        res.start_objectives)))
-    out.append(f"  start       '{res.start_name}' chosen (objectives: {objs})"
-               + ("; the isotropic (CPD) fit kept: the anisotropic one did not pay for its "
-                  "parameters" if bool(res.isotropic_fallback) else ""))
-    out.append(f"  objective   {float(res.objective):.10g}")
-    out.append(f"  noise std   {f(std)} (ascending, fixed set's units)")
-    for k in range(d - 1, -1, -1):
-        out.append(f"    axis {k}    {f(axes[:, k])}  std {std[k]:.6g}")
-    out.append("  Sigma       " + f(res.cov).replace("\n", "\n              "))
-    if res.tmodel.name in ("rigid", "rigid+nonrigid"):
-        out.append(f"  scale s     {float(res.s):.8g}")
-        out.append("  rotation R  " + f(res.R).replace("\n", "\n              "))
-        out.append(f"  t           {f(res.t)}")
-    elif res.tmodel.name == "affine":
-        out.append("  B           " + f(res.B).replace("\n", "\n              "))
-        out.append(f"  t           {f(res.t)}")
-    for key, val in meta.items():
-        if isinstance(val, dict):
-            out.append(f"  {key}:")
-            out += [f"    {k:<14} {v}" for k, v in val.items()]
-        else:
-            out.append(f"  {key:<11} {val}")
-    return "\n".join(out)

@@ -5,11 +5,18 @@ eigenvalue floor and the eigen-decomposition the non-rigid M-W step uses to deco
 its Sylvester equation.  Sigma is always stored as a full (d, d) matrix so that every
 model has the same pytree shape; the models differ only in their update rule.
 
-A model is a frozen (hashable) dataclass: it is a static option of the jitted engine.
+A model is a frozen (hashable) dataclass: it is a static option of the jitted engine.  Required
+methods are abstract (a subclass without one cannot be built): ``update`` (the closed-form
+M-Cov step with the floor), ``n_params`` (for the BIC of ``select="bic"``), ``eig``, and
+``basis`` / ``to_params`` (the family's coordinates, for the per-point-covariance step
+:meth:`NoiseModel.update_percov`).  The ``"isotropic"`` start's warm-up is not a noise model:
+the engine holds the warm-up's model beside the main one (``EMProblem.warm_noise``).
+New models are added to :data:`NOISE_MODELS`.
 """
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 
 import jax
@@ -21,7 +28,6 @@ __all__ = [
     "Isotropic",
     "Diagonal",
     "Anisotropic",
-    "WarmUp",
     "NOISE_MODELS",
     "initial_sigma2",
     "relative_floor",
@@ -58,14 +64,12 @@ def initial_sigma2(X, Y, x_weights, y_weights):
 
 
 @dataclass(frozen=True)
-class NoiseModel:
-    """Base class.  Subclasses implement :meth:`update` and :meth:`eig`."""
+class NoiseModel(abc.ABC):
+    """Base class of the noise models (see the module doc for what a subclass implements)."""
 
     name: str = "base"
     #: True when every principal axis has the same variance (one shift in the M-W step)
     shared_shift: bool = False
-    #: maximum length of a warm-up phase (see :class:`WarmUp`); 0 for a plain model
-    warm_iters: int = 0
 
     def init(self, X, Y, x_weights, y_weights) -> tuple[Float[Array, "d d"], Float[Array, ""]]:
         """Initial Sigma_0 = sigma_0^2 I (the isotropic start is the better default)."""
@@ -73,29 +77,30 @@ class NoiseModel:
         d = X.shape[1]
         return s2 * jnp.eye(d, dtype=X.dtype), s2
 
+    @abc.abstractmethod
     def update(self, S: Float[Array, "d d"], Np: Float[Array, ""], floor) -> Float[Array, "d d"]:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def n_params(self, d: int) -> int:
         """Number of free parameters of Sigma (for model selection)."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def eig(self, Sigma: Float[Array, "d d"]) -> tuple[Float[Array, " d"], Float[Array, "d d"]]:
         """Sigma = U diag(lam) U^T."""
-        raise NotImplementedError
-
-    def update_at(self, S, Np, floor, warm=None):
-        """The update the engine calls; ``warm``: bool, True during a warm-up phase (None: none)."""
-        return self.update(S, Np, floor)
+        ...
 
     # --- per-point covariances (register(x_cov=...)) -----------------------------------------
+    @abc.abstractmethod
     def basis(self, d: int, dtype):
         """(K, d, d) symmetric matrices B_k with Sigma = sum_k p_k B_k over this family."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def to_params(self, Sigma):
         """The coordinates p of Sigma in :meth:`basis` (Sigma in the family)."""
-        raise NotImplementedError
+        ...
 
     def from_params(self, p, d):
         return jnp.einsum("k,kij->ij", p, self.basis(d, p.dtype))
@@ -157,10 +162,6 @@ class NoiseModel:
             return jnp.stack(cands)[jnp.argmin(vals)]
 
         return jax.lax.fori_loop(0, n_inner, step, Sigma)
-
-    def update_percov_at(self, Sigma, Sn, Pt1, C, Np, floor, warm=None):
-        """The per-point-covariance update the engine calls (``warm`` as in :meth:`update_at`)."""
-        return self.update_percov(Sigma, Sn, Pt1, C, Np, floor)
 
 
 @dataclass(frozen=True)
@@ -272,66 +273,6 @@ def _eigh_split_jvp(primals, tangents):
     tiny = 64 * jnp.finfo(A.dtype).eps * jnp.max(jnp.abs(lam))
     F = jnp.where(jnp.abs(gap) > tiny, 1.0 / jnp.where(jnp.abs(gap) > tiny, gap, 1.0), 0.0)
     return (lam, U), (jnp.diag(Ad), U @ (F * Ad))
-
-
-@dataclass(frozen=True)
-class WarmUp(NoiseModel):
-    """``warm`` (default isotropic) during a warm-up phase, then ``main`` for good.
-
-    The engine decides the phase (:func:`aniso_cpd_jax.em.warm_phase`): the warm-up lasts until
-    EM under the warm model has converged (relative change of E <= tol, or 1e-5 when tol = 0) or the run's
-    limit of iterations has run (``warm_iters`` unless the run gives its own, as each start of
-    ``register(starts=...)`` does; a limit of 0 is a cold start), whichever comes first.
-
-    The objective is the same function of (transform, Sigma) in both phases (a constrained Sigma
-    is a feasible full one) and each phase's update is an exact constrained M-Cov step, so EM
-    stays monotone across the switch.  Everything but ``update_at`` is ``main``'s: the transform
-    M-step sees ``main`` (its anisotropic solvers handle an isotropic Sigma exactly), and the
-    fixed point (``update``, ``eig``) is the main model's.  Used by the ``"isotropic"`` start of
-    ``register(starts=...)``: anisotropy from iteration 0 shrinks the basin of convergence.
-    """
-
-    main: NoiseModel = None
-    warm: NoiseModel = None
-
-    def __post_init__(self):
-        warm = Isotropic() if self.warm is None else self.warm
-        object.__setattr__(self, "warm", warm)
-        object.__setattr__(self, "name", self.main.name)
-        object.__setattr__(self, "shared_shift", self.main.shared_shift)
-
-    def init(self, X, Y, x_weights, y_weights):
-        return self.main.init(X, Y, x_weights, y_weights)
-
-    def update(self, S, Np, floor):
-        return self.main.update(S, Np, floor)
-
-    def n_params(self, d):
-        return self.main.n_params(d)
-
-    def eig(self, Sigma):
-        return self.main.eig(Sigma)
-
-    def update_at(self, S, Np, floor, warm=None):
-        Sigma = self.main.update(S, Np, floor)
-        if warm is None or self.warm_iters == 0:
-            return Sigma
-        return jnp.where(warm, self.warm.update(S, Np, floor), Sigma)
-
-    def to_params(self, Sigma):
-        return self.main.to_params(Sigma)
-
-    def from_params(self, p, d):
-        return self.main.from_params(p, d)
-
-    def update_percov(self, Sigma, Sn, Pt1, C, Np, floor, n_inner: int = 0):
-        return self.main.update_percov(Sigma, Sn, Pt1, C, Np, floor)
-
-    def update_percov_at(self, Sigma, Sn, Pt1, C, Np, floor, warm=None):
-        Sig = self.main.update_percov(Sigma, Sn, Pt1, C, Np, floor)
-        if warm is None or self.warm_iters == 0:
-            return Sig
-        return jnp.where(warm, self.warm.update_percov(Sigma, Sn, Pt1, C, Np, floor), Sig)
 
 
 NOISE_MODELS = {

@@ -52,7 +52,6 @@ def _arrays(res, Z):
 
 def _options():
     """name -> (case builder, keyword options of today's spelling)."""
-    c = _case()
     lm = (np.array([0, 7, 19, 33]), np.array([0, 7, 19, 33]))
     lmc = (np.array([0, 7, 19]), np.array([0, 7, 19]), np.array([1.0, 0.5, 2.0]))
     rng = np.random.default_rng(0)

@@ -123,7 +123,7 @@ def coarse_to_fine(X, Y, key, k: int, it_c: int, it_f: int, callback=None):
 
     from aniso_cpd_jax import em
     from aniso_cpd_jax.diff import solve_problem
-    from aniso_cpd_jax.noise import NOISE_MODELS, WarmUp
+    from aniso_cpd_jax.noise import NOISE_MODELS
     from aniso_cpd_jax.transforms import make_transform
 
     def norm(A):
@@ -142,10 +142,11 @@ def coarse_to_fine(X, Y, key, k: int, it_c: int, it_f: int, callback=None):
     nm = NOISE_MODELS["anisotropic"]
     lim = max(1, it_c // 2)
     prob_c = em.make_problem(Xn[sub], Yn, jnp.full((N // k,), float(k), dt),
-                             jnp.ones(Y.shape[0], dt), tm, WarmUp(main=nm, warm_iters=lim),
-                             hyper, callback=callback)
+                             jnp.ones(Y.shape[0], dt), tm, nm, hyper, callback=callback,
+                             warm_iters=lim)
     out_c, info = solve_problem(prob_c, max_iter=it_c, limits=(0, lim))
-    prob_f = prob_c._replace(X=Xn, x_weights=jnp.ones(N, dt), nmodel=nm, estep_mode="local")
+    prob_f = prob_c._replace(X=Xn, x_weights=jnp.ones(N, dt), warm_iters=0,
+                             warm_noise=None, estep_mode="local")
     out_f = em.run_problem(prob_f, max_iter=it_f, theta0=(out_c.params, out_c.Sigma))
     return out_f.T * xs + xm, out_c.n_iter, out_f.n_iter, out_f.objective, out_f.history
 

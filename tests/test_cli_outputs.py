@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import aniso_cpd_jax as acpd
-from aniso_cpd_jax import api, cli, datasets, io
+from aniso_cpd_jax import api, cli, datasets, io, result
 from aniso_cpd_jax.io import PointFileError, load_points, save_points
 
 meshio = pytest.importorskip("meshio")
@@ -74,7 +74,7 @@ def test_bad_outputs_fail_before_computing_and_leave_nothing(files, capsys, monk
 
 def test_transform_and_demo_check_their_output_first(files, capsys, monkeypatch):
     before = _listing(files)
-    monkeypatch.setattr(io, "load_result", lambda *a: pytest.fail("loaded before checking -o"))
+    monkeypatch.setattr(result, "load_result", lambda *a: pytest.fail("loaded before checking -o"))
     assert cli.main(["transform", "fit.npz", "moving.ply", "-o", "nodir/x.ply"]) == 1
     assert "nodir does not exist" in capsys.readouterr().err
     monkeypatch.setattr(cli, "demo", lambda **k: pytest.fail("demo ran before checking -o"))

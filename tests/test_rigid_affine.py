@@ -12,7 +12,7 @@ import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
 from aniso_cpd_jax.em import run_em, scatter
 from aniso_cpd_jax.estep import estep
-from aniso_cpd_jax.noise import Anisotropic, Diagonal, Isotropic, WarmUp
+from aniso_cpd_jax.noise import Anisotropic, Diagonal, Isotropic
 from aniso_cpd_jax.transforms import Affine, Rigid
 from aniso_cpd_jax.transforms.rigid import procrustes, rigid_moments, rigid_rotation_step
 
@@ -356,8 +356,8 @@ def test_isotropic_warm_up():
     Xj, Yj, one = jnp.asarray(X), jnp.asarray(Y), jnp.ones((150,))
     hyper = {"beta": 1.0, "lam": 1.0, "w": 0.0, "tol": 0.0}
     for warm_iters, iso in ((6, True), (3, False)):
-        nm = WarmUp(main=Anisotropic(), warm_iters=warm_iters)
-        out = jax.jit(lambda X, Y: run_em(X, Y, one, one, Affine(), nm, hyper, max_iter=6))(Xj, Yj)
+        out = jax.jit(lambda X, Y: run_em(X, Y, one, one, Affine(), Anisotropic(), hyper,
+                                          max_iter=6, warm_iters=warm_iters))(Xj, Yj)
         ev = np.linalg.eigvalsh(np.asarray(out.Sigma))
         assert (ev[-1] / ev[0] == pytest.approx(1.0, abs=1e-12)) == iso
         assert_monotone(out)

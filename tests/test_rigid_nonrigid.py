@@ -86,7 +86,7 @@ def test_similarity_step_is_stationary_given_the_w_it_saw(noise):
     aux = tm.prepare(Y, jnp.ones(M), hyper)
     p0 = tm.init(Y, aux)._replace(W=jnp.asarray(rng.standard_normal((M, d)) * 0.1))
     # warm=True: the similarity alone (the warm-up step), W unchanged
-    p = tm.update_at(p0, aux, Y, X, st, S, NOISE_MODELS[noise], hyper, warm=jnp.asarray(True))
+    p = tm.step(p0, aux, Y, X, st, S, NOISE_MODELS[noise], hyper, warm=jnp.asarray(True))
     np.testing.assert_array_equal(np.asarray(p.W), np.asarray(p0.W))
 
     def Qv(v):  # (R, t) at the held scale

@@ -223,8 +223,8 @@ def test_warm_up_ends_at_its_own_tolerance_when_tol_is_zero(small):
     X, Y = jnp.asarray(small.X), jnp.asarray(small.Y)
     one_x, one_y = jnp.ones(X.shape[0]), jnp.ones(Y.shape[0])
     hyper = {"beta": 2.0, "lam": 2.0, "w": 0.0, "tol": 0.0, "scale_ratio": 1.0}
-    nm = noise.WarmUp(main=noise.Anisotropic(), warm_iters=200)
-    prob = em.make_problem(X, Y, one_x, one_y, make_transform("nonrigid"), nm, hyper)
+    prob = em.make_problem(X, Y, one_x, one_y, make_transform("nonrigid"), noise.Anisotropic(),
+                           hyper, warm_iters=200)
     step = jax.jit(lambda s: em.em_step(prob, s))
     s = em.init_state(prob, prob.theta0(), 300, warm_limit=200)
     assert bool(s.warm)

@@ -80,6 +80,15 @@ def _metric_solve(PA, PAX, Y):
 class Affine(TransformModel):
     name: str = "affine"
 
+    saved_types = (AffineParams,)
+
+    @classmethod
+    def default_starts(cls, noise):
+        """The isotropic warm-up alone (one start under isotropic noise): anisotropy from the
+        first iteration shrinks an affine or rigid fit's basin of convergence, and a cold start
+        beside it changed no result in the starts study (docs/benchmarks.md) at twice the cost."""
+        return ("cold",) if noise == "isotropic" else ("isotropic",)
+
     def init(self, Y, aux):
         d = Y.shape[1]
         return AffineParams(B=jnp.eye(d, dtype=Y.dtype), t=jnp.zeros((d,), Y.dtype))

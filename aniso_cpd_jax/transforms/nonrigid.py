@@ -97,6 +97,13 @@ class Nonrigid(TransformModel):
     name: str = "nonrigid"
     low_rank: int | None = None
 
+    kernel = True
+    saved_types = (NonrigidParams, NonrigidFitted)
+
+    @classmethod
+    def build(cls, *, low_rank=None, scale=True):
+        return cls(low_rank=low_rank)
+
     # --- constants ---------------------------------------------------------------------------
     def prepare(self, Y, y_weights, hyper):
         limit_lapack_threads()  # once per process, at trace time (see kernels.limit_lapack_threads)

@@ -443,6 +443,19 @@ class Rigid(TransformModel):
     #: inner iterations of the anisotropic rotation solver (MM + Riemannian Newton)
     n_inner: int = 8
 
+    scale_option = True
+    rotation_init = True
+    saved_types = (RigidParams,)
+
+    @classmethod
+    def build(cls, *, low_rank=None, scale=True):
+        return cls(scale=bool(scale))
+
+    @classmethod
+    def default_starts(cls, noise):
+        """As :meth:`Affine.default_starts`: the isotropic warm-up alone."""
+        return ("cold",) if noise == "isotropic" else ("isotropic",)
+
     def prepare(self, Y, y_weights, hyper):
         return {"s_fixed": jnp.asarray(hyper.get("scale_ratio", 1.0), Y.dtype)}
 

@@ -65,10 +65,26 @@ class RigidNonrigid(TransformModel):
     difference leaves to the deformation; ``scale=False`` keeps s = 1 in the original units."""
 
     name: str = "rigid+nonrigid"
-    staged = True
     low_rank: int | None = None
     scale: bool = True
     n_inner: int = 8
+
+    kernel = True
+    scale_option = True
+    rotation_init = True
+    saved_types = (RigidNonrigidParams, RigidNonrigidFitted)
+
+    @classmethod
+    def build(cls, *, low_rank=None, scale=True):
+        return cls(low_rank=low_rank, scale=bool(scale))
+
+    @classmethod
+    def default_starts(cls, noise):
+        """Both starts whatever the noise model: the ``"isotropic"`` start runs the similarity
+        alone (rigid CPD) first, then the joint model, which brings a large rotation into the
+        deformation's basin; both starts were never worse than either alone in the
+        large-rotation study (docs/benchmarks.md)."""
+        return ("cold", "isotropic")
 
     @property
     def _rigid(self):
@@ -140,21 +156,14 @@ class RigidNonrigid(TransformModel):
                                st._replace(PA=PAh, PAX=PAXh), Sigma, noise, h)
         return RigidNonrigidParams(R=m.R, s=m.s, t=m.t, W=f.W)
 
-    def update_at(self, params, aux, Y, X, stats, Sigma, noise, hyper, warm=None):
-        """During a warm-up phase (the ``"isotropic"`` start) the similarity alone is updated
-        (W stays as it is: 0), i.e. rigid CPD first, then the joint model -- the rigid phase
-        brings a large rotation into the deformation's basin before the deformation can absorb
-        part of it.  Each phase's step is an exact conditional minimisation, so E still never
+    def warm_update(self, params, aux, Y, X, stats, Sigma, noise, hyper):
+        """The warm-up phase's step (the ``"isotropic"`` start): the similarity alone (W stays
+        as it is: 0), i.e. rigid CPD first, then the joint model -- the rigid phase brings a
+        large rotation into the deformation's basin before the deformation can absorb part of
+        it.  Each phase's step is an exact conditional minimisation, so E still never
         increases."""
-        if warm is None:
-            return self.update(params, aux, Y, X, stats, Sigma, noise, hyper)
-
-        def motion_only():
-            m = self._motion_step(params, aux, Y, X, stats, Sigma, noise, hyper)
-            return RigidNonrigidParams(R=m.R, s=m.s, t=m.t, W=params.W)
-
-        return jax.lax.cond(warm, motion_only,
-                            lambda: self.update(params, aux, Y, X, stats, Sigma, noise, hyper))
+        m = self._motion_step(params, aux, Y, X, stats, Sigma, noise, hyper)
+        return RigidNonrigidParams(R=m.R, s=m.s, t=m.t, W=params.W)
 
     def embed(self, params, aux, index, M: int):
         f = self._field.embed(NonrigidParams(W=params.W), aux["field"], index, M)

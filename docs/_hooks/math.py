@@ -18,7 +18,7 @@ SPAN = re.compile(r'<(span|div) class="arithmatex">\s*\\([(\[])(.+?)\\[)\]]\s*</
 
 def on_page_content(content, page, config, files):
     def render(m):
-        tag, opener, tex = m.group(1), m.group(2), html.unescape(m.group(3))
+        opener, tex = m.group(2), html.unescape(m.group(3))
         display = "block" if opener == "[" else "inline"
         try:
             return convert(tex, display=display)

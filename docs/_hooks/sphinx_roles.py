@@ -1,7 +1,7 @@
 """Griffe extension for the docs site: the docstrings' Sphinx roles become links.
 
 The package's docstrings cross-reference with reST roles (``:func:`warm_phase```,
-``:class:`~aniso_cpd_jax.noise.WarmUp```), which read well in ``help()`` and in editors.
+``:class:`~aniso_cpd_jax.noise.Isotropic```), which read well in ``help()`` and in editors.
 mkdocstrings renders Markdown, where such a role would show literally.  This extension, loaded
 by mkdocstrings (``extensions:`` in mkdocs.yml), rewrites each role into an autorefs reference to
 the object's full path, resolved from the docstring's own scope (its class, its module, the

@@ -1,0 +1,197 @@
+"""Options of :func:`aniso_cpd_jax.register` that need more than one value, as small objects.
+
+Each concern that used to take several keywords is one frozen object that checks itself when it
+is built (``__check_init__``), so a wrong value fails where it is written, with the argument's
+name, and every entry point -- ``register``, ``register_batch``, the command line -- passes the
+same object on:
+
+* :class:`Starts`: which EM starts run, how long the isotropic warm-up may last, how several
+  starts run inside the program, how the result is chosen, and where the starts begin;
+* :class:`Downsample`: register K points drawn from each set, the draw's seed, and the
+  full-resolution iterations after it;
+* :class:`EStep`: how the E-step is computed (dense, local, automatic), its block size and the
+  local E-step's accepted error;
+* :class:`Landmarks`: known correspondences, their confidences and their variance.
+
+``Starts``, ``Downsample`` and ``EStep`` hold Python values only: they are static (hashable)
+options of the compiled program.  ``Landmarks`` holds arrays: it is a pytree, traced under
+``jit`` / ``vmap`` and differentiable in ``alpha``.
+
+The plain forms keep working where they did: ``starts=("cold",)``, ``downsample=5000``,
+``estep="local"``, ``landmarks=(y_index, x_index)``.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any
+
+import equinox as eqx
+import numpy as np
+
+__all__ = ["Starts", "Downsample", "EStep", "Landmarks", "START_NAMES", "STRATEGIES",
+           "SELECTIONS", "INITS", "ESTEP_KINDS"]
+
+#: "cold": the noise model from the first iteration; "isotropic": CPD's isotropic update until
+#: that phase converges (or ``warm_iters`` run), then the noise model
+START_NAMES = ("cold", "isotropic")
+STRATEGIES = ("auto", "map", "vmap")
+SELECTIONS = ("bic", "objective")
+INITS = ("identity", "pca")
+ESTEP_KINDS = ("auto", "dense", "local")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _names(v):
+    if v is None:
+        return None
+    if isinstance(v, str):
+        return (v,)
+    try:
+        return tuple(v)
+    except TypeError:
+        return v  # refused by __check_init__ with the value shown
+
+
+def _choice(field: str, v, choices):
+    if v not in choices:
+        raise ValueError(f"{field}: must be one of {choices}, got {v!r}")
+
+
+class Starts(eqx.Module):
+    """The EM starts of one registration and how its result is chosen.
+
+    Attributes:
+      names: start names from ``("cold", "isotropic")``, each a full EM run from the same
+        initial state, or None (default) for the transform model's own choice (both for
+        non-rigid and rigid+nonrigid, the isotropic warm-up alone for rigid and affine, one
+        start under isotropic noise).  A plain string is one start.
+      warm_iters: cap on the ``"isotropic"`` start's warm-up phase; None: ``max_iter // 2``.
+        0 with ``names=None`` runs the cold start alone.
+      strategy: how several starts run inside the program: ``"map"`` (one after the other,
+        each stopping at its own convergence), ``"vmap"`` (one vectorised loop) or ``"auto"``
+        ("map" on CPU, "vmap" elsewhere).  Results are identical.
+      select: ``"bic"`` (default: the lowest final objective, but the isotropic (CPD) fit is
+        kept when no anisotropic fit lowers E by more than the information criterion's price
+        of its extra parameters) or ``"objective"`` (the lowest final objective).
+      init: ``"identity"`` (default) or ``"pca"``: also start from each rotation that takes
+        Y's principal axes onto X's (models with a rotation), for rotations beyond EM's basin
+        of convergence.
+    """
+
+    names: Any = eqx.field(default=None, converter=_names)
+    warm_iters: int | None = None
+    strategy: str = "auto"
+    select: str = "bic"
+    init: str = "identity"
+
+    def __check_init__(self):
+        if self.names is not None:
+            if not isinstance(self.names, tuple):
+                raise ValueError(f"starts: expected start names from {START_NAMES}, "
+                                 f"got {self.names!r}")
+            if not self.names:
+                raise ValueError("starts: needs at least one start")
+            bad = [n for n in self.names if n not in START_NAMES]
+            if bad:
+                raise ValueError(f"starts: unknown start {bad[0]!r}; choose from {START_NAMES}")
+            if len(set(self.names)) != len(self.names):
+                raise ValueError(f"starts: duplicate start names in {self.names!r}")
+        w = self.warm_iters
+        if w is not None and (not _is_int(w) or w < 0):
+            raise ValueError(f"warm_iters: must be None or a non-negative integer, got {w!r}")
+        if w == 0 and self.names is not None and "isotropic" in self.names:
+            raise ValueError("warm_iters: 0 leaves the 'isotropic' start no warm-up; drop it "
+                             "from the starts or give warm_iters > 0")
+        _choice("strategy", self.strategy, STRATEGIES)
+        _choice("select", self.select, SELECTIONS)
+        _choice("init", self.init, INITS)
+
+
+class Downsample(eqx.Module):
+    """Register ``size`` points drawn from each larger set, then map every model point.
+
+    Attributes:
+      size: K, the points kept of each set larger than K (uniformly at random, without
+        replacement; landmarks' model points are always kept).
+      seed: the draw's integer seed.
+      refine: full-resolution EM iterations after the kept points' registration (at most; the
+        ``tol`` test stops them earlier); 0 (default) runs none.
+    """
+
+    size: int
+    seed: int = 0
+    refine: int = 0
+
+    def __check_init__(self):
+        if not _is_int(self.size) or self.size < 2:
+            raise ValueError(f"downsample: must be None or an integer >= 2, got {self.size!r}")
+        if not _is_int(self.seed):
+            raise ValueError(f"seed: must be an integer, got {self.seed!r}")
+        if not _is_int(self.refine) or self.refine < 0:
+            raise ValueError(f"refine: must be a non-negative integer, got {self.refine!r}")
+
+
+class EStep(eqx.Module):
+    """How the E-step is computed.
+
+    Attributes:
+      kind: ``"dense"`` (every M x N pair, streamed in blocks of X), ``"local"`` (only the
+        pairs in neighbouring cells of a grid in Sigma-whitened units, with a dense fallback
+        inside the compiled loop while Sigma is large or the error bound is above ``bound``)
+        or ``"auto"`` (default: "local" when both sets have >= 8000 points and d <= 3).
+        Per-point covariances always use their dense E-step.
+      block: observed points per streamed block; None chooses from the problem size.
+      bound: the local E-step's largest accepted bound on the objective's error, in nats per
+        observed point (default 1e-7): above it the iteration uses the dense pass, so every
+        recorded objective is within ``bound`` N of the exact one.
+    """
+
+    kind: str = "auto"
+    block: int | None = None
+    bound: float = 1e-7
+
+    def __check_init__(self):
+        _choice("estep", self.kind, ESTEP_KINDS)
+        b = self.block
+        if b is not None and (not _is_int(b) or b < 1):
+            raise ValueError(f"block: must be None or a positive integer, got {b!r}")
+        if isinstance(self.bound, bool) or not isinstance(self.bound, numbers.Real) or \
+                not (0.0 < float(self.bound) < np.inf):
+            raise ValueError(f"bound: must be a finite number > 0, got {self.bound!r}")
+
+
+class Landmarks(eqx.Module):
+    """Known correspondences: model point ``y_index[k]`` should land on observed point
+    ``x_index[k]``.
+
+    Each pair adds 1/2 confidence |x - T(y)|^2 / alpha to the objective (the Extended CPD of
+    Golyanik et al.); every transform and noise model accepts them.
+
+    Attributes:
+      y_index, x_index: integer arrays of equal length K (K = 0 is no landmarks).
+      confidence: None (every pair 1) or a non-negative weight per pair (0 drops a pair).
+      alpha: the residuals' variance, in X's squared units (small = trusted; default 1e-8).
+        Traced and differentiable.  In float32 prefer alpha >= 1e-6 of X's squared scale.
+
+    Indices and confidences are checked against the sets by ``register`` (when concrete).
+    """
+
+    y_index: Any
+    x_index: Any
+    confidence: Any = None
+    alpha: Any = 1e-8
+
+    def __check_init__(self):
+        a = self.alpha
+        if isinstance(a, (numbers.Real, np.ndarray)) and not isinstance(a, bool):
+            v = np.asarray(a, float)
+            if v.ndim == 0 and (not np.isfinite(v) or v <= 0):
+                raise ValueError(f"landmark_alpha: must be finite and > 0, got {a!r}")
+
+    def as_tuple(self):
+        return ((self.y_index, self.x_index) if self.confidence is None else
+                (self.y_index, self.x_index, self.confidence))
