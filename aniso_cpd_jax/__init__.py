@@ -13,6 +13,7 @@ from .cache import enable_compile_cache
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
 from .io import PointFileError, load_points, save_points
+from .options import Downsample, EStep, Landmarks, Starts
 from .result import RegistrationResult, load_result, save_result
 from .surface import surface_covariances
 
@@ -22,6 +23,10 @@ __all__ = [
     "register",
     "RegistrationResult",
     "register_batch",
+    "Starts",
+    "Downsample",
+    "EStep",
+    "Landmarks",
     "enable_compile_cache",
     "load_points",
     "save_points",

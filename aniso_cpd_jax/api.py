@@ -5,7 +5,10 @@ from __future__ import annotations
 import numbers
 import os
 import time
+import warnings
+from dataclasses import dataclass, replace
 from functools import partial
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -15,10 +18,24 @@ from jaxtyping import Array, Float
 
 from . import em
 from .diff import as_grad_mode, run_em_diff, solve_problem
-from .em import start_limits
-from .estep_local import ESTEPS, resolve_estep
+from .em import StartPlan
+from .estep_local import resolve_estep
 from .landmarks import check_landmarks, make_landmarks, n_landmark_points
 from .noise import NOISE_MODELS
+from .options import INITS as OPT_INITS
+from .options import SELECTIONS as OPT_SELECTIONS
+from .options import (
+    START_NAMES,
+    STRATEGIES,
+    Downsample,
+    EStep,
+    Landmarks,
+    Starts,
+    _plan,
+    as_downsample,
+    as_estep,
+    as_starts,
+)
 from .result import Frame, RegistrationResult, unpad_result
 from .transforms import TRANSFORM_MODELS, make_transform, transform_class
 
@@ -30,14 +47,8 @@ TRANSFORMS = tuple(TRANSFORM_MODELS)
 KERNEL_TRANSFORMS = tuple(n for n, c in TRANSFORM_MODELS.items() if c.kernel)
 NOISES = tuple(NOISE_MODELS)
 ORDERS = ("cpd", "paper")
-#: start names of ``register(starts=...)``: "cold" = the noise model from the first iteration;
-#: "isotropic" = CPD's isotropic noise update until that phase converges, then the noise model
-STARTS = ("cold", "isotropic")
-STARTS_STRATEGIES = ("auto", "map", "vmap")
-#: how ``register`` chooses among the candidates of its starts (see ``register(select=...)``)
-SELECTIONS = ("bic", "objective")
-#: where the starts begin (``register(init=...)``)
-INITS = ("identity", "pca")
+#: the choices of :class:`~aniso_cpd_jax.options.Starts` (names, strategy, select, init)
+STARTS, STARTS_STRATEGIES, SELECTIONS, INITS = START_NAMES, STRATEGIES, OPT_SELECTIONS, OPT_INITS
 
 
 # --------------------------------------------------------------------------------------------
@@ -86,7 +97,7 @@ def _check_scalar(name, v, *, lo=None, lo_open=True, hi=None, hi_open=True):
         raise ValueError(f"{name}: expected a scalar, got shape {jnp.shape(v)}")
 
 
-def _check_options(transform, noise, max_iter, low_rank, order, block):
+def _check_options(transform, noise, max_iter, low_rank, order):
     tcls = transform_class(transform)
     if noise not in NOISES:
         raise ValueError(f"noise: must be one of {NOISES}, got {noise!r}")
@@ -99,9 +110,6 @@ def _check_options(transform, noise, max_iter, low_rank, order, block):
             raise ValueError(f"low_rank: must be None or a positive integer, got {low_rank!r}")
         if not tcls.kernel:
             raise ValueError(f"low_rank: only applies to transform in {KERNEL_TRANSFORMS}")
-    if block is not None and (isinstance(block, bool) or not isinstance(block, numbers.Integral)
-                              or block < 1):
-        raise ValueError(f"block: must be None or a positive integer, got {block!r}")
 
 
 def default_starts(transform: str, noise: str) -> tuple:
@@ -166,54 +174,6 @@ def _scale_option(transform, scale):
     return bool(scale)
 
 
-def _starts_options(transform, noise, starts, iso_iters, max_iter, starts_strategy, select="bic"):
-    """Validate ``starts`` / ``iso_iters`` / ``starts_strategy``.
-
-    Returns (start names, warm-up limit of each start, strategy), all static.
-    """
-    if iso_iters is not None and (isinstance(iso_iters, bool)
-                                  or not isinstance(iso_iters, numbers.Integral) or iso_iters < 0):
-        raise ValueError(f"iso_iters: must be None or a non-negative integer, got {iso_iters!r}")
-    if starts is None:
-        names = default_starts(transform, noise)
-        if iso_iters == 0:  # warm-up switched off: the cold start alone
-            names = ("cold",)
-    else:
-        if isinstance(starts, str):
-            starts = (starts,)
-        try:
-            names = tuple(starts)
-        except TypeError:
-            raise ValueError(f"starts: expected a tuple of start names from {STARTS}, "
-                             f"got {starts!r}") from None
-        if not names:
-            raise ValueError("starts: needs at least one start")
-        bad = [n for n in names if n not in STARTS]
-        if bad:
-            raise ValueError(f"starts: unknown start {bad[0]!r}; choose from {STARTS}")
-        if len(set(names)) != len(names):
-            raise ValueError(f"starts: duplicate start names in {names!r}")
-        if "isotropic" in names and iso_iters == 0:
-            raise ValueError("iso_iters: 0 leaves the 'isotropic' start no warm-up; "
-                             "drop it from starts or give iso_iters > 0")
-    # a staged transform's warm-up also restricts the transform (rigid+nonrigid: the similarity
-    # first), so its starts differ even under isotropic noise
-    staged = transform_class(transform).warm_update is not None
-    if noise == "isotropic" and not staged:
-        names = names[:1]  # every schedule is the same run under isotropic noise
-    cap = max(1, max_iter // 2) if iso_iters in (None, 0) else int(iso_iters)
-    limits = tuple(0 if (n == "cold" or (noise == "isotropic" and not staged)) else cap
-                   for n in names)
-    if starts_strategy not in STARTS_STRATEGIES:
-        raise ValueError(f"starts_strategy: must be one of {STARTS_STRATEGIES}, "
-                         f"got {starts_strategy!r}")
-    if starts_strategy == "auto":
-        starts_strategy = "map" if jax.default_backend() == "cpu" else "vmap"
-    if select not in SELECTIONS:
-        raise ValueError(f"select: must be one of {SELECTIONS}, got {select!r}")
-    return names, limits, starts_strategy
-
-
 # --------------------------------------------------------------------------------------------
 # the jitted core
 # --------------------------------------------------------------------------------------------
@@ -251,17 +211,35 @@ def subsample_indices(key, weights, K: int, keep=None):
     return jnp.sort(idx)
 
 
-_STATIC = ("transform", "noise", "max_iter", "normalize", "low_rank", "order", "block",
-           "grad_mode", "scale", "starts", "limits", "starts_strategy", "select", "downsample",
-           "callback", "estep", "refine")
+@dataclass(frozen=True)
+class Config:
+    """Every static option of one registration, checked and resolved (the one static argument
+    of the compiled programs; :func:`register` builds it, ``register_batch`` passes it on)."""
+
+    transform: str
+    noise: str
+    max_iter: int
+    normalize: bool
+    low_rank: int | None
+    order: str
+    grad_mode: Any
+    scale: bool
+    plan: StartPlan
+    downsample: Downsample | None
+    estep: EStep
+    callback: Any = None
+
+    @property
+    def refine(self) -> int:
+        return 0 if self.downsample is None else self.downsample.refine
 
 
 def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landmark_alpha=None,
-           x_cov=None, *, transform, noise, normalize, low_rank, scale=True, limits=(0,),
-           downsample=None, seed=None, **_):
+           x_cov=None, *, config: Config):
     """Everything before the EM loop: normalisation, landmarks, per-point covariances, the
     downsampling, the models and the hyper-parameters.  Returns a dict (a pytree)."""
-    frame = _normalize_frame(X, Y, x_weights, y_weights, normalize)
+    cf = config
+    frame = _normalize_frame(X, Y, x_weights, y_weights, cf.normalize)
     Xn = (X - frame.x_mean) / frame.x_scale
     Yn = (Y - frame.y_mean) / frame.y_scale
     full = (Xn, Yn, x_weights, y_weights)  # the full-resolution sets (refine's stage)
@@ -278,8 +256,10 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
                             Y.shape[0])
     Cn = None if x_cov is None else x_cov / frame.x_scale**2  # a covariance in X's units
     lm_full, Cn_full = lm, Cn
-    if downsample is not None:  # register K kept points of each set, then map all of Y
-        kx, ky = jax.random.split(jax.random.PRNGKey(seed))
+    ds = cf.downsample
+    downsample = None if ds is None else ds.size
+    if ds is not None:  # register K kept points of each set, then map all of Y
+        kx, ky = jax.random.split(jax.random.PRNGKey(ds.seed))
         if X.shape[0] > downsample:
             x_index = subsample_indices(kx, x_weights, downsample)
             Xn, x_weights = Xn[x_index], x_weights[x_index]
@@ -296,10 +276,8 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
                 pos = jnp.clip(jnp.searchsorted(y_index, lm.idx), 0, downsample - 1)
                 lm = lm._replace(idx=pos.astype(lm.idx.dtype),
                                  w=jnp.where(y_index[pos] == lm.idx, lm.w, 0.0))
-    tmodel = make_transform(transform, low_rank=low_rank, scale=scale)
-    nmodel = NOISE_MODELS[noise]
-    # an isotropic start: the warm-up machinery, its longest phase (each start caps its own)
-    warm_iters = max(start_limits(limits)[0])
+    tmodel = make_transform(cf.transform, low_rank=cf.low_rank, scale=cf.scale)
+    nmodel = NOISE_MODELS[cf.noise]
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
              "rms_ratio": rms_ratio,
              "scale_ratio": frame.y_scale / frame.x_scale,  # s of a scale-free rigid motion
@@ -310,31 +288,28 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
         hyper["x_cov"] = Cn
     return dict(frame=frame, full=full, Yn_all=Yn_all, Xn=Xn, Yn=Yn, x_weights=x_weights,
                 y_weights=y_weights, lm_full=lm_full, Cn_full=Cn_full, y_index=y_index,
-                x_index=x_index, tmodel=tmodel, nmodel=nmodel, warm_iters=warm_iters,
-                hyper=hyper)
+                x_index=x_index, tmodel=tmodel, nmodel=nmodel, hyper=hyper)
 
 
-def _problem(su, *, order, block, estep, callback=None, **_):
+def _problem(su, config: Config):
     """The EM problem of the (kept) sets of a ``_setup``."""
+    cf = config
     return em.make_problem(su["Xn"], su["Yn"], su["x_weights"], su["y_weights"], su["tmodel"],
-                           su["nmodel"], su["hyper"], order=order, block=block,
-                           callback=callback, estep_mode=estep, warm_iters=su["warm_iters"])
+                           su["nmodel"], su["hyper"], order=cf.order, block=cf.estep.block,
+                           callback=cf.callback, estep_mode=cf.estep.kind,
+                           estep_bound=cf.estep.bound, warm_iters=cf.plan.warm_iters)
 
 
-def _conclude(su, out, sinfo, *, noise, refine=0, order, block, grad_mode="implicit",
-              starts_strategy="map", select="bic", callback=None, estep="auto",
-              starts=("cold",), **_):
+def _conclude(su, out, sinfo, config: Config):
     """Everything after the EM loop: refine's full-resolution stage, the fitted transform and
     the result in X's frame."""
     frame, tmodel, hyper = su["frame"], su["tmodel"], su["hyper"]
     y_index, x_index, Yn_all = su["y_index"], su["x_index"], su["Yn_all"]
     Yn = su["Yn"]
     coarse = None
-    if refine and (x_index is not None or y_index is not None):
+    if config.refine and (x_index is not None or y_index is not None):
         out, coarse, Yn = _refine_stage(out, su["full"], y_index, su["lm_full"], su["Cn_full"],
-                                        hyper, tmodel, noise, refine, order=order, block=block,
-                                        grad_mode=grad_mode, strategy=starts_strategy,
-                                        select=select, callback=callback, estep=estep)
+                                        hyper, tmodel, config)
         y_index_fit = None
     else:
         y_index_fit = y_index
@@ -364,21 +339,20 @@ def _conclude(su, out, sinfo, *, noise, refine=0, order, block, grad_mode="impli
         coarse_n_iter=None if coarse is None else coarse.n_iter,
         coarse_objective=None if coarse is None else coarse.objective,
         tmodel=tmodel,
-        starts=starts,
-        noise=noise,
+        starts=config.plan.names,
+        noise=config.noise,
     )
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=("config",))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None,
-                   landmark_alpha=None, x_cov=None, **opts):
-    """The whole registration as one program (options static, see :func:`register`)."""
+                   landmark_alpha=None, x_cov=None, *, config: Config):
+    """The whole registration as one program (``config`` static, see :func:`register`)."""
     su = _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks, landmark_alpha, x_cov,
-                **opts)
-    out, sinfo = solve_problem(_problem(su, **opts), max_iter=opts["max_iter"],
-                               grad_mode=opts["grad_mode"], limits=opts["limits"],
-                               strategy=opts["starts_strategy"], select=opts["select"])
-    return _conclude(su, out, sinfo, **opts)
+                config=config)
+    out, sinfo = solve_problem(_problem(su, config), max_iter=config.max_iter,
+                               grad_mode=config.grad_mode, plan=config.plan)
+    return _conclude(su, out, sinfo, config)
 
 
 # --- register(callback=...): progress between compiled chunks of iterations ------------------
@@ -391,14 +365,14 @@ def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None
 # the one-program run, so the results are the same.
 
 @eqx.filter_jit
-def _chunk_prepare(args, opts):
-    su = _setup(*args, **opts)
-    prob = _problem(su, **opts)
+def _chunk_prepare(args, config: Config):
+    su = _setup(*args, config=config)
+    prob = _problem(su, config)
     theta0 = prob.theta0()
-    Ls, Is = start_limits(opts["limits"])
-    start_theta = em.initial_states(prob, theta0, Is)
-    states = tuple(em.init_state(prob, start_theta(i), opts["max_iter"], L, final=True)
-                   for L, i in zip(Ls, Is))
+    plan = config.plan
+    start_theta = em.initial_states(prob, theta0, plan.inits)
+    states = tuple(em.init_state(prob, start_theta(i), config.max_iter, L, final=True)
+                   for L, i in zip(plan.warm_limits, plan.inits))
     return su, prob, states
 
 
@@ -408,10 +382,10 @@ def _chunk_advance(prob, state, stop_at, max_iter):
 
 
 @eqx.filter_jit
-def _chunk_conclude(su, prob, states, opts):
+def _chunk_conclude(su, prob, states, config: Config):
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
-    best, sinfo = em.choose_output(prob, em.loop_output(prob, stacked), opts["select"])
-    return _conclude(su, em.chosen_output(prob, best), sinfo, **opts)
+    best, sinfo = em.choose_output(prob, em.loop_output(prob, stacked), config.plan.select)
+    return _conclude(su, em.chosen_output(prob, best), sinfo, config)
 
 
 #: the chunks of ``register(callback=...)`` aim at this many seconds each (the first chunk of
@@ -425,12 +399,12 @@ def _phase(callback, text: str):
         ph(text)
 
 
-def _register_chunked(args, opts, callback):
+def _register_chunked(args, config: Config, callback):
     """:func:`register` with a host-side progress callback, run as three cacheable programs."""
-    max_iter = opts["max_iter"]
-    names = opts["starts"]
+    max_iter = config.max_iter
+    names = config.plan.names
     _phase(callback, "compiling")
-    su, prob, states = _chunk_prepare(args, opts)
+    su, prob, states = _chunk_prepare(args, config)
     x_scale = np.asarray(su["frame"].x_scale)
     states = list(states)
     # a chunk of no iterations: compiles (or loads) the loop program within this phase
@@ -454,10 +428,10 @@ def _register_chunked(args, opts, callback):
             chunk = int(max(1, min(max_iter, CHUNK_SECONDS / max(per_it, 1e-6))))
         states[k] = s
     _phase(callback, "finishing")
-    return _chunk_conclude(su, prob, tuple(states), opts)
+    return _chunk_conclude(su, prob, tuple(states), config)
 
 
-def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, noise, refine, **kw):
+def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, config: Config):
     """``register(downsample=K, refine=n)``'s second stage: at most n EM iterations on the full
     sets, from the kept points' fit carried to every model point (``TransformModel.embed``:
     the same field for the exact kernel, so the first full-resolution E-step sees the coarse
@@ -475,11 +449,13 @@ def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, noise, refine, **kw
         h["lm"] = lm
     if Cn is not None:
         h["x_cov"] = Cn
-    fine, _ = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, NOISE_MODELS[noise], h,
-                          max_iter=refine, order=kw["order"], block=kw["block"],
-                          grad_mode=kw["grad_mode"], limits=(0,), strategy=kw["strategy"],
-                          select=kw["select"], callback=kw["callback"],
-                          estep_mode=kw["estep"], theta0=(params0, out.Sigma))
+    cf = config
+    fine, _ = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, NOISE_MODELS[cf.noise], h,
+                          max_iter=cf.refine, order=cf.order, block=cf.estep.block,
+                          grad_mode=cf.grad_mode,
+                          plan=StartPlan(strategy=cf.plan.strategy, select=cf.plan.select),
+                          callback=cf.callback, estep_mode=cf.estep.kind,
+                          estep_bound=cf.estep.bound, theta0=(params0, out.Sigma))
     return fine, out, Yn
 
 
@@ -504,25 +480,18 @@ def register(
     normalize: bool = True,
     low_rank: int | None = None,
     order: str = "cpd",
-    block: int | None = None,
     x_weights: Float[Array, " N"] | None = None,
     y_weights: Float[Array, " M"] | None = None,
     grad_mode="implicit",
     scale: bool = True,
-    starts: tuple | None = None,
-    iso_iters: int | None = None,
-    starts_strategy: str = "auto",
-    select: str = "bic",
-    downsample: int | None = None,
-    seed: int = 0,
-    callback=None,
-    landmarks=None,
-    landmark_alpha: float = 1e-8,
-    init: str = "identity",
+    starts: Starts | tuple | str | None = None,
+    downsample: Downsample | int | None = None,
+    estep: EStep | str = "auto",
+    landmarks: Landmarks | tuple | None = None,
     x_cov=None,
-    estep: str = "auto",
-    refine: int = 0,
+    callback=None,
     pad_to: int | str | None = None,
+    **deprecated,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
 
@@ -664,57 +633,41 @@ def register(
       so ``jax.jit(register, static_argnames=...)`` and ``jax.vmap`` work and one compilation
       serves repeated calls of the same shapes.
     """
+    starts, downsample, estep, landmarks = _fold_deprecated(deprecated, starts, downsample,
+                                                            estep, landmarks)
     X = _check_points("X", X)
     Y = _check_points("Y", Y)
     if X.shape[1] != Y.shape[1]:
         raise ValueError(f"X and Y: dimension mismatch, X has d={X.shape[1]} and Y has d={Y.shape[1]}")
-    _check_options(transform, noise, max_iter, low_rank, order, block)
-    if estep not in ESTEPS:
-        raise ValueError(f"estep: must be one of {ESTEPS}, got {estep!r}")
+    _check_options(transform, noise, max_iter, low_rank, order)
+    tcls = transform_class(transform)
     scale = _scale_option(transform, scale)
-    starts, limits, starts_strategy = _starts_options(
-        transform, noise, starts, iso_iters, max_iter, starts_strategy, select)
-    if init not in INITS:
-        raise ValueError(f"init: must be one of {INITS}, got {init!r}")
-    if init == "pca":
-        if not transform_class(transform).rotation_init:
-            with_rot = tuple(n for n, c in TRANSFORM_MODELS.items() if c.rotation_init)
-            raise ValueError(f"init: 'pca' applies to transform in {with_rot}")
-        n_cand = 1 + 2 ** (X.shape[1] - 1)
-        starts = tuple(nm if j == 0 else f"{nm}+pca{j}" for j in range(n_cand) for nm in starts)
-        limits = tuple((L, j) for j in range(n_cand) for L in limits)
+    starts, downsample, estep = as_starts(starts), as_downsample(downsample), as_estep(estep)
+    plan = _plan(starts, tcls, noise, int(max_iter), X.shape[1])
     _check_scalar("beta", beta, lo=0.0)
     _check_scalar("lam", lam, lo=0.0)
     _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)
     _check_scalar("tol", tol, lo=0.0, lo_open=False)
     dt = _float_dtype(X, Y)
-    if downsample is not None and (isinstance(downsample, bool)
-                                   or not isinstance(downsample, numbers.Integral)
-                                   or downsample < 2):
-        raise ValueError(f"downsample: must be None or an integer >= 2, got {downsample!r}")
-    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool):
-        raise ValueError(f"seed: must be an integer, got {seed!r}")
     if callback is not None and not callable(callback):
         raise ValueError(f"callback: must be None or callable, got {type(callback).__name__}")
-    if isinstance(refine, bool) or not isinstance(refine, numbers.Integral) or refine < 0:
-        raise ValueError(f"refine: must be a non-negative integer, got {refine!r}")
-    if refine and downsample is None:
-        raise ValueError("refine: only applies with downsample=K (the full-resolution "
-                         "iterations after the registration of K points); without downsample "
-                         "every iteration is at full resolution (use max_iter)")
-    M_fit = Y.shape[0] if downsample is None else min(Y.shape[0], int(downsample))
-    lms = check_landmarks(landmarks, Y.shape[0], X.shape[0], landmark_alpha)
+    K = None if downsample is None else downsample.size
+    M_fit = Y.shape[0] if K is None else min(Y.shape[0], K)
+    lm_alpha = 1e-8
+    if isinstance(landmarks, Landmarks):
+        lm_alpha, landmarks = landmarks.alpha, landmarks.as_tuple()
+    lms = check_landmarks(landmarks, Y.shape[0], X.shape[0], lm_alpha)
     if lms is not None:
         n_lm = n_landmark_points(lms[0])
-        if downsample is not None and Y.shape[0] > downsample and n_lm is not None \
-                and n_lm > downsample:
+        if K is not None and Y.shape[0] > K and n_lm is not None and n_lm > K:
             raise ValueError(f"landmarks: {n_lm} distinct model points have landmarks, more "
-                             f"than downsample={downsample} points can keep")
+                             f"than downsample={K} points can keep")
         conf = jnp.ones(lms[0].shape, dt) if lms[2] is None else jnp.asarray(lms[2], dt)
         lms = (lms[0], lms[1], conf)
     if low_rank is not None and low_rank > M_fit:
         raise ValueError(f"low_rank: must be <= the number of (kept) model points {M_fit}, "
                          f"got {low_rank}")
+    refine = 0 if downsample is None else downsample.refine
     _check_memory(transform, low_rank, Y.shape[0] if refine else M_fit, dt,
                   None if x_cov is None else X.shape[1])
     x_cov = check_cov("x_cov", x_cov, X.shape[0], X.shape[1], dt)
@@ -725,34 +678,95 @@ def register(
     N_real, M_real = X.shape[0], Y.shape[0]
     if pad_to is not None:
         # the E-step's kind from the real sizes (padding must not flip "auto")
-        estep = resolve_estep(estep, M_real, N_real, X.shape[1])
-        Np_ = _padded_size("pad_to", pad_to, N_real, downsample)
-        Mp_ = _padded_size("pad_to", pad_to, M_real, downsample)
+        estep = replace(estep, kind=resolve_estep(estep.kind, M_real, N_real, X.shape[1]))
+        Np_ = _padded_size("pad_to", pad_to, N_real, K)
+        Mp_ = _padded_size("pad_to", pad_to, M_real, K)
         X, x_weights = pad_set(X, x_weights, Np_)
         Y, y_weights = pad_set(Y, y_weights, Mp_)
         if x_cov is not None and Np_ > N_real:
             x_cov = jnp.concatenate([x_cov, jnp.zeros((Np_ - N_real,) + x_cov.shape[1:], dt)])
     scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
     args = (X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
-            lms, None if lms is None else scal(landmark_alpha), x_cov)
-    opts = dict(transform=transform, noise=noise, max_iter=int(max_iter),
-                normalize=bool(normalize), low_rank=None if low_rank is None else int(low_rank),
-                order=order, block=None if block is None else int(block),
-                grad_mode=as_grad_mode(grad_mode), scale=scale,
-                starts=starts, limits=limits, starts_strategy=starts_strategy,
-                select=select, downsample=None if downsample is None else int(downsample),
-                seed=None if downsample is None else int(seed), callback=None,
-                estep=estep, refine=int(refine))
+            lms, None if lms is None else scal(lm_alpha), x_cov)
+    config = Config(transform=transform, noise=noise, max_iter=int(max_iter),
+                    normalize=bool(normalize),
+                    low_rank=None if low_rank is None else int(low_rank), order=order,
+                    grad_mode=as_grad_mode(grad_mode), scale=scale, plan=plan,
+                    downsample=downsample, estep=estep)
     if callback is not None and not any(isinstance(a, jax.core.Tracer)
                                         for a in jax.tree_util.tree_leaves(args)):
-        res = _register_chunked(args, opts, callback)
+        res = _register_chunked(args, config, callback)
     else:
         # no callback, or under a transformation: reported from inside the program
-        opts["callback"] = callback
-        res = _register_impl(*args, **opts)
+        res = _register_impl(*args, config=replace(config, callback=callback))
     if (X.shape[0], Y.shape[0]) != (N_real, M_real):
         res = unpad_result(res, N_real, M_real)
     return res
+
+
+#: the keywords of earlier versions, now fields of an option object: keyword -> (argument,
+#: option class, field)
+DEPRECATED = {
+    "iso_iters": ("starts", Starts, "warm_iters"),
+    "starts_strategy": ("starts", Starts, "strategy"),
+    "select": ("starts", Starts, "select"),
+    "init": ("starts", Starts, "init"),
+    "seed": ("downsample", Downsample, "seed"),
+    "refine": ("downsample", Downsample, "refine"),
+    "block": ("estep", EStep, "block"),
+    "landmark_alpha": ("landmarks", Landmarks, "alpha"),
+}
+
+
+def _fold_deprecated(given: dict, starts, downsample, estep, landmarks, where="register"):
+    """Fold the keywords of :data:`DEPRECATED` into their option objects, with a
+    ``DeprecationWarning`` naming the new spelling; any other keyword is a ``TypeError``."""
+    if not given:
+        return starts, downsample, estep, landmarks
+    for k in given:
+        if k not in DEPRECATED:
+            raise TypeError(f"{where}() got an unexpected keyword argument {k!r}")
+    cur = {"starts": starts, "downsample": downsample, "estep": estep, "landmarks": landmarks}
+    by_arg: dict[str, dict] = {}
+    for k, v in given.items():
+        arg, cls, field = DEPRECATED[k]
+        warnings.warn(f"{where}({k}=...) is deprecated: pass {arg}=aniso_cpd_jax.{cls.__name__}"
+                      f"({field}=...) instead", DeprecationWarning, stacklevel=3)
+        if isinstance(cur[arg], cls):
+            raise ValueError(f"{k}: give it as {cls.__name__}({field}=...) inside {arg}=, not "
+                             f"beside a {cls.__name__}")
+        by_arg.setdefault(arg, {})[field] = v
+    def build(cls, arg, **kw):
+        try:
+            return cls(**kw, **by_arg[arg])
+        except ValueError as e:  # name the keyword the caller wrote, and its new place
+            msg = str(e)
+            for k in given:
+                a, c, field = DEPRECATED[k]
+                if a == arg and msg.startswith(f"{field}:"):
+                    msg = f"{k} (now {c.__name__}({field}=...)):" + msg[len(field) + 1:]
+            raise ValueError(msg) from None
+
+    if "starts" in by_arg:
+        starts = build(Starts, "starts", names=starts)
+    if "estep" in by_arg:
+        estep = build(EStep, "estep", kind=estep)
+    if "downsample" in by_arg:
+        f = by_arg["downsample"]
+        if downsample is None:
+            if f.get("refine"):
+                raise ValueError("refine: only applies with downsample=K (the full-resolution "
+                                 "iterations after the registration of K points); without "
+                                 "downsample every iteration is at full resolution (use max_iter)")
+            seed = f.get("seed", 0)
+            if not isinstance(seed, numbers.Integral) or isinstance(seed, bool):
+                raise ValueError(f"seed: must be an integer, got {seed!r}")
+        else:
+            downsample = build(Downsample, "downsample", size=downsample)
+    if "landmarks" in by_arg and landmarks is not None:
+        landmarks = Landmarks(*landmarks, alpha=by_arg["landmarks"]["alpha"]) \
+            if len(landmarks) in (2, 3) else landmarks
+    return starts, downsample, estep, landmarks
 
 
 def bucket_size(n: int) -> int:

@@ -17,6 +17,7 @@ partitions the computation, each device registering its share of the batch.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from functools import partial
 from typing import Any
@@ -28,8 +29,9 @@ import numpy as np
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .api import check_cov, pad_set, register
+from .api import DEPRECATED, _fold_deprecated, check_cov, pad_set, register
 from .landmarks import check_landmarks
+from .options import Landmarks
 from .result import RegistrationResult, unpad_result
 
 __all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result"]
@@ -93,7 +95,7 @@ def _batched(X, Y, xw, yw, beta, lam, w, tol, lmy=None, lmx=None, lmc=None, la=N
     def one(X, Y, xw, yw, beta, lam, w, tol, *rest):
         kw_lm = {}
         if has_lm:
-            kw_lm = dict(landmarks=rest[:3], landmark_alpha=rest[3])
+            kw_lm = dict(landmarks=Landmarks(*rest[:3], alpha=rest[3]))
             rest = rest[4:]
         if rest:
             kw_lm["x_cov"] = rest[0]
@@ -184,15 +186,32 @@ def _hyper(v, B, name, dt):
     return jnp.asarray(a), 0
 
 
+def _landmark_alphas(landmarks, B, alpha):
+    """The per-item alpha of ``register_batch(landmarks=...)``: from :class:`Landmarks` entries
+    (one shared object, or one per item), else ``alpha`` (scalar or (B,))."""
+    if isinstance(landmarks, Landmarks):
+        return landmarks.alpha
+    if isinstance(landmarks, (list, tuple)) and landmarks and \
+            any(isinstance(lm, Landmarks) for lm in landmarks):
+        if not all(isinstance(lm, Landmarks) or lm is None for lm in landmarks):
+            raise ValueError("landmarks: give every item as a Landmarks (or None), or every "
+                             "item as a tuple")
+        return np.asarray([1e-8 if lm is None else float(lm.alpha) for lm in landmarks])
+    return alpha
+
+
 def _pad_landmarks(landmarks, B, n_x, n_y, dt):
     """Per-item landmark lists -> (B, K) y indices, x indices and confidences (padding: index 0,
     confidence 0), validated against each item's real sizes; None without landmarks."""
     if landmarks is None:
         return None
+    if isinstance(landmarks, Landmarks):
+        landmarks = landmarks.as_tuple()
     if isinstance(landmarks, tuple) and len(landmarks) in (2, 3) and np.ndim(landmarks[0]) == 1:
         landmarks = [landmarks] * B
     if len(landmarks) != B:
         raise ValueError(f"landmarks: expected one entry per item ({B}), got {len(landmarks)}")
+    landmarks = [lm.as_tuple() if isinstance(lm, Landmarks) else lm for lm in landmarks]
     items = []
     for i, lm in enumerate(landmarks):
         if lm is not None and (not isinstance(lm, (tuple, list)) or len(lm) not in (2, 3)):
@@ -252,7 +271,6 @@ def register_batch(
     devices=None,
     strategy: str = "auto",
     landmarks=None,
-    landmark_alpha=1e-8,
     x_cov=None,
     **options,
 ) -> BatchResult:
@@ -274,21 +292,37 @@ def register_batch(
         iterations for every item; figures in docs/benchmarks.md).  ``"auto"``
         (default): "map" when the devices are CPUs, else "vmap".  Results agree to rounding;
         with sharding, "map" maps over the items of each device.
-      landmarks: None, one ``(y_index, x_index[, confidence])`` tuple for every item, or a list
-        of B such tuples (or None entries) of any lengths: padded to the longest with
-        confidence-0 pairs, which change nothing (see ``register(landmarks=...)``).
-      landmark_alpha: a scalar or (B,) per-item values.
+      landmarks: None, one :class:`~aniso_cpd_jax.Landmarks` (or ``(y_index, x_index[,
+        confidence])`` tuple) for every item, or a list of B of them (or None entries) of any
+        lengths: padded to the longest with confidence-0 pairs, which change nothing (see
+        ``register(landmarks=...)``); each item's ``alpha`` is its own.
       x_cov: None, or per-point covariances of every X_i (see ``register(x_cov=...)``): a list
         of B arrays ((N_i,), (N_i, d) or (N_i, d, d)) or a stacked (B, N, d, d) array; padded
         points get zero covariance (they weigh 0).
       **options: ``register``'s static options (transform, noise, max_iter, normalize, low_rank,
-        order, block, grad_mode, ...).
+        order, grad_mode, starts, downsample, estep, ...), as ``register`` takes them.
 
     Returns:
       :class:`BatchResult` (``res[i]`` is the unpadded result of item i).  Everything stays a
       traced JAX computation: ``jax.grad`` through ``register_batch(...).result`` works with the
       stacked-array form (lists are converted with NumPy and so are not traced).
     """
+    legacy = {k: options.pop(k) for k in list(options) if k in DEPRECATED}
+    landmark_alpha = 1e-8
+    if "landmark_alpha" in legacy:
+        warnings.warn("register_batch(landmark_alpha=...) is deprecated: pass landmarks="
+                      "aniso_cpd_jax.Landmarks(y_index, x_index, alpha=...) (one per item for "
+                      "per-item values)", DeprecationWarning, stacklevel=2)
+        landmark_alpha = legacy.pop("landmark_alpha")
+        if _landmark_alphas(landmarks, None, None) is not None:
+            raise ValueError("landmark_alpha: give it inside the Landmarks objects, not beside")
+    landmark_alpha = _landmark_alphas(landmarks, None, landmark_alpha)
+    st, ds, es, _ = _fold_deprecated(legacy, options.get("starts"), options.get("downsample"),
+                                     options.get("estep", "auto"), None,
+                                     where="register_batch")
+    for k, v in (("starts", st), ("downsample", ds), ("estep", es)):
+        if v is not None and (k != "estep" or v != "auto"):
+            options[k] = v
     shared_y = hasattr(Ys, "ndim") and Ys.ndim == 2
     if hasattr(Xs, "ndim") and Xs.ndim == 3:
         X = jnp.asarray(Xs)

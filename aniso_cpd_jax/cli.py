@@ -23,6 +23,7 @@ import numpy as np
 from .cache import default_cache_dir as cache_dir  # the command line's cache folder (None: off)
 from .cache import enable_compile_cache
 from .noise import NOISE_MODELS
+from .options import Downsample, EStep, Landmarks, Starts
 from .transforms import TRANSFORM_MODELS, transform_class
 
 __all__ = ["main", "demo"]
@@ -322,19 +323,22 @@ def _register_files(args) -> int:
     if not transform_class(args.transform).kernel:
         low_rank = None
     starts = None if args.starts is None else tuple(args.starts.split(","))
-    opts = dict(transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
-                w=args.w, max_iter=args.max_iter, tol=args.tol, normalize=not args.no_normalize,
-                low_rank=low_rank, downsample=downsample, seed=args.seed, starts=starts,
-                estep=args.estep, pad_to=None if args.pad == "none" else "bucket")
+    refine = 0
     if args.refine and downsample is not None and max(len(X), len(Y)) > downsample:
-        opts["refine"] = args.refine
+        refine = args.refine
     elif args.refine and not args.quiet:
         print("aniso-cpd: note: --refine applies after a downsampled fit; no set was "
               "downsampled here, so every iteration already runs on all points", file=sys.stderr)
-    if args.init != "identity":
-        opts["init"] = args.init
+    # the same option objects as register's (saved with the fit by --save-result)
+    opts = dict(transform=args.transform, noise=args.noise, beta=args.beta, lam=args.lam,
+                w=args.w, max_iter=args.max_iter, tol=args.tol, normalize=not args.no_normalize,
+                low_rank=low_rank,
+                downsample=None if downsample is None else
+                Downsample(size=downsample, seed=args.seed, refine=refine),
+                starts=Starts(names=starts, init=args.init), estep=EStep(kind=args.estep),
+                pad_to=None if args.pad == "none" else "bucket")
     if args.landmarks:
-        opts.update(landmarks=_read_landmarks(args.landmarks), landmark_alpha=args.landmark_alpha)
+        opts["landmarks"] = Landmarks(*_read_landmarks(args.landmarks), alpha=args.landmark_alpha)
     if args.x_cov:
         opts["x_cov"] = _read_covariances(args.x_cov, len(X), X.shape[1])
     if args.surface_cov is not None:  # the sampling spread along FIXED's surface, added
@@ -408,8 +412,13 @@ def _like(output, source):
 
 
 def _jsonable(v):
+    import dataclasses
+
     if isinstance(v, tuple):
         return [_jsonable(a) for a in v]
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):  # an option object
+        return {"class": type(v).__name__,
+                **{f.name: _jsonable(getattr(v, f.name)) for f in dataclasses.fields(v)}}
     return v if isinstance(v, (str, int, float, bool, type(None))) else str(v)
 
 

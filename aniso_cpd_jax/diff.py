@@ -65,9 +65,11 @@ from jax import lax
 from jax.flatten_util import ravel_pytree
 
 from .em import (
+    ONE_START,
     Chosen,
     EMOutput,
     EMProblem,
+    StartPlan,
     StartsInfo,
     choose,
     em_step,
@@ -77,7 +79,6 @@ from .em import (
     make_problem,
     map_starts,
     run_starts,
-    start_limits,
 )
 
 __all__ = ["GMRES", "gmres", "Neumann", "Implicit", "Unrolled", "GRAD_MODES", "as_grad_mode", "run_em_diff",
@@ -298,7 +299,7 @@ def _warm_flag(prob: EMProblem, fallback):
     return None if prob.warm_iters == 0 else fallback
 
 
-def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str, select: str):
+def _split(prob: EMProblem, max_iter: int, plan: StartPlan):
     """(dyn, F, Es, run) for the implicit rules: the problem's arrays as one explicit argument,
     the fixed-point map F(theta, dyn, fallback), the E-step Es(theta, dyn) -> (T, statistics, E)
     and the engine's multi-start loop run(dyn, theta0) -> (the chosen candidate, StartsInfo).
@@ -315,14 +316,13 @@ def _split(prob: EMProblem, max_iter: int, limits: tuple, strategy: str, select:
         return eqx.combine(dyn_, static).e_step(theta)
 
     def run(dyn_, theta0_):
-        return run_starts(eqx.combine(dyn_, static), max_iter=max_iter, limits=limits,
-                          theta0=theta0_, strategy=strategy, select=select)
+        return run_starts(eqx.combine(dyn_, static), max_iter=max_iter, plan=plan,
+                          theta0=theta0_)
 
     return dyn, F, Es, run
 
 
-def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy,
-                      select):
+def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, plan: StartPlan):
     """theta* by the while-loop engine, derivative by the implicit function theorem (custom_jvp).
 
     The rule is a ``jax.custom_jvp`` whose tangent is the solution of (I - J) dtheta = dF/dp dp,
@@ -336,7 +336,7 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
     tangent is its JVP at theta* along (dtheta*, dp).
     """
     solver = mode.solver
-    dyn, F, Es, run = _split(prob, max_iter, limits, strategy, select)
+    dyn, F, Es, run = _split(prob, max_iter, plan)
     dt = prob.X.dtype
 
     @jax.custom_jvp
@@ -376,15 +376,14 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, li
                         sg(fb) > 0, sg(fbo))
 
 
-def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit, limits, strategy,
-                     select):
+def _fixed_point_vjp(prob: EMProblem, theta0, max_iter: int, mode: Implicit, plan: StartPlan):
     """theta* by the while-loop engine, reverse-mode derivative by a hand-written custom_vjp.
 
     Outputs as :func:`_fixed_point_root`.  Backward: with the cotangents (c_theta, c_E) of theta*
     and of the E-step outputs, u solves (I - J^T) u = c_theta + (dEs/dtheta)^T c_E and the
     data's cotangent is (dF/dp)^T u + (dEs/dp)^T c_E."""
     solver = mode.solver
-    dyn, F, Es, run = _split(prob, max_iter, limits, strategy, select)
+    dyn, F, Es, run = _split(prob, max_iter, plan)
 
     @jax.custom_vjp
     def fp(dyn_, theta0_):
@@ -419,7 +418,7 @@ def _add_ct(a, b):
     return a if a.dtype == jax.dtypes.float0 else a + b
 
 
-def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, strategy, select):
+def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, plan: StartPlan):
     """The engine's loop as a ``lax.scan`` of ``max_iter`` :func:`~aniso_cpd_jax.em.em_step`
     steps (each a no-op once converged/bad), so its derivative is that of the iterations run.
 
@@ -428,7 +427,7 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, st
     start's iterations, up to its warm-up's end for a warm-up candidate; the selection itself is
     piecewise constant).  Reverse mode then pays for every start's backward pass."""
 
-    start_theta = initial_states(prob, theta0, start_limits(limits)[1])
+    start_theta = initial_states(prob, theta0, plan.inits)
 
     def one(limit, init):
         step = lambda s, _: (em_step(prob, s), None)  # noqa: E731
@@ -439,19 +438,18 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, limits, st
         E = prob.e_step((s.params, s.Sigma))[2]
         return s, E
 
-    ss, Es = map_starts(one, limits, strategy)
+    ss, Es = map_starts(one, plan)
     runs = Chosen(params=ss.params, Sigma=ss.Sigma, history=lax.stop_gradient(ss.history),
                   n_iter=ss.it, converged=ss.converged, status=loop_status(ss.bad, ss.converged))
-    c, info = choose(prob, runs, Es, ss.snap, select, ss.rise)
+    c, info = choose(prob, runs, Es, ss.snap, plan.select, ss.rise)
     return (c.params, c.Sigma), _loop_info(c, info)
 
 
 def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta0=None,
-                  limits: tuple = (0,), strategy: str = "map",
-                  select: str = "bic") -> tuple[EMOutput, StartsInfo]:
+                  plan: StartPlan = ONE_START) -> tuple[EMOutput, StartsInfo]:
     """Run EM on a prepared problem with the chosen differentiation rule.
 
-    ``limits`` / ``strategy`` / ``select``: the starts and how the result is chosen (see
+    ``plan``: the starts and how the result is chosen (see
     :func:`aniso_cpd_jax.em.run_starts`); the derivative is the one at the chosen fixed point
     (implicit; the isotropic EM map's for a warm-up candidate) or through the chosen run's
     iterations (unrolled).  Returns (EMOutput, StartsInfo).
@@ -464,7 +462,7 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
     mode = as_grad_mode(grad_mode)
     if theta0 is None:
         theta0 = prob.theta0()
-    args = (prob, theta0, max_iter, mode, limits, strategy, select)
+    args = (prob, theta0, max_iter, mode, plan)
     if isinstance(mode, Unrolled):
         theta, info = _unrolled(*args)
         est = prob.e_step(theta)
@@ -484,13 +482,13 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
 
 def run_em_diff(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, *, max_iter: int,
                 order: str = "cpd", block: int | None = None, grad_mode="implicit",
-                limits: tuple = (0,), strategy: str = "map",
-                select: str = "bic", callback=None,
-                estep_mode: str = "dense", theta0=None) -> tuple[EMOutput, StartsInfo]:
+                plan: StartPlan = ONE_START, callback=None, estep_mode: str = "dense",
+                estep_bound=None, theta0=None) -> tuple[EMOutput, StartsInfo]:
     """:func:`aniso_cpd_jax.em.run_em` with starts and a differentiation rule (``grad_mode``);
     ``estep_mode``: see :func:`aniso_cpd_jax.em.make_problem`; ``theta0``: (params, Sigma) to
     start from (None: the models' own initial state)."""
     prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
-                        block=block, callback=callback, estep_mode=estep_mode)
-    return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode, limits=limits,
-                         strategy=strategy, select=select, theta0=theta0)
+                        block=block, callback=callback, estep_mode=estep_mode,
+                        estep_bound=estep_bound, warm_iters=plan.warm_iters)
+    return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode, plan=plan,
+                         theta0=theta0)

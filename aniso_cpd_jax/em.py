@@ -27,9 +27,9 @@ M-step of the final model.  ``fixed_point_map`` (``warm=None``) always uses the 
 Both phases minimise the same objective (a constrained Sigma is a feasible full one) with exact
 conditional steps, so EM stays monotone across the switch.
 
-Several starts (:func:`run_starts`): the same problem run once per warm-up limit (``lax.map`` or
-``vmap`` over the limits) and, optionally, per initial state (:func:`start_limits`,
-:func:`initial_states`), sharing the prepared transform (kernel factorisation included); the
+Several starts (:func:`run_starts`, described by a :class:`StartPlan`): the same problem run once
+per start (``lax.map`` or ``vmap`` over them), each with its warm-up limit and initial state
+(:func:`initial_states`), sharing the prepared transform (kernel factorisation included); the
 run with the lowest final objective is returned (:func:`select_start`).
 
 Numerics inside jit: Sigma's eigenvalues are floored at a fixed fraction of sigma_0^2, the E-step
@@ -48,6 +48,7 @@ import numpy as np
 from jax import lax
 
 from .estep import EStats, estep
+from .estep_local import BOUND as LOCAL_BOUND
 from .estep_local import estep_local, resolve_estep
 from .landmarks import landmark_energy
 from .noise import Isotropic, NoiseModel, initial_sigma2, relative_floor
@@ -56,7 +57,7 @@ from .percov import estep_cov
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
            "run_loop", "loop_output", "choose_output", "chosen_output", "em_update",
            "run_starts", "StartsInfo", "Snapshot", "Chosen", "choose", "select_start",
-           "candidates", "bic_penalty", "loop_status", "start_limits", "initial_states",
+           "candidates", "bic_penalty", "loop_status", "StartPlan", "ONE_START", "initial_states",
            "SELECTIONS", "scatter", "STATUS_OK", "STATUS_MAX_ITER",
            "STATUS_NONFINITE", "warm_phase"]
 
@@ -191,6 +192,7 @@ class EMProblem(NamedTuple):
     # the E-step: "dense" (estep.estep) or "local" (estep_local: neighbouring grid cells, dense
     # fallback inside jit); "auto" is resolved in make_problem
     estep_mode: str = "dense"
+    estep_bound: float = LOCAL_BOUND  # the local E-step's accepted error, nats per point
     # the warm-up: its longest phase (0: none) and its noise model (see the module doc)
     warm_iters: int = 0
     warm_noise: Any = None
@@ -209,7 +211,7 @@ class EMProblem(NamedTuple):
         C = self.hyper.get("x_cov")
         if C is None and self.estep_mode == "local":  # per-point covariances stay dense
             st, _ = estep_local(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights,
-                                self.y_weights, self.block)
+                                self.y_weights, self.block, bound=self.estep_bound)
         elif C is None:
             st = estep(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights,
                        self.y_weights, self.block)
@@ -284,10 +286,11 @@ class EMProblem(NamedTuple):
 
 def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *,
                  order: str = "cpd", block: int | None = None, callback=None,
-                 estep_mode: str = "dense", warm_iters: int = 0,
+                 estep_mode: str = "dense", estep_bound=None, warm_iters: int = 0,
                  warm_noise: NoiseModel | None = None) -> EMProblem:
-    """The problem of one registration.  ``warm_iters`` > 0: a warm-up phase of at most that
-    many iterations (each start may cap it lower) under ``warm_noise`` (default isotropic)."""
+    """The problem of one registration.  ``estep_bound``: the local E-step's accepted error
+    (None: its default).  ``warm_iters`` > 0: a warm-up phase of at most that many iterations
+    (each start may cap it lower) under ``warm_noise`` (default isotropic)."""
     aux = tmodel.prepare(Y, y_weights, hyper)
     s2 = initial_sigma2(X, Y, x_weights, y_weights)
     floor = s2 * relative_floor(X.dtype)
@@ -295,6 +298,7 @@ def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, 
                      floor=floor, sigma2_init=s2, tmodel=tmodel, nmodel=nmodel, order=order,
                      block=block, callback=callback,
                      estep_mode=resolve_estep(estep_mode, Y.shape[0], X.shape[0], X.shape[1]),
+                     estep_bound=LOCAL_BOUND if estep_bound is None else float(estep_bound),
                      warm_iters=int(warm_iters),
                      warm_noise=(Isotropic() if warm_noise is None else warm_noise)
                      if warm_iters > 0 else None)
@@ -546,13 +550,30 @@ def candidates(prob: EMProblem, objectives, snaps, select: str, level=None):
     return select_start(scores, prob.hyper["tol"], level)
 
 
-def start_limits(limits):
-    """(warm-up limits, initial-state indices) of a ``limits`` tuple whose entries are a warm-up
-    limit or a (limit, init) pair (``init``: which of :meth:`TransformModel.init_candidates`
-    the start begins from; 0 = the transform's own initial state)."""
-    pairs = [(int(L), 0) if isinstance(L, (int, np.integer)) else (int(L[0]), int(L[1]))
-             for L in limits]
-    return tuple(p[0] for p in pairs), tuple(p[1] for p in pairs)
+class StartPlan(NamedTuple):
+    """The starts of a run, resolved (static, hashable): one entry per start in each tuple.
+
+    ``warm_limits``: the warm-up's cap of each start (0 = a cold start: the noise model from
+    the first iteration; k > 0 = the isotropic warm-up phase of at most k iterations, see
+    :func:`warm_phase`).  ``inits``: which of :meth:`TransformModel.init_candidates` each start
+    begins from (0 = the transform's own initial state).  ``strategy``: ``"map"`` or
+    ``"vmap"``; ``select``: see :func:`candidates`.  Built by
+    :meth:`aniso_cpd_jax.options.Starts.plan`."""
+
+    names: tuple = ("cold",)
+    warm_limits: tuple = (0,)
+    inits: tuple = (0,)
+    strategy: str = "map"
+    select: str = "bic"
+
+    @property
+    def warm_iters(self) -> int:
+        """The longest warm-up of any start (0: no start has one)."""
+        return max(self.warm_limits)
+
+
+#: one cold start (the plain engine)
+ONE_START = StartPlan()
 
 
 def initial_states(prob: EMProblem, theta0, inits):
@@ -566,16 +587,16 @@ def initial_states(prob: EMProblem, theta0, inits):
     return lambda i: (take_start(stacked, i), Sigma0)
 
 
-def map_starts(fn, limits, strategy: str):
-    """``fn(limit, init)`` for every start (its warm-up limit and initial-state index, see
-    :func:`start_limits`), stacked: ``lax.map`` (one start after the other, each loop stopping
-    at its own convergence) or ``vmap`` (one loop for all starts).  A single start calls ``fn``
-    directly with its static values."""
-    Ls, Is = start_limits(limits)
+def map_starts(fn, plan: StartPlan):
+    """``fn(limit, init)`` for every start of ``plan`` (its warm-up limit and initial-state
+    index), stacked: ``lax.map`` (one start after the other, each loop stopping at its own
+    convergence) or ``vmap`` (one loop for all starts).  A single start calls ``fn`` directly
+    with its static values."""
+    Ls, Is = plan.warm_limits, plan.inits
     if len(Ls) == 1:
         return jax.tree_util.tree_map(lambda a: a[None], fn(Ls[0], Is[0]))
     args = (jnp.asarray(Ls, jnp.int32), jnp.asarray(Is, jnp.int32))
-    if strategy == "vmap":
+    if plan.strategy == "vmap":
         return jax.vmap(fn)(*args)
     return lax.map(lambda a: fn(*a), args)
 
@@ -636,26 +657,24 @@ def truncate_history(history, n):
     return jnp.where(jnp.arange(history.shape[0]) < n, history, jnp.nan)
 
 
-def run_starts(prob: EMProblem, *, max_iter: int, limits: tuple, theta0=None,
-               strategy: str = "map", select: str = "bic") -> tuple[Chosen, StartsInfo]:
-    """Run EM once per start and return the best candidate.
+def run_starts(prob: EMProblem, *, max_iter: int, plan: StartPlan = ONE_START,
+               theta0=None) -> tuple[Chosen, StartsInfo]:
+    """Run EM once per start of ``plan`` and return the best candidate.
 
-    ``limits``: one warm-up limit per start (static ints; 0 = cold start: the noise model from
-    the first iteration, k > 0 = the isotropic warm-up phase of at most k iterations, see
-    :func:`warm_phase`).  Every start begins at the same theta0 and shares the prepared problem
+    Every start begins at theta0 (or its own initial state, ``plan.inits``) and shares the prepared problem
     (kernel factorisation included); only the schedule of the noise update differs, and all
     starts optimise the same objective E, so their final E values are comparable.
 
     Candidates: every start's final state and, for a start whose warm-up converged, the state
-    where it did (a fixed point of EM with isotropic noise, i.e. CPD's solution).  ``select``:
-    see :func:`candidates`.  Returns the chosen iterate, its E-step outputs (moved points,
+    where it did (a fixed point of EM with isotropic noise, i.e. CPD's solution).
+    ``plan.select``: see :func:`candidates`.  Returns the chosen iterate, its E-step outputs (moved points,
     statistics, objective: from the loop's own E-step) and diagnostics (:class:`Chosen`).
     """
     theta0 = prob.theta0() if theta0 is None else theta0
-    start_theta = initial_states(prob, theta0, start_limits(limits)[1])
+    start_theta = initial_states(prob, theta0, plan.inits)
     outs = map_starts(lambda L, i: run_problem(prob, max_iter=max_iter, theta0=start_theta(i),
-                                               warm_limit=L), limits, strategy)
-    return choose_output(prob, outs, select)
+                                               warm_limit=L), plan)
+    return choose_output(prob, outs, plan.select)
 
 
 def choose_output(prob: EMProblem, outs: EMOutput, select: str):

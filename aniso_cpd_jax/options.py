@@ -30,7 +30,7 @@ import equinox as eqx
 import numpy as np
 
 __all__ = ["Starts", "Downsample", "EStep", "Landmarks", "START_NAMES", "STRATEGIES",
-           "SELECTIONS", "INITS", "ESTEP_KINDS"]
+           "SELECTIONS", "INITS", "ESTEP_KINDS", "as_starts", "as_downsample", "as_estep"]
 
 #: "cold": the noise model from the first iteration; "isotropic": CPD's isotropic update until
 #: that phase converges (or ``warm_iters`` run), then the noise model
@@ -195,3 +195,56 @@ class Landmarks(eqx.Module):
     def as_tuple(self):
         return ((self.y_index, self.x_index) if self.confidence is None else
                 (self.y_index, self.x_index, self.confidence))
+
+
+def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
+    """The resolved :class:`~aniso_cpd_jax.em.StartPlan` of ``starts`` for a transform model
+    class, noise model, iteration budget and dimension."""
+    import jax
+
+    from .em import StartPlan
+
+    names = starts.names
+    if names is None:
+        names = tcls.default_starts(noise)
+        if starts.warm_iters == 0:  # warm-up switched off: the cold start alone
+            names = ("cold",)
+    # a staged model's warm-up also restricts the transform, so its starts differ even under
+    # isotropic noise; otherwise every schedule is the same run there
+    same_run = noise == "isotropic" and tcls.warm_update is None
+    if same_run:
+        names = names[:1]
+    cap = max(1, max_iter // 2) if starts.warm_iters in (None, 0) else int(starts.warm_iters)
+    limits = tuple(0 if (n == "cold" or same_run) else cap for n in names)
+    inits = (0,) * len(names)
+    if starts.init == "pca":
+        if not tcls.rotation_init:
+            raise ValueError(f"init: 'pca' applies to transforms with a rotation, not "
+                             f"{tcls.name!r}")
+        n_cand = 1 + 2 ** (d - 1)  # the identity, then one alignment per choice of signs
+        names = tuple(nm if j == 0 else f"{nm}+pca{j}" for j in range(n_cand) for nm in names)
+        inits = tuple(j for j in range(n_cand) for _ in limits)
+        limits = tuple(L for _ in range(n_cand) for L in limits)
+    strategy = starts.strategy
+    if strategy == "auto":
+        strategy = "map" if jax.default_backend() == "cpu" else "vmap"
+    return StartPlan(names=names, warm_limits=limits, inits=inits, strategy=strategy,
+                     select=starts.select)
+
+
+def as_starts(v) -> Starts:
+    """``register(starts=...)``: a :class:`Starts`, None, a start name or a tuple of names."""
+    return v if isinstance(v, Starts) else Starts(names=v)
+
+
+def as_downsample(v) -> Downsample | None:
+    """``register(downsample=...)``: None, a :class:`Downsample` or the number K."""
+    if v is None or isinstance(v, Downsample):
+        return v
+    return Downsample(size=v)
+
+
+def as_estep(v) -> EStep:
+    """``register(estep=...)``: an :class:`EStep` or its kind (``"auto"``, ``"dense"``,
+    ``"local"``)."""
+    return v if isinstance(v, EStep) else EStep(kind=v)

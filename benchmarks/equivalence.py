@@ -96,9 +96,36 @@ def _options():
     return cfg
 
 
+def _new_spelling():
+    """The configurations whose options have a newer spelling (option objects): name -> the
+    new keywords.  Empty on code that predates them."""
+    if not hasattr(acpd, "Starts"):
+        return {}
+    S, D, E, L = acpd.Starts, acpd.Downsample, acpd.EStep, acpd.Landmarks
+    lm = (np.array([0, 7, 19, 33]), np.array([0, 7, 19, 33]))
+    return {
+        "starts=isotropic,iso_iters=5": dict(starts=S(names="isotropic", warm_iters=5)),
+        "iso_iters=0": dict(starts=S(warm_iters=0)),
+        "select=objective": dict(starts=S(select="objective")),
+        "starts_strategy=vmap": dict(starts=S(strategy="vmap")),
+        "rigid init=pca": dict(transform="rigid", starts=S(init="pca")),
+        "rigid+nonrigid init=pca isotropic": dict(transform="rigid+nonrigid", noise="isotropic",
+                                                  starts=S(init="pca")),
+        "downsample=80": dict(downsample=D(80, seed=3)),
+        "downsample=80 refine=5": dict(downsample=D(80, refine=5)),
+        "downsample=80 landmarks": dict(downsample=D(80), landmarks=L(*lm)),
+        "landmarks rigid confidence alpha": dict(
+            transform="rigid", landmarks=L(np.array([0, 7, 19]), np.array([0, 7, 19]),
+                                           np.array([1.0, 0.5, 2.0]), alpha=1e-4)),
+        "estep=local block=32": dict(estep=E("local", block=32)),
+        "block=32": dict(estep=E(block=32)),
+    }
+
+
 def run_all(only=None):
     out = {}
     Z = np.asarray(_case().Y[:9]) + 0.01
+    new = _new_spelling()
     for name, (mk, kw) in _options().items():
         if only and only not in name:
             continue
@@ -107,6 +134,10 @@ def run_all(only=None):
             warnings.simplefilter("ignore", DeprecationWarning)
             res = acpd.register(c.X, c.Y, **kw)
         out[name] = _arrays(res, Z)
+        if name in new:  # the same configuration in the new spelling, against the same baseline
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", DeprecationWarning)
+                out[name + " [new spelling]"] = _arrays(acpd.register(c.X, c.Y, **new[name]), Z)
         print(f"ran {name}", flush=True)
     if only is None or "callback" in only:
         c = _case()
@@ -152,14 +183,17 @@ def main(argv=None):
     names = sorted({k.split("::")[0] for k in ref} | {k.split("::")[0] for k in out})
     bad = 0
     for n in names:
-        keys = [k for k in ref if k.startswith(n + "::")]
+        base = n.replace(" [new spelling]", "")
+        keys = [k for k in ref if k.startswith(base + "::")]
         if a.only and a.only not in n:
             continue
-        if not keys or any(k not in out for k in keys):
+        mine = [k.replace(base + "::", n + "::", 1) for k in keys]
+        if not keys or any(k not in out for k in mine):
             print(f"MISSING  {n}")
             bad += 1
             continue
-        diff = max(float(np.max(np.abs(out[k] - ref[k]), initial=0.0)) for k in keys)
+        diff = max(float(np.max(np.abs(out[m] - ref[k]), initial=0.0))
+                   for k, m in zip(keys, mine))
         ok = diff <= a.atol
         bad += not ok
         print(f"{'ok     ' if ok else 'DIFFERS'}  {diff:9.2e}  {n}")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import aniso_cpd_jax as acpd
-from aniso_cpd_jax import api, cli, datasets, io, result
+from aniso_cpd_jax import api, cli, datasets, result
 from aniso_cpd_jax.io import PointFileError, load_points, save_points
 
 meshio = pytest.importorskip("meshio")

@@ -78,11 +78,13 @@ def test_single_cold_start_is_the_plain_engine(small):
 
 
 def test_defaults_per_model(small):
-    from aniso_cpd_jax.api import _starts_options
+    from aniso_cpd_jax.options import _plan
+    from aniso_cpd_jax.transforms import transform_class
 
     def resolve(transform, noise, starts=None, iso_iters=None, max_iter=40):
-        names, limits, _ = _starts_options(transform, noise, starts, iso_iters, max_iter, "map")
-        return names, limits, max(limits)  # the warm-up cap is the largest start limit
+        p = _plan(acpd.Starts(names=starts, warm_iters=iso_iters), transform_class(transform),
+                  noise, max_iter, 3)
+        return p.names, p.warm_limits, p.warm_iters  # the cap: the largest start limit
 
     assert resolve("nonrigid", "anisotropic") == (("cold", "isotropic"), (0, 20), 20)
     assert resolve("nonrigid", "diagonal", iso_iters=7) == (("cold", "isotropic"), (0, 7), 7)
@@ -190,7 +192,7 @@ def test_low_rank_with_starts(trap):
 def test_starts_validation(small):
     X, Y = small.X, small.Y
     for bad, msg in [(("warm",), "unknown start"), ((), "at least one"),
-                     (("cold", "cold"), "duplicate"), (3, "tuple of start names")]:
+                     (("cold", "cold"), "duplicate"), (3, "start names from")]:
         with pytest.raises(ValueError, match=msg):
             acpd.register(X, Y, starts=bad)
     with pytest.raises(ValueError, match="iso_iters"):
