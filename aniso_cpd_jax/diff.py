@@ -24,8 +24,8 @@ how many iterations the forward run took.  Two rules, same numbers:
   ``jax.jvp``, ``jax.jacfwd``, ``jax.grad``, ``jax.vjp`` and ``jax.jacrev`` all work, under jit
   and vmap.
 * ``rule="vjp"``: a hand-written ``custom_vjp`` whose backward pass is its own loop (GMRES on
-  (I - J^T) u = v).  Reverse mode only (``jax.jvp`` raises).  Measured: this form is
-  the one that survives every sharding combination (shard_map, Explicit mesh axes); use it there.
+  (I - J^T) u = v).  Reverse mode only (``jax.jvp`` raises).  This form works under every
+  sharding combination tried (shard_map, Explicit mesh axes); use it there.
 
 ``"unrolled"`` -- :class:`Unrolled`.  The EM loop is a ``lax.scan`` over ``max_iter`` iterations
 (iterations after convergence are frozen with ``where``, so the forward values equal the default
@@ -328,8 +328,8 @@ def _fixed_point_root(prob: EMProblem, theta0, max_iter: int, mode: Implicit, pl
     The rule is a ``jax.custom_jvp`` whose tangent is the solution of (I - J) dtheta = dF/dp dp,
     solved by ``lax.custom_linear_solve`` (linear in its right-hand side and transposable: its
     transpose is the same solver on (I - J)^T, the adjoint system), so forward and reverse mode
-    both work.  Unlike ``lax.custom_root`` (used before; same formula), nothing of the derivative
-    is traced unless a derivative is taken: a plain forward ``register`` traces only the loop.
+    both work.  Unlike ``lax.custom_root`` (same formula), nothing of the derivative is traced
+    unless a derivative is taken: a plain forward ``register`` traces only the loop.
 
     Outputs theta*, the E-step at theta* (moved points, statistics, objective: the loop's own
     last E-step, so a forward program holds one E-step) and the loop information; the E-step's

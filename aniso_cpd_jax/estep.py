@@ -52,12 +52,10 @@ class EStats(NamedTuple):
 def choose_block(M: int, N: int) -> int:
     """Block size (number of X points per block) for the streamed E-step.
 
-    Measured on a 2-core Xeon (2 MiB L2 per core), float64, d = 3, M = N (median of interleaved
-    runs): the block loop's fixed cost per step is ~10-20 us, and
-    the M x B tiles are streamed through ~4 passes (GEMM, column max, exp + column sum, GEMM), so
-    the best block keeps the tile M * B near 2^18-2^19 entries (2-4 MiB, L2 to L3 resident) and
-    at least 32 columns.  One dense block is used while M * N <= 2^18 (the scan would only add
-    overhead).
+    Each M x B tile is streamed through ~4 passes (GEMM, column max, exp + column sum, GEMM), so
+    the block keeps the tile near 2^18-2^19 entries (cache resident) and at least 32 columns,
+    which amortises the block loop's fixed cost per step; one dense block while M * N <= 2^18
+    (the scan would only add overhead).  Timings: the documentation's architecture page.
     """
     if M * N <= (1 << 18):
         return N
@@ -107,8 +105,7 @@ def poly_exp(x):
     r is exact to a few ulp), a polynomial for exp(r) on |r| <= ln2/2 (``_EXP_COEF``), and 2^k
     built from its bit pattern: the integer k + bias sits in the low mantissa bits of the float
     k + (1.5 * 2^m + bias) and is shifted into the exponent field.  Within 2 ulp of the exact
-    exp in float64 and float32 (tests/test_estep.py; measured: 1.0 and 1.07 ulp at most, jnp.exp
-    2.0 and 1.0).
+    exp in float64 and float32 (tests/test_estep.py checks it).
 
     Domain: meant for x <= 0 (the E-step's arguments).  Below -708.3964 in float64 / -87.3365 in
     float32 (just above the log of the smallest normal number) the result is exactly 0: subnormal
@@ -116,12 +113,10 @@ def poly_exp(x):
     points) give 0 with no garbage from the bit pattern; NaN stays NaN; above 709 / 88 the
     result is inf.  Differentiable through its custom JVP (d exp = exp * t).
 
-    Used for the float64 tile of the dense E-step (``_block_stats``), where XLA's CPU exp is a
-    rational approximation with a vector division: ``benchmarks/estep_floor.py`` (M = N = 5000,
-    d = 3, 2-core AMD EPYC with AVX2, jax 0.10.2; paired medians on a shared machine) measured the
-    E-step 1.26x faster with it (1.2x at M = N = 2000), P1/PX/Pt1 within 2.2e-16 of the jnp.exp
-    version.  In float32 it gained nothing (0.98x: XLA's float32 exp is already a polynomial), so
-    float32 keeps ``jnp.exp``; an Estrin evaluation and a degree-10 polynomial were no faster.
+    Used for the float64 tile of the dense E-step on CPU (``_block_stats``), where XLA's exp is a
+    rational approximation with a vector division and this polynomial is faster; float32 keeps
+    ``jnp.exp``, which is already a polynomial there (figures: ``benchmarks/estep_floor.py`` and
+    the architecture page).
     """
     dt = jnp.result_type(x)
     hi, lo, x_min, x_max, m, bias, itype = _EXP_CONST[jnp.dtype(dt).name]
@@ -180,15 +175,13 @@ def _block_stats(A, logc, Xb, Xwb, xb_w, exp=None):
     ``exp`` (None: ``poly_exp`` in float64 on CPU, ``jnp.exp`` otherwise; see ``poly_exp`` for
     the measurement).
 
-    The shift is the exact column max (stable for far outliers too).  A cheaper bound shift
-    (|x~_n|^2/2, no max pass) with a ``lax.cond`` fallback for far columns was tried: on a quiet
-    machine it saved nothing measurable (M = N = 2000: 14.6 vs 15.3 ms; 5000: 90 vs 87 ms) and
-    the cond, batched into a select under ``vmap``, broke reverse-mode differentiation of a
-    vmapped ``register`` ("transpose rule for stop_gradient"), so the exact max is kept.
+    The shift is the exact column max (stable for far outliers too).  A cheaper bound shift with
+    a ``lax.cond`` fallback saved no time and its cond, batched into a select under ``vmap``,
+    broke reverse mode through a vmapped ``register`` (architecture page).
     """
     B, d = Xwb.shape
     if exp is None:
-        # measured only on CPU (where XLA's float64 exp divides); other backends keep jnp.exp
+        # on CPU XLA's float64 exp divides; other backends keep jnp.exp
         cpu = jax.default_backend() == "cpu"
         exp = poly_exp if (Xwb.dtype == jnp.float64 and cpu) else jnp.exp
     half_x2 = 0.5 * jnp.sum(Xwb * Xwb, axis=1)

@@ -69,9 +69,8 @@ __all__ = ["LocalInfo", "estep_local", "local_levels", "resolve_estep", "ESTEPS"
 #: the E-step choices of ``register(estep=...)``
 ESTEPS = ("dense", "local", "auto")
 #: ``"auto"`` uses the local E-step when both sets have at least this many points and d <= 3:
-#: there the iterations it saves (~55 of 100 at 20 000 points, each ~14x cheaper) outweigh its
-#: extra compilation (+6 s measured at 20 000 points; at 5000 a first call was 3 s slower, a
-#: repeated one 30 % faster), see benchmarks/results/estep_local.md
+#: there the iterations it makes cheaper outweigh its extra compilation (the crossover:
+#: benchmarks/estep_local.py, results in benchmarks/results/estep_local.md)
 AUTO_MIN_POINTS = 8000
 
 #: truncation radius in whitened units: an omitted pair's kernel is <= exp(-RADIUS^2 / 2)
@@ -173,7 +172,7 @@ def _ranges(coord, valid, sorted_ids, strides, n_cells, table_cap):
     The start of cell id c is the number of ids < c.  While the grid has at most ``table_cap``
     cells (static) that is read from a table of every cell's start (a histogram and its prefix
     sum: O(n + cells), then two gathers per column); otherwise two binary searches per column
-    (measured at M = N = 20 000: the table is ~5x faster)."""
+    (the table is faster where it fits; architecture page)."""
     q = _range_ids(coord, strides)  # (2, K, R)
 
     def table():
@@ -227,8 +226,8 @@ def _slots(start, cnt, K, c0):
 
 def _gather(cols, idx):
     """cols[f, idx] for each feature row f of the (F, n + pad) structure of arrays: one 1-D
-    gather per feature (measured 3x faster than gathering (d,)-rows and reducing over a
-    trailing axis of size d)."""
+    gather per feature (faster than gathering (d,)-rows and reducing over a trailing axis of
+    size d)."""
     return [jnp.take(col, idx, mode="clip") for col in cols]
 
 
@@ -281,8 +280,7 @@ def _pass_rows(Tws, startT, cntT, Xcols, Wrows, K, c0):
     """P1_m and sum_n p_mn x~_n for the (sorted) model points.  Xcols: the observed points'
     whitened coordinates as feature rows (d, n + pad); Wrows: rows [c_n, c_n x~_n]
     (n + pad, d + 1).  The distances use the column gathers; the sums are one contraction
-    with the gathered rows (measured: 1.3x faster than d + 1 separate reductions, which XLA
-    does not fuse)."""
+    with the gathered rows (XLA does not fuse d + 1 separate reductions)."""
 
     def body(tw, st, ct):
         idx, ok = _slots(st, ct, K, c0)
@@ -314,8 +312,8 @@ def resolve_estep(mode: str, M: int, N: int, d: int) -> str:
 def local_levels(M: int, N: int, d: int, levels=None):
     """Static capacity levels: chunks (of CHUNK slots) per point, ascending.  Default: the
     largest gives every point CHUNK * K = 1/5 of the smaller set's size in candidate slots
-    (at about 1/4 the local E-step is as fast as the dense one: measured at M = N = 5000 and
-    20 000), then halving, at most 6 levels (each is compiled) and down to 8 chunks (below
+    (near 1/4 the local E-step is no faster than the dense one), then halving, at most 6
+    levels (each is compiled) and down to 8 chunks (below
     that the index and sort work, not the slots, dominate)."""
     if levels is not None:
         return tuple(sorted({int(c) for c in levels}))

@@ -8,9 +8,8 @@ Three ways to get a factor of the M x M kernel G (G_ij = exp(-|y_i - y_j|^2 / (2
   G ~= F F^T, computed column by column from the points -- it never forms G (O(M r) kernel
   evaluations and O(M r^2) flops for rank r).  It stops when the largest diagonal entry of the
   PSD residual G - F F^T falls below ``tol``; since ||G - F F^T||_2 <= trace(G - F F^T) <= M * tol
-  that is an exact, checkable error bound.  The Gaussian kernel's spectrum decays very fast
-  (measured at M = 2000, beta = 2 on a unit-scale 3-D shape: 129 eigenvalues above 1e-15 lambda_max),
-  so a small r resolves G to rounding level;
+  that is an exact, checkable error bound.  The Gaussian kernel's spectrum decays very fast, so
+  a small r resolves G to rounding level;
 * ``factor_eig(F, K)``: top-K eigenpairs of F F^T from a thin QR of F (O(M r^2)); with a pivoted
   Cholesky factor of rank r > K this is the matrix-free low-rank eigen-solver (a Nystrom
   approximation on greedily chosen landmarks, refined to the exact eigenpairs of F F^T).
@@ -40,9 +39,8 @@ def limit_lapack_threads(n: int = 1) -> bool:
     """Run the LAPACK that jaxlib's CPU linear algebra calls (SciPy's bundled OpenBLAS) on n threads.
 
     jaxlib's CPU ``cholesky`` / ``eigh`` / triangular solves call SciPy's OpenBLAS, whose own
-    thread pool competes with XLA's for the same cores.  Measured on the 2-core benchmark machine
-    under load: one non-rigid M-step at M = 2000 took 730 ms with OpenBLAS's default threading and
-    29 ms with one thread (a 512 x 512 Cholesky: 49 ms vs < 1 ms).  Called once (at trace time) by
+    thread pool competes with XLA's for the same cores and, under load, makes the small
+    factorisations of the M-step many times slower (architecture page).  Called once (at trace time) by
     the non-rigid transform; only SciPy's OpenBLAS is touched (NumPy's own BLAS is a separate
     library and is left alone).  Set ``ACPD_LAPACK_THREADS=0`` to leave it alone too.  Returns
     whether a limit was applied.
@@ -117,11 +115,10 @@ def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float
     In float64 each tile's exponent is one GEMM, as in the E-step: with both sets centred on B's mean,
     -|a - b|^2 / (2 beta^2) = [a, 1] . [b, -|b|^2 / 2] / beta^2 - |a|^2 / (2 beta^2), clamped
     at 0 (its exact maximum; rounding can push it above).  The error in the exponent is about
-    eps |a|^2 / beta^2, relative error ~1e-15 of the product in float64 (measured).  Measured
-    at |A| = 100 000, |B| = 5000, d = 3, float64 on 2 cores: 5-8x faster than the explicit
-    differences of :func:`sqdist` it replaced (a (block, block_b, d) tensor per tile); the tile
-    size (512 x 1024, about 4 MiB) was the fastest of 256 x 2048, 128 x 5000, 512 x 1024 and
-    1024 x 512.  float32 keeps the explicit differences (see ``gemm_form`` below).
+    eps |a|^2 / beta^2, relative error ~1e-15 of the product in float64; it is several times faster
+    than explicit differences (a (block, block_b, d) tensor per tile), and 512 x 1024 tiles (about
+    4 MiB) were the fastest shape tried (architecture page).  float32 keeps the explicit
+    differences (see ``gemm_form`` below).
     """
     K, d = A.shape
     L, p = V.shape
@@ -192,9 +189,8 @@ def pivoted_cholesky(Y: Float[Array, "M d"], beta, rank: int, tol, valid=None,
     updates d_i -= F_ip^2, so both carry an absolute error of ~eps (|F_i| <= 1).  Once d_p nears
     eps the column is rounding noise: F F^T then gains an indefinite error (the PSD bound above
     stops holding) and the updates drive d to the clamp at 0, so the factor looked exact.
-    Measured in float32 (M = 2000-5000, beta = 2, unit-scale shape): it ran to rank 55, reported
-    err = 0, and max |G - F F^T| was 1e-5-7.5e-5; the exact solve then trusted that factor
-    (float32 RMSE 18x float64's at M = N = 2000).  So the loop stops once max d falls to
+    In float32 that happened well above the true error (the exact solve then trusted a factor
+    that was not exact, and the result lost accuracy).  So the loop stops once max d falls to
     ``rounding_floor`` (16 eps: 1.9e-6 in float32, 3.6e-15 in float64, below the 1e-14 the exact
     solve asks for, so float64 is unchanged) and err is never reported below it.
     """

@@ -96,7 +96,7 @@ def knn(P, k: int, block: int | None = None):
     excluded), ascending by distance.  Brute force: rows of P in blocks of ``block`` (None: about
     2^20 distance entries per block), squared distances by one GEMM per block, an exact
     two-stage top-k (over the minima of 64-column chunks, then over the k best chunks' entries:
-    about 12x faster than one ``lax.top_k`` across all n columns on CPU at n = 10000), then the
+    much faster than one ``lax.top_k`` across all n columns on CPU), then the
     k chosen distances recomputed from the coordinates (no cancellation error)."""
     P = _check_points("P", P)
     n, d = P.shape

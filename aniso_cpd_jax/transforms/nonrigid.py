@@ -11,29 +11,21 @@ Low rank (``low_rank=K``): G ~ Q_K Lam_K Q_K^T, used consistently in T, in the p
 solve, which is then the Woodbury identity in a symmetric, well-conditioned form
 w_j = (1/s_j) [b_j - D Q L^1/2 (s_j I + L^1/2 Q^T D Q L^1/2)^-1 L^1/2 Q^T b_j]  (O(M K^2 + d K^3)).
 
-Exact M-W solve: which method (measured, M = N = 2000, 3-D, float64, 2-core Xeon; see
-the documentation's benchmarks page, "Speed and scale").  The d shifted systems cost, per EM
-iteration:
+Exact M-W solve: a factor of the *fixed* kernel, G = F F^T + R, computed once per registration
+by a matrix-free pivoted Cholesky and resolved to rounding level (max diag R <= 1e-14, so
+||R||_2 <= 1e-14 M), then the Woodbury
+identity per iteration: (D G + s I)^-1 b = (1/s) [b - D F (s I + F^T D F)^-1 F^T b].  F^T D F
+(O(M r^2)) is shared by all d shifts and the d r x r factorisations are negligible, so the
+anisotropic M-step costs what the isotropic one does, and both are O(M r^2) instead of O(M^3).
+Exactness: perturbing G by R moves W by ~ kappa ||R|| / ||G||, the same order as the rounding
+error of the dense factorisation itself; isotropic results still equal pycpd to < 1e-8.  When
+the kernel's spectrum does not decay within the rank cap (small beta relative to the shape) the
+residual check fails and the solve falls back, inside jit (``lax.cond``), to the d Cholesky
+factorisations.  Derivatives: a ``custom_jvp`` differentiates the exact linear system
+(dW = A^-1 (dB - dA W)), so gradients do not see the truncation or the pivoting loop.
 
-* d dense Cholesky factorisations (the textbook method): 3 x one factorisation -- the anisotropic
-  iteration was ~3x the isotropic one;
-* one ``eigh`` of D^1/2 G D^1/2 reused for all shifts: ~10 factorisations (D changes every
-  iteration, so it cannot be amortised) -- slower;
-* one Cholesky at the smallest shift as preconditioner + CG for the others: 26-46 CG iterations
-  (shift ratio 4-25) of 2 triangular solves + 1 matvec each -- no faster than the Cholesky it
-  replaces;
-* **chosen**: a factor of the *fixed* kernel, G = F F^T + R, computed once per registration by a
-  matrix-free pivoted Cholesky and resolved to rounding level (max diag R <= 1e-14, so
-  ||R||_2 <= 1e-14 M, measured ||R||_2 / ||G||_2 ~ 3e-16 at rank ~150 of 2000), then the Woodbury
-  identity per iteration: (D G + s I)^-1 b = (1/s) [b - D F (s I + F^T D F)^-1 F^T b].  F^T D F
-  (O(M r^2)) is shared by all d shifts and the d r x r factorisations are negligible, so the
-  anisotropic M-step costs what the isotropic one does, and both are O(M r^2) instead of O(M^3).
-  Exactness: perturbing G by R moves W by ~ kappa ||R|| / ||G||, the same order as the rounding
-  error of the dense factorisation itself; isotropic results still equal pycpd to < 1e-8.  When
-  the kernel's spectrum does not decay within the rank cap (small beta relative to the shape) the
-  residual check fails and the solve falls back, inside jit (``lax.cond``), to the d Cholesky
-  factorisations.  Derivatives: a ``custom_jvp`` differentiates the exact linear system
-  (dW = A^-1 (dB - dA W)), so gradients do not see the truncation or the pivoting loop.
+The alternatives (d Cholesky factorisations, one eigendecomposition per iteration, CG
+preconditioned at the smallest shift) were slower; the comparison is on the architecture page.
 """
 
 from __future__ import annotations
@@ -205,8 +197,8 @@ class Nonrigid(TransformModel):
 
         # W is returned in the z-form W = Q L^-1/2 z (so G W = Q L^1/2 z): the Woodbury form
         # (b - D Q L^1/2 z) / s gives the same G W and penalty (Q L^1/2)^T W = z either way,
-        # but cancels to relative error ~ eps |C| / s, of order 1 in float32 (measured: float32
-        # RMSE 4.3x float64's at M = N = 2000, rank 100; 1.01x in the z-form).  W then has no
+        # but cancels to relative error ~ eps |C| / s, of order 1 in float32 (it cost float32 most
+        # of its accuracy; figures on the architecture page).  W then has no
         # component outside span(Q), which neither T, the penalty nor V = Q Q^T W sees.
         inv_rl = jnp.where(rl > 0, 1.0 / jnp.where(rl > 0, rl, 1.0), 0.0)
         cols = []
