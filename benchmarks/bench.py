@@ -42,6 +42,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 SHARED = HERE.parent.parent / "shared" / "data"
 BETA, LAM = 2.0, 2.0
 
@@ -346,11 +347,11 @@ def table(results, floors):
 
 
 def machine():
-    try:
-        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if "model name" in ln)
-    except Exception:  # noqa: BLE001
-        cpu = platform.processor()
     import importlib.metadata as md
+
+    from _common import cpu_name, mem_gib
+
+    cpu = cpu_name()
 
     vers = []
     for p in ("jax", "pycpd", "cycpd", "rustcpd", "probreg", "numpy"):
@@ -358,9 +359,8 @@ def machine():
             vers.append(f"{p} {md.version(p)}")
         except md.PackageNotFoundError:
             pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     return (f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC; {cpu}, {os.cpu_count()} cores, "
-            f"{mem:.0f} GiB; load avg {os.getloadavg()[0]:.1f}; {platform.python_version()}; "
+            f"{mem_gib():.0f} GiB; load avg {os.getloadavg()[0]:.1f}; {platform.python_version()}; "
             + ", ".join(vers))
 
 

@@ -13,7 +13,7 @@ objective-based stopping rule of the engine is not available to them).
 
 from __future__ import annotations
 
-import sys
+import argparse
 import time
 
 import jax
@@ -133,4 +133,6 @@ def main(M=100):
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 100)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("M", type=int, nargs="?", default=100, help="M = N points (default 100)")
+    main(ap.parse_args().M)

@@ -42,14 +42,15 @@ def main():
     case = datasets.synthetic_case(a.n, stds=(0.01, 0.01, 0.05), seed=0)
     X, Y = case.X, case.Y
     common = dict(max_iter=a.iters, tol=0.0, low_rank=a.low_rank)
+    warm = a.iters // 2
     configs = {
         "isotropic": dict(noise="isotropic"),
         "cold": dict(starts=("cold",)),
-        "isotropic start": dict(starts=("isotropic",), iso_iters=a.iters // 2),
-        "default (map)": dict(starts=("cold", "isotropic"), iso_iters=a.iters // 2,
-                              starts_strategy="map"),
-        "default (vmap)": dict(starts=("cold", "isotropic"), iso_iters=a.iters // 2,
-                               starts_strategy="vmap"),
+        "isotropic start": dict(starts=acpd.Starts(("isotropic",), warm_iters=warm)),
+        "default (map)": dict(starts=acpd.Starts(("cold", "isotropic"), warm_iters=warm,
+                                                 strategy="map")),
+        "default (vmap)": dict(starts=acpd.Starts(("cold", "isotropic"), warm_iters=warm,
+                                                  strategy="vmap")),
     }
     first, times, moved = {}, {k: [] for k in configs}, {}
     for k, c in configs.items():

@@ -28,6 +28,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 # name: (points, register keyword arguments, mode); modes: "forward" (register), "callback"
 # (register with a progress callback: the chunked programs), "grad" (jit(value_and_grad) of a
@@ -59,14 +62,9 @@ QUICK = ("defaults", "cold", "isotropic", "rigid", "affine", "rigid+nonrigid", "
 
 def machine() -> str:
     import jax
+    from _common import cpu_name
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return (f"{cpu}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
+    return (f"{cpu_name()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
             f"python {platform.python_version()}, jax {jax.__version__}, "
             f"{jax.devices()[0].platform}")
 
@@ -111,8 +109,10 @@ def child(name: str, float32: bool, cache: str | None) -> dict:
         kw["x_cov"] = np.full(n, 1e-4)
     if kw.get("landmarks") == "some":
         idx = np.arange(0, n, max(1, n // 10))
-        kw["landmarks"] = (idx, idx)
-        kw["landmark_alpha"] = 1e-4
+        if hasattr(acpd, "Landmarks"):
+            kw["landmarks"] = acpd.Landmarks(idx, idx, alpha=1e-4)
+        else:  # --compare with a version from before the option objects
+            kw["landmarks"], kw["landmark_alpha"] = (idx, idx), 1e-4
 
     if mode in ("forward", "callback"):
         cb = (lambda *a: None) if mode == "callback" else None

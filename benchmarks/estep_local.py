@@ -144,7 +144,9 @@ def coarse_to_fine(X, Y, key, k: int, it_c: int, it_f: int, callback=None):
     prob_c = em.make_problem(Xn[sub], Yn, jnp.full((N // k,), float(k), dt),
                              jnp.ones(Y.shape[0], dt), tm, nm, hyper, callback=callback,
                              warm_iters=lim)
-    out_c, info = solve_problem(prob_c, max_iter=it_c, limits=(0, lim))
+    plan = em.StartPlan(names=("cold", "isotropic"), warm_limits=(0, lim), inits=(0, 0),
+                        strategy="map", select="bic")
+    out_c, info = solve_problem(prob_c, max_iter=it_c, plan=plan)
     prob_f = prob_c._replace(X=Xn, x_weights=jnp.ones(N, dt), warm_iters=0,
                              warm_noise=None, estep_mode="local")
     out_f = em.run_problem(prob_f, max_iter=it_f, theta0=(out_c.params, out_c.Sigma))

@@ -18,8 +18,9 @@ Methods (each in its own subprocess, so the peak RSS is the method's own: the ch
   points, 20 000 by default: beyond that it is E-step bound and takes many minutes);
 * ours, anisotropic / isotropic, ``register(X, Y, downsample=5000, low_rank=100)``: a fit on
   5000 random points of each set, then ``moved`` for every model point through the fitted field;
-* ours, anisotropic / isotropic, ``register(X, Y, downsample=5000, refine=R, low_rank=100)``
-  (R = ``--refine``, 20 by default; up to ``--refine-max`` points): the same fit on 5000 points,
+* ours, anisotropic / isotropic, ``register(X, Y, downsample=Downsample(5000, refine=R),
+  low_rank=100)`` (R = ``--refine``, 20 by default; up to ``--refine-max`` points; the rows are
+  labelled ``downsample=5000, refine=R``): the same fit on 5000 points,
   then at most R EM iterations on all points from it (the local E-step, ``estep="auto"``);
   compared with BCPD ``-A``, the other full-resolution answer;
 * BCPD ``-A`` (Nystrom + KD-tree; up to ``--bcpd-full-max`` points) and BCPD++
@@ -61,6 +62,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 BETA, LAM, MAX_ITER, TOL = 2.0, 2.0, 50, 1e-5
 STDS = (0.005, 0.005, 0.03)
 DS = 5000  # points kept by the downsampled modes (ours and BCPD++)
@@ -126,9 +128,9 @@ def worker_ours(a):
     X, Y = d["X"], d["Y"]
     kw = dict(noise=a.noise, beta=BETA, lam=LAM, max_iter=MAX_ITER, tol=TOL, low_rank=100)
     if a.downsample:
-        kw["downsample"] = a.downsample
-    if a.refine:
-        kw["refine"] = a.refine
+        kw["downsample"] = acpd.Downsample(a.downsample, refine=a.refine)
+    elif a.refine:
+        raise SystemExit("--refine: only applies with --downsample")
 
     def call():
         r = acpd.register(X, Y, **kw)
@@ -433,20 +435,10 @@ def render(rows, notes, sizes):
 
 
 def header(cmdline):
-    try:
-        mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    except (ValueError, OSError):
-        mem = float("nan")
     import jax
+    from _common import cpu_name, mem_gib
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for ln in open("/proc/cpuinfo"):
-            if ln.startswith("model name"):
-                cpu = ln.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu, mem = cpu_name(), mem_gib()
     return (f"# Large clouds: aniso_cpd_jax vs BCPD\n\n"
             f"Written by `benchmarks/large.py` (see its docstring for the setup and columns).\n\n"
             f"```\n{cmdline}\n```\n\n"

@@ -1,6 +1,6 @@
 """Success rate against the rotation angle: plain non-rigid, rigid then non-rigid (chained), the
 joint ``transform="rigid+nonrigid"`` model (also started from the principal-axes alignments,
-``init="pca"``), and landmarks as a rescue.
+``starts=Starts(init="pca")``), and landmarks as a rescue.
 
     python benchmarks/large_rotations.py              # 7 angles x 12 seeds (about 20 minutes)
     python benchmarks/large_rotations.py --quick      # 4 angles x 3 seeds
@@ -11,8 +11,8 @@ no rotation maps it onto itself), M = N = 300, deformed by a smooth random field
 (standard deviations 0.01, 0.01, 0.03).  A registration succeeds when the RMSE of the moved
 model to the noise-free truth is below 0.05 (the deformation alone is 0.15; a converged success
 sits at the noise level, about 0.01).  Landmarks: 4 model points chosen at random with their
-true partners, landmark_alpha = 1e-4 (X's units^2).  Default options otherwise (anisotropic
-noise, beta = lam = 2).  Writes benchmarks/results/large_rotations.md.
+true partners, ``Landmarks(..., alpha=1e-4)`` (X's units^2).  Default options otherwise
+(anisotropic noise, beta = lam = 2).  Writes benchmarks/results/large_rotations.md.
 """
 
 from __future__ import annotations
@@ -26,6 +26,9 @@ import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import rmse  # noqa: E402
 
 import aniso_cpd_jax as acpd  # noqa: E402
 from aniso_cpd_jax import datasets  # noqa: E402
@@ -41,16 +44,12 @@ def case(seed: int, angle: float, n: int = 300):
     return c.X, c.Y, c.truth, lm
 
 
-def rmse(a, b):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(a) - b) ** 2, 1))))
-
-
 METHODS = ("nonrigid", "rigid, then nonrigid", "rigid+nonrigid", "rigid+nonrigid, init='pca'",
            "nonrigid + 4 landmarks", "rigid+nonrigid + 4 landmarks")
 
 
 def run(method, X, Y, lm):
-    lmk = dict(landmarks=(lm, lm), landmark_alpha=1e-4)
+    lmk = dict(landmarks=acpd.Landmarks(lm, lm, alpha=1e-4))
     if method == "nonrigid":
         return acpd.register(X, Y).moved
     if method == "rigid, then nonrigid":
@@ -59,7 +58,8 @@ def run(method, X, Y, lm):
     if method == "rigid+nonrigid":
         return acpd.register(X, Y, transform="rigid+nonrigid").moved
     if method == "rigid+nonrigid, init='pca'":
-        return acpd.register(X, Y, transform="rigid+nonrigid", init="pca").moved
+        return acpd.register(X, Y, transform="rigid+nonrigid",
+                             starts=acpd.Starts(init="pca")).moved
     if method == "nonrigid + 4 landmarks":
         return acpd.register(X, Y, **lmk).moved
     return acpd.register(X, Y, transform="rigid+nonrigid", **lmk).moved

@@ -29,15 +29,18 @@ also wall / n_iter of the longer run.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import axis_rotation, rmse, rotation_angle_deg, sign_test, wilcoxon  # noqa: E402
 
 import aniso_cpd_jax as acpd  # noqa: E402
 import aniso_cpd_jax.estep  # noqa: E402
@@ -46,19 +49,6 @@ from aniso_cpd_jax import datasets, percov  # noqa: E402
 estep_mod = sys.modules["aniso_cpd_jax.estep"]  # the module (the package's `estep` is the function)
 
 METHODS = ("CPD (isotropic)", "global anisotropic Sigma", "x_cov + isotropic", "x_cov + anisotropic")
-
-
-def rmse(a, b):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(a) - np.asarray(b)) ** 2, 1))))
-
-
-def rotation_angle_deg(R_est, R_true):
-    c = (np.trace(np.asarray(R_est) @ np.asarray(R_true).T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
-def axis_rotation(rng, deg):
-    return datasets.rotation_about_axis(rng.standard_normal(3), deg)
 
 
 def rigid_case(n, seed):
@@ -82,26 +72,6 @@ def run(method, X, Y, C, transform):
     if method == "x_cov + isotropic":
         return acpd.register(X, Y, noise="isotropic", x_cov=C, **kw)
     return acpd.register(X, Y, noise="anisotropic", x_cov=C, **kw)
-
-
-def sign_test(a, b):
-    """Exact two-sided sign test of paired samples (ties dropped)."""
-    d = np.asarray(a) - np.asarray(b)
-    d = d[d != 0]
-    n = len(d)
-    if n == 0:
-        return 1.0
-    k = int(min(np.sum(d > 0), np.sum(d < 0)))
-    p = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
-    return float(min(1.0, 2.0 * p))
-
-
-def wilcoxon(a, b):
-    try:
-        from scipy.stats import wilcoxon as wx
-    except ImportError:  # the benchmark's only optional dependency
-        return float("nan")
-    return float(wx(a, b).pvalue)
 
 
 def table(errs, unit, ref_names):

@@ -69,7 +69,7 @@ def configurations(quick: bool):
              ("grad", 100, {"grad_mode": "unrolled", "max_iter": 30})]
     vmaps = [("vmap", 100, {"max_iter": 40}), ("vmap", 100, {"transform": "rigid", "max_iter": 40})]
     extras = [("register", 150, {"low_rank": 30}), ("register", 150, {"x_cov": True}),
-              ("register", 150, {"downsample": 100, "refine": 5}),
+              ("register", 150, {"downsample": acpd.Downsample(100, refine=5)}),
               ("register", 150, {"estep": "local"}), ("register", 150, {"pad_to": "bucket"}),
               ("callback", 150, {})]
     yield from grads[: 2 if quick else None]

@@ -13,10 +13,16 @@ and with both (the lower final objective wins).  Default tol and max_iter, float
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import rmse, rotation_angle_deg  # noqa: E402
 
 import aniso_cpd_jax as acpd  # noqa: E402
 from aniso_cpd_jax import datasets  # noqa: E402
@@ -32,11 +38,6 @@ def axis_rotation(axis, angle):
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
-def rot_deg(Ra, Rb):
-    c = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
-
-
 def rigid():
     ok = {k: 0 for k in CONFIGS}
     err = {k: [] for k in CONFIGS}
@@ -49,7 +50,9 @@ def rigid():
             X = Y @ R.T + datasets.anisotropic_noise(150, (0.01, 0.01, 0.15),
                                                      datasets.random_rotation(3, rng), seed=seed)
             for k, c in CONFIGS.items():
-                e = rot_deg(acpd.register(X, Y, transform="rigid", **c).R, R)
+                R_est = np.asarray(acpd.register(X, Y, transform="rigid", **c).R)
+                # the angle of R_est^T R, with the products summed as the recorded figures were
+                e = rotation_angle_deg(R_est.T, R.T)
                 ok[k] += e < 1.0
                 err[k].append(e)
     print("rigid, 24 registrations: found (< 1 deg) / median rotation error")
@@ -68,7 +71,7 @@ def affine():
             X, truth = case.X @ B.T, case.X_clean @ B.T
             for k, c in CONFIGS.items():
                 moved = np.asarray(acpd.register(X, case.Y, transform="affine", **c).moved)
-                res[k].append(float(np.sqrt(np.mean(np.sum((moved - truth) ** 2, 1)))))
+                res[k].append(rmse(moved, truth))
         a = {k: np.array(v) for k, v in res.items()}
         for k in CONFIGS:
             print(f"  s = {s:4.2f} {k:16s} {a[k].mean():.4f}  {np.max(a[k] / a['CPD']):7.2f}")

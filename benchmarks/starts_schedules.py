@@ -4,8 +4,9 @@
 
 Each schedule is a tuple of warm-up limits, one per start (0 = cold start, k = isotropic
 warm-up of at most k iterations, then the anisotropic model); the start with the lowest final
-objective wins (``aniso_cpd_jax.em.run_starts``; the public ``register(starts=...)`` names
-limits 0 and ``iso_iters``).  Data: CPD's face50 -- the face X.txt registered onto each of the
+objective wins (``select="objective"`` in the ``aniso_cpd_jax.em.StartPlan`` given to the
+compiled program; the public ``register(starts=...)`` names limits 0 and
+``Starts(warm_iters=...)``).  Data: CPD's face50 -- the face X.txt registered onto each of the
 50 real deformations Y_k observed under rotated anisotropic noise (std 0.005, 0.005, 0.05 of
 the RMS radius along random axes), the points shuffled.  Faces 1-25 choose, 26-50 are held out.
 Reports the mean RMSE to the noise-free face, the worst per-face ratio to CPD and the mean total
@@ -14,6 +15,7 @@ number of EM iterations (all starts), per half.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import jax
@@ -21,22 +23,30 @@ import jax.numpy as jnp
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from aniso_cpd_jax import datasets  # noqa: E402
-from aniso_cpd_jax.api import _register_impl  # noqa: E402
+from _common import rmse  # noqa: E402
+
+import aniso_cpd_jax as acpd  # noqa: E402
+from aniso_cpd_jax import datasets, diff, em  # noqa: E402
+from aniso_cpd_jax.api import Config, _register_impl  # noqa: E402
 
 FACE50 = Path(__file__).resolve().parents[2] / "shared" / "data" / "cpd" / "face50"
 CAP = 75  # max_iter // 2 for the default max_iter = 150
 
 
 def run(X, Y, noise, limits):
+    """register(X, Y, noise=noise) with one start per warm-up limit (the compiled program, called
+    with a start plan that ``register(starts=...)`` cannot spell: several warm-up limits)."""
     one_x, one_y = jnp.ones(X.shape[0]), jnp.ones(Y.shape[0])
     f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
+    plan = em.StartPlan(names=tuple(f"start{i}" for i in range(len(limits))), warm_limits=limits,
+                        inits=(0,) * len(limits), strategy="map", select="objective")
+    config = Config(transform="nonrigid", noise=noise, max_iter=150, normalize=True, low_rank=None,
+                    order="cpd", grad_mode=diff.as_grad_mode("implicit"), scale=True, plan=plan,
+                    downsample=None, estep=acpd.EStep())
     r = _register_impl(jnp.asarray(X), jnp.asarray(Y), one_x, one_y, f(2.0), f(2.0), f(0.0), f(1e-5),
-                       transform="nonrigid", noise=noise, max_iter=150, normalize=True,
-                       low_rank=None, order="cpd", block=None,
-                       starts=tuple(f"start{i}" for i in range(len(limits))), limits=limits,
-                       starts_strategy="map")
+                       config=config)
     return np.asarray(r.moved), int(np.sum(np.asarray(r.start_iters)))
 
 
@@ -57,7 +67,7 @@ def main():
         R = datasets.random_rotation(3, rng)
         X = T + datasets.anisotropic_noise(len(T), (0.005, 0.005, 0.05), R, seed=1000 + k)
         X = X[rng.permutation(len(X))]
-        err = lambda m: float(np.sqrt(np.mean(np.sum((m - T) ** 2, 1))))  # noqa: E731
+        err = lambda m: rmse(m, T)  # noqa: E731
         cpd.append(err(run(X, Y, "isotropic", (0,))[0]))
         for name, lim in schedules.items():
             m, n = run(X, Y, "anisotropic", lim)

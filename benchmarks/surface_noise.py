@@ -45,7 +45,6 @@ exact two-sided sign test.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -54,6 +53,9 @@ import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import axis_rotation, rmse, rotation_angle_deg, sign_test, wilcoxon  # noqa: E402
 
 import aniso_cpd_jax as acpd  # noqa: E402
 from aniso_cpd_jax import datasets, surface  # noqa: E402
@@ -99,10 +101,6 @@ def _cached(path):
     if path not in _CACHE:
         _CACHE[path] = np.loadtxt(path)
     return _CACHE[path]
-
-
-def axis_rotation(rng, deg):
-    return datasets.rotation_about_axis(rng.standard_normal(3), deg)
 
 
 class Field:
@@ -152,15 +150,6 @@ def make_problem(source, transform, n, seed, data_dir, noise, pairing="independe
         out.update(X=f(Xs), truth=f(Ys), ref=f(ref), ref_normals=nd)
     out["X"] = out["X"] + noise * rng.standard_normal(out["X"].shape)
     return out
-
-
-def rmse(a, b):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(a) - np.asarray(b)) ** 2, 1))))
-
-
-def rotation_angle_deg(R_est, R_true):
-    c = (np.trace(np.asarray(R_est) @ np.asarray(R_true).T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def surface_distance(Z, ref, normals):
@@ -216,23 +205,6 @@ def collect(sources, transform, n, seeds, ms, data_dir, noise, label, pairing="i
                 secs[m] += time.perf_counter() - t
         print(f"{label} {transform} {src}: done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     return rows, secs
-
-
-def sign_test(a, b):
-    d = np.asarray(a) - np.asarray(b)
-    d = d[d != 0]
-    if len(d) == 0:
-        return 1.0
-    k = int(min(np.sum(d > 0), np.sum(d < 0)))
-    return float(min(1.0, 2.0 * sum(math.comb(len(d), i) for i in range(k + 1)) / 2.0 ** len(d)))
-
-
-def wilcoxon(a, b):
-    try:
-        from scipy.stats import wilcoxon as wx
-    except ImportError:
-        return float("nan")
-    return float(wx(a, b).pvalue)
 
 
 def choose_ts(rows, transform, ts_list):

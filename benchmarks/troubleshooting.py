@@ -8,7 +8,7 @@ Each section registers generated data (the package's own shapes) and prints RMSE
 1. beta and lam on a 2-D fish with a large smooth deformation (and a figure at three betas);
 2. w against 20 % uniform outliers added to X;
 3. partial overlap: X covers 70 % or half of the shape (M != N);
-4. large rotations: nonrigid, rigid+nonrigid and rigid+nonrigid with init="pca";
+4. large rotations: nonrigid, rigid+nonrigid and rigid+nonrigid with Starts(init="pca");
 5. when the anisotropic model helps: isotropic and anisotropic noise of the same size;
 6. converged=False: max_iter reached, and what more iterations or a looser tol give.
 """
@@ -16,18 +16,19 @@ Each section registers generated data (the package's own shapes) and prints RMSE
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import rmse  # noqa: E402
+
 import aniso_cpd_jax as acpd  # noqa: E402
 from aniso_cpd_jax import datasets  # noqa: E402
-
-
-def rmse(moved, truth):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(moved) - truth) ** 2, axis=1))))
 
 
 def row(label, res, truth, extra=""):
@@ -108,7 +109,8 @@ def rotations():
         case = datasets.rotated_case(seed=1, angle=angle)
         for transform, init in (("nonrigid", "identity"), ("rigid+nonrigid", "identity"),
                                 ("rigid+nonrigid", "pca")):
-            res = acpd.register(case.X, case.Y, transform=transform, init=init)
+            res = acpd.register(case.X, case.Y, transform=transform,
+                                starts=acpd.Starts(init=init))
             row(f"{angle:>5.0f} deg  {transform:<15} {init:<8}", res, case.truth)
 
 

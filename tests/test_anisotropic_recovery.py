@@ -3,8 +3,8 @@ and registers more accurately than isotropic CPD."""
 
 import numpy as np
 import pytest
+from helpers import assert_nonincreasing, rmse
 from scipy import stats
-from test_estep import assert_nonincreasing
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
@@ -13,10 +13,6 @@ N_POINTS = 200
 SEEDS = range(8)
 STDS = (0.01, 0.01, 0.05)
 OPTS = dict(max_iter=60)  # default beta, lam, tol; converges in ~20-25 iterations
-
-
-def _rmse(moved, truth):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(moved) - truth) ** 2, axis=1))))
 
 
 def _axis_angle_deg(u, v):
@@ -67,8 +63,8 @@ def test_isotropic_model_cannot_see_the_axis(runs):
 
 
 def test_anisotropic_beats_isotropic_rmse(runs):
-    iso = np.array([_rmse(r.moved, c.X_clean) for c, r, _ in runs])
-    ani = np.array([_rmse(r.moved, c.X_clean) for c, _, r in runs])
+    iso = np.array([rmse(r.moved, c.X_clean) for c, r, _ in runs])
+    ani = np.array([rmse(r.moved, c.X_clean) for c, _, r in runs])
     wins = int(np.sum(ani < iso))
     assert wins >= 7, (iso, ani)
     # paired one-sided t-test on log RMSE: the anisotropic model is more accurate
@@ -87,6 +83,6 @@ def test_isotropic_noise_no_loss():
         r_ani = acpd.register(c.X, c.Y, noise="anisotropic", **OPTS)
         assert_nonincreasing(r_iso)
         assert_nonincreasing(r_ani)
-        assert _rmse(r_ani.moved, c.X_clean) < 1.1 * _rmse(r_iso.moved, c.X_clean)
+        assert rmse(r_ani.moved, c.X_clean) < 1.1 * rmse(r_iso.moved, c.X_clean)
         sd = np.sqrt(np.linalg.eigvalsh(np.asarray(r_ani.cov)))
         assert sd[-1] / sd[0] < 1.5

@@ -77,7 +77,7 @@ def test_callback_under_jit_reports_from_inside(case):
 def test_chunked_refine_and_landmarks(case):
     """The chunked path through downsample + refine and landmarks equals the one program."""
     lm = (np.array([0, 5, 9]), np.array([0, 5, 9]))
-    kw = dict(downsample=120, refine=5, landmarks=lm, landmark_alpha=1e-4)
+    kw = dict(downsample=acpd.Downsample(120, refine=5), landmarks=acpd.Landmarks(*lm, alpha=1e-4))
     r1 = acpd.register(case.X, case.Y, callback=Recorder(), **kw)
     r0 = acpd.register(case.X, case.Y, **kw)
     d = _max_diff(r1, r0, ("moved", "cov", "objective", "history"))

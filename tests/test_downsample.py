@@ -24,7 +24,7 @@ def test_downsample_maps_every_model_point_through_the_fit(case):
     np.testing.assert_allclose(np.asarray(r.moved), np.asarray(r.transform(case.Y)), atol=1e-10)
     assert np.isfinite(float(r.objective))
     # different seeds keep different points; the same seed the same ones
-    r2 = acpd.register(case.X, case.Y, downsample=120, max_iter=40, seed=1)
+    r2 = acpd.register(case.X, case.Y, downsample=acpd.Downsample(120, seed=1), max_iter=40)
     assert not np.array_equal(np.asarray(r2.y_index), yi)
     np.testing.assert_array_equal(np.asarray(acpd.register(case.X, case.Y, downsample=120,
                                                            max_iter=40).y_index), yi)
@@ -69,6 +69,6 @@ def test_downsample_validation(case):
         with pytest.raises(ValueError, match="downsample"):
             acpd.register(case.X, case.Y, downsample=bad)
     with pytest.raises(ValueError, match="seed"):
-        acpd.register(case.X, case.Y, downsample=50, seed=1.5)
+        acpd.register(case.X, case.Y, downsample=acpd.Downsample(50, seed=1.5))
     with pytest.raises(ValueError, match="low_rank"):
         acpd.register(case.X, case.Y, downsample=50, low_rank=60)

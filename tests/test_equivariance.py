@@ -3,7 +3,7 @@ rotates ``cov`` (Sigma -> R Sigma R^T); permuting X changes nothing (normalize T
 
 import numpy as np
 import pytest
-from test_estep import assert_nonincreasing
+from helpers import assert_nonincreasing
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets

@@ -1,45 +1,15 @@
-"""E-step statistics and the objective against a plain dense NumPy computation; EM is monotone.
-
-``assert_nonincreasing(res)`` is the shared check that the objective history of a registration
-never rises (to rounding); the other test files import it and apply it to every EM run they make.
-"""
+"""E-step statistics and the objective against a plain dense NumPy computation; EM is monotone
+(``helpers.assert_nonincreasing``, the check every test file applies to the EM runs it makes)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import assert_estep_matches_reference, assert_nonincreasing
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
 from aniso_cpd_jax.estep import estep
-
-# ----------------------------------------------------------------------------------------------
-# shared helper
-# ----------------------------------------------------------------------------------------------
-
-def assert_nonincreasing(res, rtol=None):
-    """The objective E never increases over an EM run, to rounding.
-
-    Checks the recorded history E_0..E_{n-1} and then the final objective E_n; the history must
-    be finite up to ``n_iter`` and NaN after it.  ``rtol`` is relative to max |E| (default 1e-9
-    in float64; 1e-3 in float32, where the GEMM-form squared distances on whitened coordinates
-    carry an error of ~eps * |x~|^2 per pair: measured jitter of E near convergence
-    ~2e-4 relative on a 60-point 3-D case).
-    """
-    n = int(res.n_iter)
-    hist = np.asarray(res.history, dtype=np.float64)
-    assert n >= 1
-    assert np.all(np.isfinite(hist[:n])), hist[:n]
-    assert np.all(np.isnan(hist[n:]))
-    h = np.append(hist[:n], float(res.objective))
-    assert np.isfinite(h[-1])
-    if rtol is None:
-        rtol = 1e-9 if np.asarray(res.history).dtype == np.float64 else 1e-3
-    tol = rtol * max(np.abs(h).max(), 1e-300)
-    rises = np.diff(h)
-    assert np.all(rises <= tol), (f"objective rose by {rises.max():.3e} (tolerance {tol:.3e}) at "
-                                  f"iteration {int(np.argmax(rises))}: {h}")
-
 
 # ----------------------------------------------------------------------------------------------
 # dense reference, written independently of the library
@@ -74,14 +44,6 @@ def _spd(rng, d, scale):
     return scale * (A @ A.T / d + 0.2 * np.eye(d))
 
 
-def _compare(st, ref, rtol=1e-11):
-    for k in ("P1", "Pt1", "PX"):
-        a, b = np.asarray(getattr(st, k)), ref[k]
-        np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * np.abs(b).max(), err_msg=k)
-    np.testing.assert_allclose(float(st.Np), ref["Np"], rtol=rtol)
-    np.testing.assert_allclose(float(st.nll), ref["nll"], rtol=rtol, atol=rtol)
-
-
 _estep_jit = jax.jit(estep, static_argnames=("block",))
 
 BLOCKS = (None, 1, 7)  # dense, one point per block, padded remainder (23 = 3*7 + 2)
@@ -101,7 +63,7 @@ def test_estep_matches_dense(d, w):
     for block in BLOCKS:
         st = _estep_jit(jnp.asarray(X), jnp.asarray(T), L, jnp.asarray(w), ones_x, ones_y,
                         block=block)
-        _compare(st, ref)
+        assert_estep_matches_reference(st, ref)
     # sanity of the reference itself: columns of P sum to 1 - (outlier posterior)
     assert np.all(ref["Pt1"] <= 1 + 1e-12)
     if w == 0.0:
@@ -125,7 +87,7 @@ def test_estep_matches_dense_with_01_weights(w):
     for block in BLOCKS:
         st = _estep_jit(jnp.asarray(X), jnp.asarray(T), L, jnp.asarray(w), jnp.asarray(xw),
                         jnp.asarray(yw), block=block)
-        _compare(st, ref)
+        assert_estep_matches_reference(st, ref)
         assert np.all(np.asarray(st.P1)[yw == 0] == 0.0)
         assert np.all(np.asarray(st.Pt1)[xw == 0] == 0.0)
     # weights 0/1 == dropping the points
@@ -147,7 +109,7 @@ def test_estep_large_offset_and_small_sigma():
     for block in (None, 7):
         st = _estep_jit(jnp.asarray(X), jnp.asarray(T), L, jnp.asarray(0.1), jnp.ones(N),
                         jnp.ones(M), block=block)
-        _compare(st, ref, rtol=1e-8)
+        assert_estep_matches_reference(st, ref, rtol=1e-8)
 
 
 def _nonrigid_penalty(Y, W, beta, lam):
@@ -193,7 +155,7 @@ def test_em_objective_nonincreasing_paper_order_and_blocks():
     r_paper = acpd.register(c.X, c.Y, order="paper", max_iter=30, tol=0.0)
     assert_nonincreasing(r_paper)
     r_dense = acpd.register(c.X, c.Y, max_iter=30, tol=0.0)
-    r_block = acpd.register(c.X, c.Y, max_iter=30, tol=0.0, block=7)
+    r_block = acpd.register(c.X, c.Y, max_iter=30, tol=0.0, estep=acpd.EStep(block=7))
     assert_nonincreasing(r_dense)
     assert_nonincreasing(r_block)
     # the streamed E-step gives the same registration as the dense one

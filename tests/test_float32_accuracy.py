@@ -12,14 +12,11 @@ residual of 0 while max |G - F F^T| was ~1e-5, so the factored solve trusted a n
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import rmse
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
 from aniso_cpd_jax.kernels import gaussian_kernel, pivoted_cholesky
-
-
-def _rmse(P, truth):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(P, np.float64) - truth) ** 2, 1))))
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +51,7 @@ def _pair(case, **kw):
 
 def test_float32_exact_kernel_within_1_2x_of_float64(case):
     r64, r32 = _pair(case)
-    a, b = _rmse(r64.moved, case.X_clean), _rmse(r32.moved, case.X_clean)
+    a, b = rmse(r64.moved, case.X_clean), rmse(r32.moved, case.X_clean)
     assert a < 0.01  # both registered (unregistered: ~0.1)
     assert b <= 1.2 * a, (a, b)  # before the fix: 2.1x
     ev64 = np.linalg.eigvalsh(np.asarray(r64.cov))
@@ -67,7 +64,7 @@ def test_float32_low_rank_within_1_2x_of_float64(case):
     """The low-rank M-W solve in its z-form (W = Q L^-1/2 z): the Woodbury form cancelled to
     ~eps |C| / s ~ 1 in float32 (measured at M = N = 1000: 1.86x float64's RMSE, z-form 1.006x)."""
     r64, r32 = _pair(case, low_rank=100)
-    a, b = _rmse(r64.moved, case.X_clean), _rmse(r32.moved, case.X_clean)
+    a, b = rmse(r64.moved, case.X_clean), rmse(r32.moved, case.X_clean)
     assert a < 0.01
     assert b <= 1.2 * a, (a, b)
     ev64 = np.linalg.eigvalsh(np.asarray(r64.cov))

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import central_difference
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets, diff
@@ -175,7 +176,7 @@ def test_grad_through_the_result_statistics(problem, rule):
     g = jax.jit(jax.grad(lambda Xv: loss(Xv, diff.Implicit(rule=rule))))(X)
     v = dirs["X"]
     f = jax.jit(lambda Xv: loss(Xv, "implicit"))
-    fd = (f(X + H * v) - f(X - H * v)) / (2 * H)
+    fd = central_difference(f, X, v, H)
     assert rel(float(jnp.vdot(g, v)), float(fd)) < 1e-5
     if rule == "vjp":
         g_jvp = jax.jit(jax.grad(lambda Xv: loss(Xv, diff.Implicit(rule="jvp"))))(X)

@@ -75,7 +75,7 @@ def test_point_file_errors_name_the_file(tmp_path):
                                   dict(transform="rigid"),
                                   pytest.param(dict(transform="affine"), marks=pytest.mark.slow),
                                   dict(transform="rigid+nonrigid", starts=("cold",)),
-                                  dict(downsample=80, refine=5)])
+                                  dict(downsample=acpd.Downsample(80, refine=5))])
 def test_saved_result_transforms_like_the_original(tmp_path, case, opts):
     r = acpd.register(case.X, case.Y, max_iter=25, **opts)
     p = tmp_path / "fit.npz"
@@ -220,8 +220,8 @@ def test_cli_surface_cov(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_cli_refine_and_estep(tmp_path, capsys, monkeypatch):
-    """--downsample K --refine N --estep E run register(downsample=K, refine=N, estep=E); with
-    nothing downsampled --refine only prints a note."""
+    """--downsample K --refine N --estep E run register(downsample=Downsample(K, refine=N),
+    estep=E); with nothing downsampled --refine only prints a note."""
     monkeypatch.setenv("ACPD_CACHE_DIR", "off")
     c = datasets.synthetic_case(120, seed=4)
     X, Y, out = _case_files(tmp_path, c)
@@ -229,7 +229,8 @@ def test_cli_refine_and_estep(tmp_path, capsys, monkeypatch):
                      "--refine", "6", "--estep", "dense", "--max-iter", "10"]) == 0
     err = capsys.readouterr().err
     assert "iterations on 90 points, then" in err
-    ref = acpd.register(c.X, c.Y, downsample=90, refine=6, estep="dense", max_iter=10)
+    ref = acpd.register(c.X, c.Y, downsample=acpd.Downsample(90, refine=6), estep="dense",
+                        max_iter=10)
     np.testing.assert_allclose(load_points(out), np.asarray(ref.moved), atol=1e-8)
     assert cli.main(["register", str(X), str(Y), "-o", str(out), "--refine", "6",
                      "--max-iter", "5"]) == 0

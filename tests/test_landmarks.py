@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import central_difference
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
@@ -75,7 +76,7 @@ def test_nonrigid_isotropic_equals_ecpd(alpha):
     xi = np.array([0, 5, 17, 30, 5, 41])  # a repeated pair (counted once), a mismatched pair
     T, s2 = ecpd_reference(X, Y, yi, xi, alpha, 2.0, 2.0, 0.1, 30)
     r = acpd.register(X, Y, noise="isotropic", normalize=False, tol=0.0, max_iter=30, w=0.1,
-                      landmarks=(yi, xi), landmark_alpha=alpha)
+                      landmarks=acpd.Landmarks(yi, xi, alpha=alpha))
     assert int(r.n_iter) == 30
     np.testing.assert_allclose(np.asarray(r.moved), T, atol=1e-11, rtol=0)
     np.testing.assert_allclose(float(r.cov[0, 0]), s2, rtol=1e-10)
@@ -90,8 +91,8 @@ def test_history_monotone_and_landmarks_met():
     yi = np.array([3, 20, 40, 55])
     for transform in ("nonrigid", "rigid", "affine"):
         for noise in ("isotropic", "anisotropic"):
-            r = acpd.register(X, Y, transform=transform, noise=noise, landmarks=(yi, yi),
-                              landmark_alpha=1e-6)
+            r = acpd.register(X, Y, transform=transform, noise=noise,
+                              landmarks=acpd.Landmarks(yi, yi, alpha=1e-6))
             h = np.asarray(r.history)[: int(r.n_iter)]
             assert np.all(np.diff(h) <= 1e-9 * np.abs(h[0])), (transform, noise)
             if transform == "nonrigid":  # enough freedom to meet every landmark
@@ -243,7 +244,7 @@ def test_validation_errors():
             acpd.register(X, Y, landmarks=lms, max_iter=3)
     for a in (0.0, -1.0, np.inf):
         with pytest.raises(ValueError, match="landmark_alpha"):
-            acpd.register(X, Y, landmarks=([0], [0]), landmark_alpha=a, max_iter=3)
+            acpd.register(X, Y, landmarks=acpd.Landmarks([0], [0], alpha=a), max_iter=3)
 
 
 def test_empty_duplicates_and_zero_confidence():
@@ -252,12 +253,13 @@ def test_empty_duplicates_and_zero_confidence():
     r0 = acpd.register(X, Y, **kw)
     re = acpd.register(X, Y, landmarks=(np.array([], int), np.array([], int)), **kw)
     np.testing.assert_array_equal(np.asarray(r0.moved), np.asarray(re.moved))
-    a = acpd.register(X, Y, landmarks=([2, 9], [2, 9]), landmark_alpha=1e-4, **kw)
-    b = acpd.register(X, Y, landmarks=([2, 9, 2, 9, 9], [2, 9, 2, 9, 9]), landmark_alpha=1e-4, **kw)
+    a = acpd.register(X, Y, landmarks=acpd.Landmarks([2, 9], [2, 9], alpha=1e-4), **kw)
+    b = acpd.register(X, Y, landmarks=acpd.Landmarks([2, 9, 2, 9, 9], [2, 9, 2, 9, 9], alpha=1e-4),
+                      **kw)
     np.testing.assert_allclose(np.asarray(a.moved), np.asarray(b.moved), atol=1e-12)
     # pair order does not matter; a confidence-0 pair is no pair
-    c = acpd.register(X, Y, landmarks=([9, 2, 25], [9, 2, 26], [1.0, 1.0, 0.0]),
-                      landmark_alpha=1e-4, **kw)
+    c = acpd.register(X, Y, landmarks=acpd.Landmarks([9, 2, 25], [9, 2, 26], [1.0, 1.0, 0.0],
+                                                     alpha=1e-4), **kw)
     np.testing.assert_allclose(np.asarray(a.moved), np.asarray(c.moved), atol=1e-12)
 
 
@@ -266,9 +268,9 @@ def test_alpha_is_in_x_units():
     """Scaling the data by k with alpha scaled by k^2 gives the same registration (normalised)."""
     X, Y, _, _ = _pair(n=40)
     lms = ([2, 9, 30], [2, 9, 30])
-    kw = dict(transform="rigid", noise="anisotropic", max_iter=40, tol=0.0, landmarks=lms)
-    a = acpd.register(X, Y, landmark_alpha=1e-3, **kw)
-    b = acpd.register(10.0 * X, Y, landmark_alpha=1e-1, **kw)
+    kw = dict(transform="rigid", noise="anisotropic", max_iter=40, tol=0.0)
+    a = acpd.register(X, Y, landmarks=acpd.Landmarks(*lms, alpha=1e-3), **kw)
+    b = acpd.register(10.0 * X, Y, landmarks=acpd.Landmarks(*lms, alpha=1e-1), **kw)
     np.testing.assert_allclose(10.0 * np.asarray(a.moved), np.asarray(b.moved), atol=1e-9)
 
 
@@ -276,7 +278,8 @@ def test_alpha_is_in_x_units():
 def test_downsample_keeps_landmark_points():
     X, Y, _, _ = _pair(n=200)
     yi = np.array([3, 50, 120, 199])
-    r = acpd.register(X, Y, downsample=60, landmarks=(yi, yi), landmark_alpha=1e-6, max_iter=40)
+    r = acpd.register(X, Y, downsample=60, landmarks=acpd.Landmarks(yi, yi, alpha=1e-6),
+                      max_iter=40)
     kept = set(np.asarray(r.y_index).tolist())
     assert set(yi.tolist()) <= kept
     assert np.abs(np.asarray(r.moved)[yi] - X[yi]).max() < 5e-3
@@ -289,26 +292,28 @@ def test_jit_vmap_batch_and_grad():
     X, Y, _, _ = _pair(n=40)
     kw = dict(transform="nonrigid", noise="anisotropic", max_iter=25, tol=0.0)
     yi = jnp.array([2, 9, 30])
-    f = jax.jit(lambda X, a: acpd.register(X, Y, landmarks=(yi, yi), landmark_alpha=a, **kw).moved)
-    ref = acpd.register(X, Y, landmarks=(yi, yi), landmark_alpha=1e-3, **kw)
+    f = jax.jit(lambda X, a: acpd.register(X, Y, landmarks=acpd.Landmarks(yi, yi, alpha=a),
+                                           **kw).moved)
+    ref = acpd.register(X, Y, landmarks=acpd.Landmarks(yi, yi, alpha=1e-3), **kw)
     np.testing.assert_allclose(np.asarray(f(jnp.asarray(X), 1e-3)), np.asarray(ref.moved),
                                atol=1e-10)
     # vmap over per-item landmark sets (traced indices)
     Xs = jnp.stack([jnp.asarray(X), jnp.asarray(X) + 0.01])
     lms = jnp.array([[2, 9, 30], [5, 9, 11]])
-    g = jax.vmap(lambda X, i: acpd.register(X, Y, landmarks=(i, i), landmark_alpha=1e-3,
+    g = jax.vmap(lambda X, i: acpd.register(X, Y, landmarks=acpd.Landmarks(i, i, alpha=1e-3),
                                             **kw).moved)
     out = g(Xs, lms)
     for b in range(2):
-        one = acpd.register(np.asarray(Xs[b]), Y, landmarks=(np.asarray(lms[b]),) * 2,
-                            landmark_alpha=1e-3, **kw)
+        one = acpd.register(np.asarray(Xs[b]), Y,
+                            landmarks=acpd.Landmarks(np.asarray(lms[b]), np.asarray(lms[b]), alpha=1e-3),
+                            **kw)
         np.testing.assert_allclose(np.asarray(out[b]), np.asarray(one.moved), atol=1e-10)
     # register_batch: ragged landmark lists are padded with confidence-0 pairs
-    res = acpd.register_batch([X, X[:35]], [Y, Y[:38]],
-                              landmarks=[([2, 9, 30], [2, 9, 30]), ([5], [7])],
-                              landmark_alpha=1e-3, **kw)
-    for b, (Xb, Yb, l) in enumerate([(X, Y, ([2, 9, 30], [2, 9, 30])), (X[:35], Y[:38], ([5], [7]))]):
-        one = acpd.register(Xb, Yb, landmarks=l, landmark_alpha=1e-3, **kw)
+    items = [acpd.Landmarks([2, 9, 30], [2, 9, 30], alpha=1e-3),
+             acpd.Landmarks([5], [7], alpha=1e-3)]
+    res = acpd.register_batch([X, X[:35]], [Y, Y[:38]], landmarks=items, **kw)
+    for b, (Xb, Yb, l) in enumerate([(X, Y, items[0]), (X[:35], Y[:38], items[1])]):
+        one = acpd.register(Xb, Yb, landmarks=l, **kw)
         np.testing.assert_allclose(np.asarray(res[b].moved), np.asarray(one.moved), atol=1e-9)
     # gradient with respect to the data and to alpha (implicit), against finite differences
     # a fixed 300 iterations (far past convergence, which takes ~70) and one start: with a
@@ -316,8 +321,8 @@ def test_jit_vmap_batch_and_grad():
     # iterations, measured), a jump the differences divide by 2h; a single start keeps the
     # choice between two starts at the same optimum out of it too
     kwc = dict(kw, tol=0.0, max_iter=300, starts=("cold",))
-    loss = lambda X, la: jnp.sum(acpd.register(X, Y, landmarks=(yi, yi),  # noqa: E731
-                                               landmark_alpha=jnp.exp(la), **kwc).moved[:5] ** 2)
+    loss = lambda X, la: jnp.sum(acpd.register(  # noqa: E731
+        X, Y, landmarks=acpd.Landmarks(yi, yi, alpha=jnp.exp(la)), **kwc).moved[:5] ** 2)
     la = float(np.log(1e-2))
     gX, ga = jax.grad(loss, argnums=(0, 1))(jnp.asarray(X), la)
     h = 1e-5
@@ -325,17 +330,17 @@ def test_jit_vmap_batch_and_grad():
     np.testing.assert_allclose(float(ga), float(fd), rtol=1e-4, atol=1e-8)
     E = np.zeros_like(X)
     E[2, 0] = 1.0
-    fdx = (loss(jnp.asarray(X + h * E), la) - loss(jnp.asarray(X - h * E), la)) / (2 * h)
+    fdx = central_difference(lambda X: loss(X, la), jnp.asarray(X), E, h)
     np.testing.assert_allclose(float(gX[2, 0]), float(fdx), rtol=1e-4, atol=1e-8)
 
 
 @pytest.mark.slow
 def test_float32_runs():
     X, Y, _, _ = _pair(n=40)
-    r = acpd.register(X.astype(np.float32), Y.astype(np.float32), landmarks=([2, 9], [2, 9]),
-                      landmark_alpha=1e-3, max_iter=30)
+    r = acpd.register(X.astype(np.float32), Y.astype(np.float32),
+                      landmarks=acpd.Landmarks([2, 9], [2, 9], alpha=1e-3), max_iter=30)
     assert r.moved.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(r.moved)))
-    r64 = acpd.register(X, Y, landmarks=([2, 9], [2, 9]), landmark_alpha=1e-3, max_iter=30)
+    r64 = acpd.register(X, Y, landmarks=acpd.Landmarks([2, 9], [2, 9], alpha=1e-3), max_iter=30)
     assert np.abs(np.asarray(r.moved) - np.asarray(r64.moved)).max() < 1e-3
 
 
@@ -343,9 +348,10 @@ def test_traced_bad_pairs_are_dropped():
     """Under jit the boundary cannot check indices: out-of-range pairs and negative confidences
     get weight 0 (never wrapped or clamped onto another point)."""
     X, Y, _, _ = _pair(n=30)
-    kw = dict(noise="anisotropic", max_iter=6, tol=0.0, starts=("cold",), landmark_alpha=1e-3)
-    ref = acpd.register(X, Y, landmarks=([2, 9], [2, 9]), **kw)
-    f = jax.jit(lambda yi, xi, c: acpd.register(X, Y, landmarks=(yi, xi, c), **kw).moved)
+    kw = dict(noise="anisotropic", max_iter=6, tol=0.0, starts=("cold",))
+    ref = acpd.register(X, Y, landmarks=acpd.Landmarks([2, 9], [2, 9], alpha=1e-3), **kw)
+    f = jax.jit(lambda yi, xi, c: acpd.register(X, Y, landmarks=acpd.Landmarks(yi, xi, c, alpha=1e-3),
+                                                **kw).moved)
     out = f(jnp.array([2, 9, 100, -1, 5]), jnp.array([2, 9, 3, 4, 5]),
             jnp.array([1.0, 1.0, 1.0, 1.0, -5.0]))
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref.moved), atol=1e-12)
@@ -354,8 +360,8 @@ def test_traced_bad_pairs_are_dropped():
 @pytest.mark.slow
 def test_batch_downsample_with_landmarks_equals_single():
     X, Y, _, _ = _pair(n=60)
-    kw = dict(max_iter=15, tol=0.0, downsample=30, landmark_alpha=1e-3)
-    lms = [([2, 9, 40], [2, 9, 40]), ([5], [5])]
+    kw = dict(max_iter=15, tol=0.0, downsample=30)
+    lms = [acpd.Landmarks([2, 9, 40], [2, 9, 40], alpha=1e-3), acpd.Landmarks([5], [5], alpha=1e-3)]
     res = acpd.register_batch([X, X], [Y, Y], landmarks=lms, **kw)
     for b in range(2):
         one = acpd.register(X, Y, landmarks=lms[b], **kw)

@@ -177,8 +177,8 @@ def test_low_rank_matrix_free_switch(monkeypatch):
 def test_estep_far_outlier_uses_exact_shift(w):
     """A point ~60 sigma from every model point: the column-max log-sum-exp keeps it finite and
     equal to the dense log-space reference (a |x|^2/2 bound shift would underflow here)."""
+    from helpers import assert_estep_matches_reference
     from scipy.special import logsumexp
-    from test_estep import _compare
 
     from aniso_cpd_jax.estep import estep
 
@@ -200,4 +200,4 @@ def test_estep_far_outlier_uses_exact_shift(w):
         st = jax.jit(estep, static_argnames="block")(jnp.asarray(X), jnp.asarray(T), L,
                                                     jnp.asarray(w), jnp.ones(N), jnp.ones(M),
                                                     block=block)
-        _compare(st, ref, rtol=1e-10)
+        assert_estep_matches_reference(st, ref, rtol=1e-10)

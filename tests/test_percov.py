@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import rmse
 
 import aniso_cpd_jax as ac
 from aniso_cpd_jax import datasets
@@ -252,8 +253,7 @@ def test_heteroscedastic_registration_is_monotone_and_better(noise, order):
     np.testing.assert_allclose(r.Pt1, np.ones(len(c.X)), rtol=1e-9)
     assert float(jnp.max(jnp.abs(r.PX))) > 0.1
     r0 = ac.register(c.X, c.Y, **kw)
-    rmse = lambda m: float(np.sqrt(np.mean(np.sum((np.asarray(m) - c.truth) ** 2, 1))))
-    assert rmse(r.moved) < 0.6 * rmse(r0.moved)
+    assert rmse(r.moved, c.truth) < 0.6 * rmse(r0.moved, c.truth)
 
 
 @pytest.mark.slow
@@ -317,9 +317,8 @@ def test_float32_and_downsample():
     r32 = ac.register(c.X.astype(np.float32), c.Y.astype(np.float32),
                       x_cov=c.x_cov.astype(np.float32), noise="anisotropic")
     assert r32.moved.dtype == jnp.float32
-    rmse = lambda m: float(np.sqrt(np.mean(np.sum((np.asarray(m, float) - c.truth) ** 2, 1))))
     assert np.all(np.isfinite(np.asarray(r32.moved)))
-    assert rmse(r32.moved) < 1.2 * rmse(r64.moved)
+    assert rmse(r32.moved, c.truth) < 1.2 * rmse(r64.moved, c.truth)
     rd = ac.register(c.X, c.Y, x_cov=c.x_cov, downsample=120)
     assert rd.moved.shape == c.Y.shape and np.all(np.isfinite(np.asarray(rd.moved)))
 

@@ -7,8 +7,8 @@ points and sigma^2 agree to 1e-8 relative.
 import numpy as np
 import pytest
 from conftest import SHARED, load_shared
+from helpers import assert_nonincreasing
 from pycpd import DeformableRegistration
-from test_estep import assert_nonincreasing
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets

@@ -1,10 +1,11 @@
-"""``register(downsample=K, refine=n)``: a fit on K points of each set, then n full-resolution
-EM iterations from it."""
+"""``register(downsample=Downsample(K, refine=n))``: a fit on K points of each set, then n
+full-resolution EM iterations from it."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import central_difference, rmse
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
@@ -15,10 +16,6 @@ from aniso_cpd_jax.transforms import make_transform
 @pytest.fixture(scope="module")
 def case():
     return datasets.synthetic_case(400, stds=(0.005, 0.005, 0.03), seed=0)
-
-
-def _rmse(a, b):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(a) - np.asarray(b)) ** 2, 1))))
 
 
 @pytest.mark.parametrize("low_rank", [None, 20])
@@ -70,9 +67,9 @@ def test_refine_starts_at_the_kept_points_fit_and_descends(case):
     """The first full-resolution objective is E(all points) at the coarse fit (field and Sigma
     carried over, checked against a dense NumPy objective); the stage is monotone EM on all
     points and ends with all-point statistics."""
-    kw = dict(downsample=300, max_iter=40, tol=0.0)
-    c = acpd.register(case.X, case.Y, **kw)
-    r = acpd.register(case.X, case.Y, refine=25, **kw)
+    kw = dict(max_iter=40, tol=0.0)
+    c = acpd.register(case.X, case.Y, downsample=300, **kw)
+    r = acpd.register(case.X, case.Y, downsample=acpd.Downsample(300, refine=25), **kw)
     f = c.frame
     Xn = (np.asarray(case.X) - np.asarray(f.x_mean)) / float(f.x_scale)
     Tn = (np.asarray(c.moved) - np.asarray(f.x_mean)) / float(f.x_scale)
@@ -93,14 +90,15 @@ def test_refine_starts_at_the_kept_points_fit_and_descends(case):
     # what it is for: closer to the truth than the kept points' fit, and no further than the
     # full-resolution run of the same length
     full = acpd.register(case.X, case.Y, max_iter=65, tol=0.0)
-    e_c, e_r, e_f = (_rmse(x.moved, case.X_clean) for x in (c, r, full))
+    e_c, e_r, e_f = (rmse(x.moved, case.X_clean) for x in (c, r, full))
     assert e_r < 0.5 * e_c and e_r < 1.3 * e_f, (e_c, e_r, e_f)
 
 
 @pytest.mark.slow
 def test_refine_rigid_lands_on_the_full_resolution_fit(case):
     full = acpd.register(case.X, case.Y, transform="rigid", tol=1e-10, max_iter=300)
-    r = acpd.register(case.X, case.Y, transform="rigid", downsample=100, refine=300, tol=1e-10)
+    r = acpd.register(case.X, case.Y, transform="rigid",
+                      downsample=acpd.Downsample(100, refine=300), tol=1e-10)
     assert bool(r.converged)
     np.testing.assert_allclose(np.asarray(r.R), np.asarray(full.R), atol=1e-5)
     np.testing.assert_allclose(np.asarray(r.moved), np.asarray(full.moved), atol=1e-5)
@@ -108,14 +106,16 @@ def test_refine_rigid_lands_on_the_full_resolution_fit(case):
 
 
 def test_refine_options(case):
-    with pytest.raises(ValueError, match="refine"):
+    # refine without downsample has no spelling in the option objects (Downsample needs K): the
+    # check is of the earlier keyword, which warns
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="refine"):
         acpd.register(case.X, case.Y, refine=5)
     for bad in (-1, 1.5, True, "3"):
         with pytest.raises(ValueError, match="refine"):
-            acpd.register(case.X, case.Y, downsample=100, refine=bad)
+            acpd.register(case.X, case.Y, downsample=acpd.Downsample(100, refine=bad))
     # nothing was subsampled: the run already is at full resolution, refine adds nothing
     a = acpd.register(case.X, case.Y, max_iter=20)
-    b = acpd.register(case.X, case.Y, max_iter=20, downsample=400, refine=10)
+    b = acpd.register(case.X, case.Y, max_iter=20, downsample=acpd.Downsample(400, refine=10))
     assert b.coarse_n_iter is None
     np.testing.assert_array_equal(np.asarray(a.moved), np.asarray(b.moved))
 
@@ -125,7 +125,7 @@ def test_refine_rigid_nonrigid_and_landmarks(case):
     """The joint model refines monotonically (its scale is the all-point RMS ratio in both
     stages); landmarks keep their full-resolution indices in the second stage."""
     r = acpd.register(case.X, case.Y, transform="rigid+nonrigid", starts=("cold",),
-                      downsample=300, max_iter=20, refine=15, tol=0.0)
+                      downsample=acpd.Downsample(300, refine=15), max_iter=20, tol=0.0)
     h = np.asarray(r.history)[:15]
     assert np.all(np.isfinite(h)) and np.all(np.diff(h) <= 1e-9 * np.abs(h[1:]))
     assert r.params.W.shape == case.Y.shape
@@ -133,8 +133,8 @@ def test_refine_rigid_nonrigid_and_landmarks(case):
     X = np.asarray(case.X)
     j = int(np.argmin(np.sum((X - case.X_clean[7]) ** 2, 1)))
     lm = (np.array([7]), np.array([j]))
-    a = acpd.register(case.X, case.Y, downsample=300, refine=10, max_iter=20, landmarks=lm,
-                      landmark_alpha=1e-6)
+    a = acpd.register(case.X, case.Y, downsample=acpd.Downsample(300, refine=10), max_iter=20,
+                      landmarks=acpd.Landmarks(*lm, alpha=1e-6))
     assert np.linalg.norm(np.asarray(a.moved)[7] - X[j]) < 1e-2
 
 
@@ -142,7 +142,7 @@ def test_refine_rigid_nonrigid_and_landmarks(case):
 def test_refine_local_estep_equals_dense_and_grad(case):
     from aniso_cpd_jax import estep_local
 
-    kw = dict(downsample=150, refine=20, max_iter=30, low_rank=30)
+    kw = dict(downsample=acpd.Downsample(150, refine=20), max_iter=30, low_rank=30)
     d = acpd.register(case.X, case.Y, estep="dense", **kw)
     seen = []
     estep_local.PROBE = lambda info: seen.append(bool(info.local))
@@ -161,7 +161,7 @@ def test_refine_local_estep_equals_dense_and_grad(case):
     V = jnp.asarray(np.random.default_rng(1).normal(size=X.shape))
     wts = jnp.asarray(np.random.default_rng(2).normal(size=case.Y.shape))
     base = dict(low_rank=30, tol=1e-12)
-    ref = dict(base, downsample=300, max_iter=30, refine=600)
+    ref = dict(base, downsample=acpd.Downsample(300, refine=600), max_iter=30)
     plain = dict(base, max_iter=2000, starts=("cold",))
     np.testing.assert_allclose(np.asarray(acpd.register(X, case.Y, **ref).moved),
                                np.asarray(acpd.register(X, case.Y, **plain).moved), atol=1e-5)
@@ -172,6 +172,6 @@ def test_refine_local_estep_equals_dense_and_grad(case):
     g_ref = float(jnp.sum(jax.grad(f)(X, ref) * V))
     g_plain = float(jnp.sum(jax.grad(f)(X, plain) * V))
     eps = 1e-5
-    fd = float((f(X + eps * V, ref) - f(X - eps * V, ref)) / (2 * eps))
+    fd = float(central_difference(lambda X: f(X, ref), X, V, eps))
     np.testing.assert_allclose(g_ref, g_plain, rtol=1e-5)
     np.testing.assert_allclose(g_ref, fd, rtol=1e-4)

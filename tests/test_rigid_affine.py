@@ -383,10 +383,10 @@ def test_warm_up_keeps_the_isotropic_basin():
         R = expm(np.pi / 2 * np.cross(np.eye(3), ax / np.linalg.norm(ax)))
         X = Y @ R.T + datasets.anisotropic_noise(150, (0.01, 0.01, 0.15),
                                                  datasets.random_rotation(3, rng), seed=seed)
-        for iso_iters in n_ok:
+        for warm_iters in n_ok:
             r = acpd.register(X, Y, transform="rigid", noise="anisotropic", max_iter=150,
-                              tol=1e-6, iso_iters=iso_iters)
-            n_ok[iso_iters] += rot_deg(r.R, R) < 1.0
+                              tol=1e-6, starts=acpd.Starts(warm_iters=warm_iters))
+            n_ok[warm_iters] += rot_deg(r.R, R) < 1.0
     assert n_ok[None] == 3 and n_ok[0] <= 1, n_ok
 
 
@@ -395,8 +395,8 @@ def test_options_and_parameter_errors():
     X = Y + 0.1
     with pytest.raises(ValueError, match="scale"):
         acpd.register(X, Y, transform="affine", scale=False)
-    with pytest.raises(ValueError, match="iso_iters"):
-        acpd.register(X, Y, transform="rigid", iso_iters=-1)
+    with pytest.raises(ValueError, match="warm_iters"):
+        acpd.register(X, Y, transform="rigid", starts=acpd.Starts(warm_iters=-1))
     res = acpd.register(X, Y, transform="affine", max_iter=150)
     with pytest.raises(AttributeError, match="R"):
         _ = res.R

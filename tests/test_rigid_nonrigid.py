@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import central_difference, rmse
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
@@ -25,10 +26,6 @@ from aniso_cpd_jax.transforms import RigidNonrigid
 def _case(seed=1, angle=90.0, n=120):
     c = datasets.rotated_case(seed, angle, n, scale=1.7, shift=(0.3, -0.5, 2.0))
     return c.X, c.Y, c.truth, c.rotation
-
-
-def _rmse(a, b):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(a) - b) ** 2, 1))))
 
 
 def _random_problem(noise, rng, M=12, N=15, d=3):
@@ -103,8 +100,8 @@ def test_large_rotation_parameters_transform_inverse():
     X, Y, truth, R = _case()
     plain = acpd.register(X, Y)
     r = acpd.register(X, Y, transform="rigid+nonrigid")
-    assert _rmse(plain.moved, truth) > 0.3  # plain non-rigid CPD fails at 90 degrees
-    assert _rmse(r.moved, truth) < 0.03  # the joint model does not
+    assert rmse(plain.moved, truth) > 0.3  # plain non-rigid CPD fails at 90 degrees
+    assert rmse(r.moved, truth) < 0.03  # the joint model does not
     h = np.asarray(r.history)[: int(r.n_iter)]
     assert np.all(np.diff(h) <= 1e-9 * np.abs(h[0]))
     assert r.starts == ("cold", "isotropic")
@@ -136,9 +133,10 @@ def test_validation():
     with pytest.raises(ValueError, match="transform"):
         acpd.register(X, Y, transform="rigid-nonrigid")
     with pytest.raises(ValueError, match="init"):
-        acpd.register(X, Y, init="pca")  # non-rigid has no rotation to start from
+        # non-rigid has no rotation to start from
+        acpd.register(X, Y, starts=acpd.Starts(init="pca"))
     with pytest.raises(ValueError, match="init"):
-        acpd.register(X, Y, transform="rigid", init="random")
+        acpd.register(X, Y, transform="rigid", starts=acpd.Starts(init="random"))
     with pytest.raises(ValueError, match="low_rank"):
         acpd.register(X, Y, transform="rigid", low_rank=5)
 
@@ -150,7 +148,7 @@ def test_options_low_rank_scale():
     assert np.isfinite(r.objective)
     assert np.isclose(float(r.s), 1.0)  # scale=False: s = 1 in the original units
     r = acpd.register(X, Y, transform="rigid+nonrigid", low_rank=40)
-    assert _rmse(r.moved, truth) < 0.05
+    assert rmse(r.moved, truth) < 0.05
     rms = lambda A: np.sqrt(np.mean(np.sum((A - A.mean(0)) ** 2, 1)))  # noqa: E731
     assert np.isclose(float(r.s), rms(X) / rms(Y))  # the RMS radii's ratio
 
@@ -174,7 +172,7 @@ def test_jit_vmap_grad():
     h = 1e-5
     E = np.zeros_like(X)
     E[3, 1] = 1.0
-    fd = (loss(jnp.asarray(X + h * E)) - loss(jnp.asarray(X - h * E))) / (2 * h)
+    fd = central_difference(loss, jnp.asarray(X), E, h)
     np.testing.assert_allclose(float(g[3, 1]), float(fd), rtol=1e-4, atol=1e-8)
 
 
@@ -200,8 +198,8 @@ def test_principal_alignments():
 def test_init_pca_rescues_large_rotations():
     X, Y, truth, _ = _case(seed=1, angle=150.0)
     r0 = acpd.register(X, Y, transform="rigid+nonrigid")
-    r = acpd.register(X, Y, transform="rigid+nonrigid", init="pca")
-    assert _rmse(r0.moved, truth) > 0.3 and _rmse(r.moved, truth) < 0.03
+    r = acpd.register(X, Y, transform="rigid+nonrigid", starts=acpd.Starts(init="pca"))
+    assert rmse(r0.moved, truth) > 0.3 and rmse(r.moved, truth) < 0.03
     assert len(r.starts) == 10 and "+pca" in r.start_name
     assert float(r.objective) <= float(np.min(np.asarray(r.start_objectives))) + 1e-9
 

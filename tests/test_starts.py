@@ -4,21 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import grad_and_fd, rmse
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
-
-
-def rmse(A, B):
-    return float(np.sqrt(np.mean(np.sum((np.asarray(A) - np.asarray(B)) ** 2, axis=1))))
-
-
-def grad_and_fd(loss, x, seed, h=1e-5):
-    """(autodiff, central finite difference) of loss along a random unit direction at x."""
-    g = jax.grad(loss)(x)
-    v = jax.random.normal(jax.random.PRNGKey(seed), x.shape)
-    v = v / jnp.linalg.norm(v)
-    return float(jnp.vdot(g, v)), float((loss(x + h * v) - loss(x - h * v)) / (2 * h))
 
 
 @pytest.fixture(scope="module")
@@ -53,14 +42,14 @@ def test_cold_trap_is_rescued(trap):
 
 def test_single_cold_start_is_the_plain_engine(small):
     """starts=("cold",) is the single-start run: the plain EM loop with no warm-up machinery,
-    the same as iso_iters=0, and the cold entry of a multi-start run."""
+    the same as Starts(warm_iters=0), and the cold entry of a multi-start run."""
     from aniso_cpd_jax import em, noise
     from aniso_cpd_jax.api import _normalize_frame
     from aniso_cpd_jax.transforms import make_transform
 
     X, Y = jnp.asarray(small.X), jnp.asarray(small.Y)
     r1 = acpd.register(X, Y, starts=("cold",))
-    r0 = acpd.register(X, Y, iso_iters=0)
+    r0 = acpd.register(X, Y, starts=acpd.Starts(warm_iters=0))
     both = acpd.register(X, Y, starts=("cold", "isotropic"))
     assert r1.starts == ("cold",) and r0.starts == ("cold",)
     np.testing.assert_array_equal(np.asarray(r1.moved), np.asarray(r0.moved))
@@ -81,16 +70,16 @@ def test_defaults_per_model(small):
     from aniso_cpd_jax.options import _plan
     from aniso_cpd_jax.transforms import transform_class
 
-    def resolve(transform, noise, starts=None, iso_iters=None, max_iter=40):
-        p = _plan(acpd.Starts(names=starts, warm_iters=iso_iters), transform_class(transform),
+    def resolve(transform, noise, starts=None, warm_iters=None, max_iter=40):
+        p = _plan(acpd.Starts(names=starts, warm_iters=warm_iters), transform_class(transform),
                   noise, max_iter, 3)
         return p.names, p.warm_limits, p.warm_iters  # the cap: the largest start limit
 
     assert resolve("nonrigid", "anisotropic") == (("cold", "isotropic"), (0, 20), 20)
-    assert resolve("nonrigid", "diagonal", iso_iters=7) == (("cold", "isotropic"), (0, 7), 7)
+    assert resolve("nonrigid", "diagonal", warm_iters=7) == (("cold", "isotropic"), (0, 7), 7)
     assert resolve("affine", "anisotropic") == (("isotropic",), (20,), 20)
     assert resolve("rigid", "anisotropic") == (("isotropic",), (20,), 20)
-    assert resolve("rigid", "anisotropic", iso_iters=0) == (("cold",), (0,), 0)
+    assert resolve("rigid", "anisotropic", warm_iters=0) == (("cold",), (0,), 0)
     assert resolve("nonrigid", "isotropic") == (("cold",), (0,), 0)
     r = acpd.register(small.X, small.Y, noise="isotropic", starts=("isotropic", "cold"),
                       max_iter=20)
@@ -99,8 +88,8 @@ def test_defaults_per_model(small):
 
 
 def test_map_and_vmap_of_starts_agree(trap):
-    a = acpd.register(trap.X, trap.Y, starts_strategy="map")
-    b = acpd.register(trap.X, trap.Y, starts_strategy="vmap")
+    a = acpd.register(trap.X, trap.Y, starts=acpd.Starts(strategy="map"))
+    b = acpd.register(trap.X, trap.Y, starts=acpd.Starts(strategy="vmap"))
     np.testing.assert_allclose(np.asarray(a.moved), np.asarray(b.moved), atol=1e-11)
     np.testing.assert_array_equal(np.asarray(a.start_iters), np.asarray(b.start_iters))
     assert int(a.start) == int(b.start)
@@ -195,10 +184,10 @@ def test_starts_validation(small):
                      (("cold", "cold"), "duplicate"), (3, "start names from")]:
         with pytest.raises(ValueError, match=msg):
             acpd.register(X, Y, starts=bad)
-    with pytest.raises(ValueError, match="iso_iters"):
-        acpd.register(X, Y, starts=("isotropic",), iso_iters=0)
-    with pytest.raises(ValueError, match="starts_strategy"):
-        acpd.register(X, Y, starts_strategy="pmap")
+    with pytest.raises(ValueError, match="warm_iters"):
+        acpd.register(X, Y, starts=acpd.Starts(names=("isotropic",), warm_iters=0))
+    with pytest.raises(ValueError, match="strategy"):
+        acpd.register(X, Y, starts=acpd.Starts(strategy="pmap"))
     assert acpd.register(X, Y, starts="cold", max_iter=5).starts == ("cold",)
 
 
@@ -264,13 +253,13 @@ def test_bic_falls_back_to_cpd_under_isotropic_noise(iso_case, small):
     h = np.asarray(res.history)
     assert np.all(np.isnan(h[int(res.n_iter):])) and np.all(np.isfinite(h[:int(res.n_iter)]))
     # select="objective" keeps the anisotropic fit; anisotropic noise never falls back
-    obj = acpd.register(X, Y, select="objective")
+    obj = acpd.register(X, Y, starts=acpd.Starts(select="objective"))
     assert not bool(obj.isotropic_fallback)
     assert float(obj.objective) == pytest.approx(float(np.min(np.asarray(res.start_objectives))),
                                                  rel=1e-12)
     assert not bool(acpd.register(small.X, small.Y).isotropic_fallback)
     with pytest.raises(ValueError, match="select"):
-        acpd.register(X, Y, select="aic")
+        acpd.register(X, Y, starts=acpd.Starts(select="aic"))
 
 
 @pytest.mark.slow
@@ -280,8 +269,8 @@ def test_gradient_through_the_isotropic_fallback_matches_fd(iso_case, grad_mode)
     X, Y = jnp.asarray(iso_case.X), jnp.asarray(iso_case.Y)
     c = jax.random.normal(jax.random.PRNGKey(2), Y.shape)
     kw = dict(w=0.05, grad_mode=grad_mode,
-              **(dict(tol=1e-12, max_iter=400, iso_iters=300) if grad_mode == "implicit"
-                 else dict(tol=1e-5, max_iter=60)))
+              **(dict(tol=1e-12, max_iter=400, starts=acpd.Starts(warm_iters=300))
+                 if grad_mode == "implicit" else dict(tol=1e-5, max_iter=60)))
 
     def loss(Xv):
         return jnp.sum(acpd.register(Xv, Y, **kw).moved * c)

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import central_difference
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
@@ -92,7 +93,7 @@ def test_inverse_transform_gradient_and_validation():
     g = jax.grad(f)(Z)
     v = jax.random.normal(jax.random.PRNGKey(1), Z.shape)
     h = 1e-6
-    fd = (f(Z + h * v) - f(Z - h * v)) / (2 * h)
+    fd = central_difference(f, Z, v, h)
     assert float(jnp.vdot(g, v)) == pytest.approx(float(fd), rel=1e-6)
     with pytest.raises(ValueError, match="iters"):
         res.inverse_transform(Z, iters=0)
