@@ -509,8 +509,9 @@ def register(
       w: weight of the uniform outlier component, in [0, 1).
       max_iter: maximum number of EM iterations (static: sets the history length).
       tol: stop when |E_k - E_{k-1}| <= max(tol |E_k|, r), r the run's rounding level (the
-        largest increase of E seen so far, 0 until one is seen); 0 runs exactly ``max_iter``
-        iterations.
+        largest increase of E seen so far, 0 until one is seen); 0 runs ``max_iter`` iterations
+        unless E stops changing at all (a change of exactly 0: the iterate is then as close to
+        the fixed point as the objective can resolve).
       normalize: centre and scale X and Y separately (CPD MATLAB); outputs are mapped back to X's
         frame.
       low_rank: None for the exact kernel, or K for the top-K kernel eigenpairs (Woodbury solve).
