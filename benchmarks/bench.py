@@ -91,7 +91,7 @@ def run_ours(X, Y, iters, noise, low_rank, cold_only=False):
 
     def call():
         # one start: s/iteration is the cost of one EM iteration (the default non-rigid
-        # anisotropic run has two starts, so twice the iterations; benchmarks/bench_starts.py)
+        # anisotropic run has two starts, so twice the iterations; benchmarks/starts.py cost)
         r = acpd.register(X, Y, noise=noise, low_rank=low_rank, beta=BETA, lam=LAM, w=0.0,
                           max_iter=iters, tol=0.0, normalize=False, starts=("cold",))
         jax.block_until_ready(r.moved)

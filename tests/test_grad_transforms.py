@@ -8,7 +8,8 @@ w (every transform has w; beta and lam only the kernel models, checked in tests/
 The implicit rule differentiates the fixed point, the unrolled mode exactly the iterations run;
 both are checked against differences of the loss, and against each other (tighter: the
 differences are limited by the loss's smoothness, see ``BOUND``).  One quick representative per
-transform; the rest are slow.
+transform for non-rigid and rigid (affine and rigid+nonrigid share their machinery and are
+checked by the slow set, with every other combination).
 """
 
 from __future__ import annotations
@@ -81,12 +82,12 @@ CASES = [
     ("rigid", dict(transform="rigid", max_iter=400), True, ("implicit", "unrolled")),
     ("rigid-scale-free", dict(transform="rigid", scale=False, max_iter=400), False,
      ("implicit", "unrolled")),
-    ("affine", dict(transform="affine", max_iter=400), True, ("implicit", "unrolled")),
+    ("affine", dict(transform="affine", max_iter=400), False, ("implicit", "unrolled")),
     # rigid+nonrigid: on this case its EM has no fixed point within reach (the objective still
     # falls by ~1e-5 per iteration after 1500 iterations: the rotation and the deformation trade
     # slowly), so the implicit rule, which differentiates a fixed point, cannot be checked
     # against differences of the loop here; the unrolled mode differentiates the iterations run
-    ("rigid+nonrigid", dict(transform="rigid+nonrigid", max_iter=60), True, ("unrolled",)),
+    ("rigid+nonrigid", dict(transform="rigid+nonrigid", max_iter=60), False, ("unrolled",)),
     ("nonrigid-x_cov", dict(x_cov=np.full(60, 4e-4), max_iter=400), False,
      ("implicit", "unrolled")),
     ("rigid-landmarks", dict(transform="rigid", max_iter=400,

@@ -10,7 +10,8 @@ from helpers import assert_nonincreasing
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
 
-STATIC = ("transform", "noise", "max_iter", "normalize", "low_rank", "order", "block")
+STATIC = ("transform", "noise", "max_iter", "normalize", "low_rank", "order", "starts",
+          "downsample", "estep")
 OPTS = dict(noise="anisotropic", max_iter=30)
 
 
@@ -27,7 +28,13 @@ def _close(a, b, atol=1e-10):
     assert int(a.n_iter) == int(b.n_iter)
 
 
-def test_jit_equals_eager(case):
+def test_a_users_jit_of_register_equals_register(case):
+    """``jax.jit(register)`` (traced inputs: the boundary checks are skipped, the options are the
+    user's static arguments, everything runs inside the user's program) equals a plain call,
+    which runs the library's own compiled program on concrete inputs; and new values of the
+    traced arguments reuse the user's one compilation.  (There is no eager path to compare
+    with: ``register`` always runs compiled programs; the chunked progress path, another set
+    of programs, is compared with the one program in tests/test_compile_progress.py.)"""
     jreg = jax.jit(acpd.register, static_argnames=STATIC)
     r_eager = acpd.register(case.X, case.Y, beta=2.0, lam=2.0, w=0.05, tol=1e-5, **OPTS)
     r_jit = jreg(jnp.asarray(case.X), jnp.asarray(case.Y), beta=2.0, lam=2.0, w=0.05, tol=1e-5,

@@ -114,10 +114,8 @@ def test_gpu_lowering_is_one_batched_call():
     batched cuSOLVER potrf and contains no loop."""
     As, bs = _spd(40, 3), jnp.asarray(rng.standard_normal((3, 40, 2)))
     traced = jax.jit(jax.vmap(spd_solve)).trace(As, bs)
-    try:
-        text = traced.lower(lowering_platforms=("cuda",)).as_text()
-    except Exception as e:  # cross-lowering unavailable in this jax build
-        pytest.skip(f"cannot lower for cuda here: {e}")
+    # the pinned jaxlib cross-lowers for CUDA on any host; a failure here is a failure
+    text = traced.lower(lowering_platforms=("cuda",)).as_text()
     assert re.findall(r"custom_call @(\w+)", text) == ["cusolver_potrf_ffi"]
     assert "stablehlo.while" not in text
     assert "tensor<3x40x40xf" in text

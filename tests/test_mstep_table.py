@@ -125,8 +125,10 @@ def _q_transform(tm, aux, Y, Sigma, st, hyper):
 
 
 def _transform_cases():
-    return [(t, n, v) for t in TRANSFORM_MODELS for n in NOISE_MODELS
-            for v in ("plain", "landmarks", "x_cov")]
+    """Every combination; the quick suite keeps the anisotropic noise model's (every transform
+    and variant), the rest run with the slow tests."""
+    return [(t, n, v) if n == "anisotropic" else pytest.param(t, n, v, marks=pytest.mark.slow)
+            for t in TRANSFORM_MODELS for n in NOISE_MODELS for v in ("plain", "landmarks", "x_cov")]
 
 
 def test_every_registered_transform_has_its_directions():

@@ -244,7 +244,7 @@ def _random_R(d, rng):
     return jnp.asarray(datasets.random_rotation(d, rng))
 
 
-@pytest.mark.parametrize("d", _cases([], [2, 3]))
+@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
 def test_metric_quad_is_Q_up_to_a_constant(d):
     """q(R, s) + const = Q(R, s, t(R, s)) = min_t Q(R, s, t): the translation elimination and
     the row-major vec conventions of J, H, At."""
@@ -297,7 +297,7 @@ def _quad_checks(scale, q, R, R1):
             jax.grad(f)(z), jax.hessian(f)(z))
 
 
-@pytest.mark.parametrize("d", _cases([], [2, 3]))
+@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
 def test_mm_bound_and_derivatives_general_H(d):
     rng = np.random.default_rng(11 + d)
     for q in _general_quads(d, rng):
@@ -326,7 +326,7 @@ def _q_rot_local(scale, q, R, w):
     return f(w), jax.grad(f)(w), jax.hessian(f)(w)
 
 
-@pytest.mark.parametrize("d", _cases([], [2, 3]))
+@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
 def test_rotation_solver_monotone_and_converged_general_H(d):
     rng = np.random.default_rng(5 + d)
     k = d * (d - 1) // 2
@@ -384,7 +384,7 @@ def test_rigid_metric_update_vmaps():
             np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=0, atol=1e-11)
 
 
-@pytest.mark.parametrize("d", _cases([], [2, 3]))
+@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
 def test_rigid_metric_jvp_matches_finite_differences(d):
     X, Y, st, Sigma, rng = _percov_problem(d, 4)
     tm = Rigid(n_inner=20)

@@ -311,7 +311,8 @@ def test_anisotropic_rigid_recovers_rotation_better(capsys):
     assert rows[:, 1].mean() < 0.5 * rows[:, 0].mean()
 
 
-@pytest.mark.parametrize("transform,noise", [("rigid", "isotropic"), ("rigid", "anisotropic")])
+@pytest.mark.parametrize("transform,noise", [("rigid", "isotropic"), ("rigid", "anisotropic"),
+                                             ("affine", "anisotropic")])
 def test_equivariant_under_rigid_motion_of_both_sets(transform, noise):
     rng = np.random.default_rng(5)
     Y = datasets.blob(150, seed=1)

@@ -141,7 +141,7 @@ def test_every_transform_declares_its_capabilities(name):
             acpd.register(X, X, scale=False, **kw)
     if not cls.rotation_init:
         with pytest.raises(ValueError, match="init"):
-            acpd.register(X, X, init="pca", **kw)
+            acpd.register(X, X, starts=acpd.Starts(init="pca"), **kw)
 
 
 def test_the_command_line_offers_the_registry():

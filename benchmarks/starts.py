@@ -1,0 +1,271 @@
+"""The EM starts measured: their cost, start schedules beyond the default, and rigid/affine starts.
+
+    python benchmarks/starts.py cost                        # M = N = 1500, exact kernel
+    python benchmarks/starts.py cost --n 3000 --iters 15 --repeats 5
+    python benchmarks/starts.py schedules                   # face50 (needs ../shared/data)
+    python benchmarks/starts.py rigid-affine
+
+Subcommands (``python benchmarks/starts.py SUB --help`` prints each one's full description):
+
+* ``cost``: the time of ``register(starts=...)`` against one isotropic (CPD) registration, at a
+  fixed number of EM iterations (non-rigid, a synthetic 3-D blob);
+* ``schedules``: start schedules beyond the default -- is a third start (a short isotropic
+  warm-up) worth it?  (CPD's face50, non-rigid);
+* ``rigid-affine``: which starts rigid and affine registration should use (the measurements
+  behind ``default_starts``).
+
+Each prints the same figures, in the same format, as the separate script it replaces
+(``bench_starts.py``, ``starts_schedules.py`` and ``starts_rigid_affine.py``).  All run in
+float64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import rmse, rotation_angle_deg  # noqa: E402
+
+import aniso_cpd_jax as acpd  # noqa: E402
+from aniso_cpd_jax import datasets, diff, em  # noqa: E402
+from aniso_cpd_jax.api import Config, _register_impl  # noqa: E402
+
+FACE50 = Path(__file__).resolve().parents[2] / "shared" / "data" / "cpd" / "face50"
+CAP = 75  # max_iter // 2 for the default max_iter = 150
+
+# the methods compared by ``rigid-affine``
+RIGID_AFFINE_CONFIGS = {"CPD": dict(noise="isotropic"), "cold": dict(starts=("cold",)),
+                        "isotropic start": dict(starts=("isotropic",)),
+                        "both starts": dict(starts=("cold", "isotropic"))}
+
+
+# ---------------------------------------------------------------------------------------- cost
+
+def cost(a):
+    """Cost of several starts: ``register(starts=...)`` against one isotropic (CPD) registration.
+
+        python benchmarks/starts.py cost                        # M = N = 1500, exact kernel
+        python benchmarks/starts.py cost --n 3000 --iters 15 --repeats 5
+
+    Every configuration runs the same number of EM iterations (``tol=0``, ``max_iter=--iters``), so
+    the ratio measures the cost of the schedule, not of convergence:
+
+    * ``isotropic``: CPD (one start) -- the reference, ratio 1;
+    * ``cold``: the anisotropic model, one start;
+    * ``isotropic start``: the anisotropic model after an isotropic warm-up (one start);
+    * ``default (map)``: both starts, one after the other inside one compiled program;
+    * ``default (vmap)``: both starts as one vectorised loop.
+
+    A 3-D blob with a smooth deformation and rotated anisotropic noise, float64, non-rigid,
+    beta = lam = 2.  Times are warm (the compiled function's second and later calls), medians of
+    interleaved repeats; the first call is reported separately (compilation included).  Compare the
+    ratios within one run: the machine is shared.
+    """
+    case = datasets.synthetic_case(a.n, stds=(0.01, 0.01, 0.05), seed=0)
+    X, Y = case.X, case.Y
+    common = dict(max_iter=a.iters, tol=0.0, low_rank=a.low_rank)
+    warm = a.iters // 2
+    configs = {
+        "isotropic": dict(noise="isotropic"),
+        "cold": dict(starts=("cold",)),
+        "isotropic start": dict(starts=acpd.Starts(("isotropic",), warm_iters=warm)),
+        "default (map)": dict(starts=acpd.Starts(("cold", "isotropic"), warm_iters=warm,
+                                                 strategy="map")),
+        "default (vmap)": dict(starts=acpd.Starts(("cold", "isotropic"), warm_iters=warm,
+                                                  strategy="vmap")),
+    }
+    first, times, moved = {}, {k: [] for k in configs}, {}
+    for k, c in configs.items():
+        t0 = time.perf_counter()
+        r = acpd.register(X, Y, **common, **c)
+        r.moved.block_until_ready()
+        first[k] = time.perf_counter() - t0
+        moved[k] = np.asarray(r.moved)
+    for _ in range(a.repeats):
+        for k, c in configs.items():
+            t0 = time.perf_counter()
+            acpd.register(X, Y, **common, **c).moved.block_until_ready()
+            times[k].append(time.perf_counter() - t0)
+    base = np.median(times["isotropic"])
+    print(f"jax {jax.__version__}, {jax.devices()[0].platform}; M = N = {a.n}, "
+          f"{'exact kernel' if a.low_rank is None else f'rank {a.low_rank}'}, {a.iters} iterations "
+          f"(tol 0), float64, median of {a.repeats}")
+    print(f"{'configuration':18s} {'warm s':>8s} {'ratio':>7s} {'first s':>8s}")
+    for k in configs:
+        med = np.median(times[k])
+        print(f"{k:18s} {med:8.3f} {med / base:7.2f} {first[k]:8.2f}")
+    print("max |moved(map) - moved(vmap)|:",
+          float(np.max(np.abs(moved["default (map)"] - moved["default (vmap)"]))))
+
+
+# ----------------------------------------------------------------------------------- schedules
+
+def run_schedule(X, Y, noise, limits):
+    """register(X, Y, noise=noise) with one start per warm-up limit (the compiled program, called
+    with a start plan that ``register(starts=...)`` cannot spell: several warm-up limits)."""
+    one_x, one_y = jnp.ones(X.shape[0]), jnp.ones(Y.shape[0])
+    f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
+    plan = em.StartPlan(names=tuple(f"start{i}" for i in range(len(limits))), warm_limits=limits,
+                        inits=(0,) * len(limits), strategy="map", select="objective")
+    config = Config(transform="nonrigid", noise=noise, max_iter=150, normalize=True, low_rank=None,
+                    order="cpd", grad_mode=diff.as_grad_mode("implicit"), scale=True, plan=plan,
+                    downsample=None, estep=acpd.EStep())
+    r = _register_impl(jnp.asarray(X), jnp.asarray(Y), one_x, one_y, f(2.0), f(2.0), f(0.0), f(1e-5),
+                       config=config)
+    return np.asarray(r.moved), int(np.sum(np.asarray(r.start_iters)))
+
+
+def schedules(a):
+    """Start schedules beyond the default: is a third start (a short isotropic warm-up) worth it?
+
+        python benchmarks/starts.py schedules                   # face50 (needs ../shared/data)
+
+    Each schedule is a tuple of warm-up limits, one per start (0 = cold start, k = isotropic
+    warm-up of at most k iterations, then the anisotropic model); the start with the lowest final
+    objective wins (``select="objective"`` in the ``aniso_cpd_jax.em.StartPlan`` given to the
+    compiled program; the public ``register(starts=...)`` names limits 0 and
+    ``Starts(warm_iters=...)``).  Data: CPD's face50 -- the face X.txt registered onto each of the
+    50 real deformations Y_k observed under rotated anisotropic noise (std 0.005, 0.005, 0.05 of
+    the RMS radius along random axes), the points shuffled.  Faces 1-25 choose, 26-50 are held out.
+    Reports the mean RMSE to the noise-free face, the worst per-face ratio to CPD and the mean total
+    number of EM iterations (all starts), per half.
+    """
+    if not (FACE50 / "X.txt").exists():
+        print(f"face50 not found under {FACE50}: nothing to do")
+        return
+    Y = np.loadtxt(FACE50 / "X.txt")
+    sched = {"cold only (paper)": (0,), "isotropic only": (CAP,),
+             "default: cold + isotropic": (0, CAP), "cold + 5-iteration warm-up + isotropic": (0, 5, CAP),
+             "cold + 10-iteration warm-up + isotropic": (0, 10, CAP)}
+    rm = {k: [] for k in sched}
+    it = {k: [] for k in sched}
+    cpd = []
+    for k in range(1, 51):
+        T = np.loadtxt(FACE50 / f"Y_{k:02d}.txt")
+        rng = np.random.default_rng(k)
+        R = datasets.random_rotation(3, rng)
+        X = T + datasets.anisotropic_noise(len(T), (0.005, 0.005, 0.05), R, seed=1000 + k)
+        X = X[rng.permutation(len(X))]
+        err = lambda m: rmse(m, T)  # noqa: E731
+        cpd.append(err(run_schedule(X, Y, "isotropic", (0,))[0]))
+        for name, lim in sched.items():
+            m, n = run_schedule(X, Y, "anisotropic", lim)
+            rm[name].append(err(m))
+            it[name].append(n)
+    cpd = np.array(cpd)
+    for half, sl in (("faces 1-25 (choose)", slice(0, 25)), ("faces 26-50 (held out)", slice(25, 50))):
+        print(f"\n{half}: CPD mean RMSE {cpd[sl].mean():.4f}")
+        print(f"  {'schedule':42s} {'mean RMSE':>9s} {'vs CPD':>7s} {'worst ratio':>11s} {'iterations':>10s}")
+        for name in sched:
+            r = np.array(rm[name])[sl]
+            print(f"  {name:42s} {r.mean():9.4f} {100 * (r.mean() / cpd[sl].mean() - 1):+6.1f}% "
+                  f"{np.max(r / cpd[sl]):11.2f} {np.mean(np.array(it[name])[sl]):10.1f}")
+
+
+# -------------------------------------------------------------------------------- rigid-affine
+
+def _rodrigues(axis, angle):
+    """The 3-D rotation by ``angle`` radians about ``axis``.  Not ``_common.axis_rotation``: that
+    forms ``(1 - cos) * (K @ K)``, this ``((1 - cos) * K) @ K`` as the recorded figures were
+    computed, and the two differ in the last bit for most of the seeds used here."""
+    a = axis / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def rigid():
+    ok = {k: 0 for k in RIGID_AFFINE_CONFIGS}
+    err = {k: [] for k in RIGID_AFFINE_CONFIGS}
+    for ang in (60, 90):
+        for seed in range(12):
+            rng = np.random.default_rng(1000 * ang + seed)
+            Y = datasets.blob(150, seed=seed)
+            Y = (Y - Y.mean(0)) / np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, 1)))
+            R = _rodrigues(rng.standard_normal(3), np.radians(ang))
+            X = Y @ R.T + datasets.anisotropic_noise(150, (0.01, 0.01, 0.15),
+                                                     datasets.random_rotation(3, rng), seed=seed)
+            for k, c in RIGID_AFFINE_CONFIGS.items():
+                R_est = np.asarray(acpd.register(X, Y, transform="rigid", **c).R)
+                # the angle of R_est^T R, with the products summed as the recorded figures were
+                e = rotation_angle_deg(R_est.T, R.T)
+                ok[k] += e < 1.0
+                err[k].append(e)
+    print("rigid, 24 registrations: found (< 1 deg) / median rotation error")
+    for k in RIGID_AFFINE_CONFIGS:
+        print(f"  {k:16s} {ok[k]:2d}/24  {np.median(err[k]):7.2f} deg")
+
+
+def affine():
+    print("affine, 16 seeds: mean RMSE / worst ratio to CPD")
+    for s in (0.1, 0.25):
+        res = {k: [] for k in RIGID_AFFINE_CONFIGS}
+        for seed in range(16):
+            rng = np.random.default_rng(seed)
+            case = datasets.synthetic_case(200, stds=(0.005, 0.005, 0.05), seed=seed, amplitude=0.0)
+            B = np.eye(3) + s * rng.standard_normal((3, 3))
+            X, truth = case.X @ B.T, case.X_clean @ B.T
+            for k, c in RIGID_AFFINE_CONFIGS.items():
+                moved = np.asarray(acpd.register(X, case.Y, transform="affine", **c).moved)
+                res[k].append(rmse(moved, truth))
+        a = {k: np.array(v) for k, v in res.items()}
+        for k in RIGID_AFFINE_CONFIGS:
+            print(f"  s = {s:4.2f} {k:16s} {a[k].mean():.4f}  {np.max(a[k] / a['CPD']):7.2f}")
+
+
+def rigid_affine(a):
+    """Which starts should rigid and affine registration use?  (The measurements behind
+    ``default_starts``.)
+
+        python benchmarks/starts.py rigid-affine
+
+    Rigid: 3-D blobs (150 points, unit RMS radius), rotated by 60 and 90 degrees about random axes,
+    noise std 0.01, 0.01, 0.15 along random axes, 12 seeds per angle; success = rotation error < 1
+    degree.  Affine: 200-point blobs mapped by B = I + s N(0, 1) (s = 0.1 and 0.25), noise std
+    0.005, 0.005, 0.05, 16 seeds; RMSE of the moved model to the noise-free truth.  Methods: CPD
+    (isotropic noise), the anisotropic model with the cold start, with the isotropic warm-up start,
+    and with both (the lower final objective wins).  Default tol and max_iter, float64.
+    """
+    rigid()
+    affine()
+
+
+# ---------------------------------------------------------------------------------------- main
+
+def _summary(fn):
+    """The first sentence of a subcommand's docstring (up to its first blank line), one line."""
+    return " ".join(inspect.getdoc(fn).split("\n\n", 1)[0].split())
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def add(name, fn):
+        p = sub.add_parser(name, help=_summary(fn), description=inspect.getdoc(fn),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        p.set_defaults(func=fn)
+        return p
+
+    p = add("cost", cost)
+    p.add_argument("--n", type=int, default=1500, help="M = N")
+    p.add_argument("--iters", type=int, default=15, help="EM iterations (tol = 0)")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--low-rank", type=int, default=None)
+    add("schedules", schedules)
+    add("rigid-affine", rigid_affine)
+    a = ap.parse_args(argv)
+    a.func(a)
+
+
+if __name__ == "__main__":
+    main()
