@@ -20,8 +20,16 @@ def test_downsample_maps_every_model_point_through_the_fit(case):
     yi, xi = np.asarray(r.y_index), np.asarray(r.x_index)
     assert r.moved.shape == case.Y.shape and r.P1.shape == (120,) and r.Pt1.shape == (120,)
     assert len(np.unique(yi)) == 120 and np.all(np.diff(yi) > 0) and np.all(np.diff(xi) > 0)
-    # moved is the fitted field applied to all of Y; on the kept points it is the fit's T(Y_K)
+    # moved is the fitted field applied to all of Y
     np.testing.assert_allclose(np.asarray(r.moved), np.asarray(r.transform(case.Y)), atol=1e-10)
+    # on the kept points it is the fit's T(Y_K): an independent registration of the kept sets
+    # alone (normalize=False, so both runs share the frame) moves them to the same places
+    rn = acpd.register(case.X, case.Y, downsample=120, max_iter=40, normalize=False)
+    yk, xk = np.asarray(rn.y_index), np.asarray(rn.x_index)
+    direct = acpd.register(case.X[xk], case.Y[yk], max_iter=40, normalize=False)
+    assert int(direct.n_iter) == int(rn.n_iter)
+    np.testing.assert_allclose(np.asarray(rn.moved)[yk], np.asarray(direct.moved), atol=1e-10)
+    np.testing.assert_allclose(np.asarray(rn.cov), np.asarray(direct.cov), rtol=1e-10)
     assert np.isfinite(float(r.objective))
     # different seeds keep different points; the same seed the same ones
     r2 = acpd.register(case.X, case.Y, downsample=acpd.Downsample(120, seed=1), max_iter=40)
@@ -55,9 +63,27 @@ def test_subsample_skips_weight_zero_points():
 @pytest.mark.slow
 def test_downsample_under_jit_vmap_and_rigid(case):
     Xs = jnp.stack([jnp.asarray(case.X), jnp.asarray(case.X[::-1])])
-    f = jax.jit(jax.vmap(lambda X: acpd.register(X, case.Y, downsample=100, max_iter=20).moved))
-    out = f(Xs)
-    assert out.shape == (2,) + case.Y.shape and np.all(np.isfinite(np.asarray(out)))
+    reg = lambda X: acpd.register(X, case.Y, downsample=100, max_iter=20)  # noqa: E731
+
+    def fields(X):
+        r = reg(X)
+        return r.moved, r.cov, r.y_index, r.x_index
+
+    out = jax.jit(jax.vmap(fields))(Xs)
+    assert out[0].shape == (2,) + case.Y.shape
+    # each vmapped item is that registration run alone: the same kept points, moved points and
+    # Sigma (measured: moved to 3.8e-14, Sigma to 3.8e-14 of its largest entry; bounds 1e-12,
+    # ~25x above)
+    for i in range(2):
+        r = reg(Xs[i])
+        np.testing.assert_array_equal(np.asarray(out[2][i]), np.asarray(r.y_index))
+        np.testing.assert_array_equal(np.asarray(out[3][i]), np.asarray(r.x_index))
+        np.testing.assert_allclose(np.asarray(out[0][i]), np.asarray(r.moved), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(out[1][i]), np.asarray(r.cov), rtol=0,
+                                   atol=1e-12 * float(np.abs(np.asarray(r.cov)).max()))
+    # the two items registered different observed subsets (X reversed, the same indices): the
+    # check compares two different runs (their moved points differ by up to 0.33)
+    assert np.abs(np.asarray(out[0][0]) - np.asarray(out[0][1])).max() > 1e-2
     r = acpd.register(case.X, case.Y, transform="rigid", downsample=100, max_iter=30)
     np.testing.assert_allclose(np.asarray(r.moved),
                                float(r.s) * case.Y @ np.asarray(r.R).T + np.asarray(r.t),

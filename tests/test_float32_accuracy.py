@@ -49,14 +49,24 @@ def _pair(case, **kw):
     return r64, r32
 
 
+def _check_sigma(r64, r32):
+    """float32's Sigma against float64's.  Its error is relative to Sigma's largest entry, so the
+    two small eigenvalues (~2.5e-5 against 8.1e-4) carry most of it.  Measured, exact kernel /
+    low_rank=100, with XLA's optimisations off and on: eigenvalues to 8.8e-3 / 1.1e-2 and
+    6.1e-3 / 1.9e-2 relative (the largest to 4.8e-4 at most), entries to 8.8e-4 of the largest
+    entry at most.  Bounds: 0.05 relative on the eigenvalues (2.6x above) and 3e-3 of the
+    largest entry on the entries (3.4x above; this also checks the axes)."""
+    C64, C32 = np.asarray(r64.cov), np.asarray(r32.cov, np.float64)
+    np.testing.assert_allclose(np.linalg.eigvalsh(C32), np.linalg.eigvalsh(C64), rtol=0.05)
+    np.testing.assert_allclose(C32, C64, rtol=0, atol=3e-3 * np.abs(C64).max())
+
+
 def test_float32_exact_kernel_within_1_2x_of_float64(case):
     r64, r32 = _pair(case)
     a, b = rmse(r64.moved, case.X_clean), rmse(r32.moved, case.X_clean)
     assert a < 0.01  # both registered (unregistered: ~0.1)
     assert b <= 1.2 * a, (a, b)  # before the fix: 2.1x
-    ev64 = np.linalg.eigvalsh(np.asarray(r64.cov))
-    ev32 = np.linalg.eigvalsh(np.asarray(r32.cov, np.float64))
-    np.testing.assert_allclose(ev32, ev64, rtol=0.1)
+    _check_sigma(r64, r32)
 
 
 @pytest.mark.slow
@@ -67,7 +77,5 @@ def test_float32_low_rank_within_1_2x_of_float64(case):
     a, b = rmse(r64.moved, case.X_clean), rmse(r32.moved, case.X_clean)
     assert a < 0.01
     assert b <= 1.2 * a, (a, b)
-    ev64 = np.linalg.eigvalsh(np.asarray(r64.cov))
-    ev32 = np.linalg.eigvalsh(np.asarray(r32.cov, np.float64))
-    np.testing.assert_allclose(ev32, ev64, rtol=0.1)
+    _check_sigma(r64, r32)
 

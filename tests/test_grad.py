@@ -132,8 +132,12 @@ def test_unrolled_K_steps_and_agreement(problem, implicit):
         if tol == 1e30:
             assert K == 2
             vg = lambda *a: (vg_t(*a, tol)[0][0], vg_t(*a, tol)[1])  # noqa: E731
+            # measured at H = 1e-5: 2.0e-9 (X), 2.5e-10 (Y), 7.8e-9 (beta), 6.7e-10 (lam); with
+            # XLA's optimisations on 1.8e-9, 2.4e-10, 1.1e-9, 1.1e-9 (docs/benchmarks.md: 1.5e-9,
+            # 2.5e-10, 3.3e-9, 2.4e-10); truncation (X) and rounding (beta) limited.  Bound
+            # 5e-8, ~6x above the largest
             for name, (ad, fd) in fd_check(vg, X, Y, dirs).items():
-                assert rel(ad, fd) < 1e-5, (K, name, ad, fd)
+                assert rel(ad, fd) < 5e-8, (K, name, ad, fd)
         errs.append((K, max(float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b)) for a, b in zip(g, g_imp))))
     (K0, e0), (K1, e1), (K2, e2) = errs
     assert K0 < K1 < K2 == 120

@@ -321,6 +321,21 @@ def test_float32_and_downsample():
     assert rmse(r32.moved, c.truth) < 1.2 * rmse(r64.moved, c.truth)
     rd = ac.register(c.X, c.Y, x_cov=c.x_cov, downsample=120)
     assert rd.moved.shape == c.Y.shape and np.all(np.isfinite(np.asarray(rd.moved)))
+    np.testing.assert_allclose(np.asarray(rd.moved), np.asarray(rd.transform(c.Y)), atol=1e-10)
+    # the downsampled fit is the per-point registration of the kept points alone, each kept
+    # observed point with its own covariance (normalize=False: both runs share the frame; one
+    # start and 30 iterations keep it quick).  Measured: the kept moved points (size ~1.3) agree
+    # to 2.1e-14, Sigma bit for bit; bounds 1e-12 (~50x) and 1e-12 relative.  (Registering
+    # them with the x_cov of 120 other points instead moves them 0.096 away.)
+    kw = dict(normalize=False, max_iter=30, starts=("cold",))
+    rn = ac.register(c.X, c.Y, x_cov=c.x_cov, downsample=120, **kw)
+    yk, xk = np.asarray(rn.y_index), np.asarray(rn.x_index)
+    direct = ac.register(c.X[xk], c.Y[yk], x_cov=c.x_cov[xk], **kw)
+    assert int(rn.n_iter) == int(direct.n_iter)
+    np.testing.assert_allclose(np.asarray(rn.moved)[yk], np.asarray(direct.moved), rtol=0,
+                               atol=1e-12)
+    np.testing.assert_allclose(np.asarray(rn.cov), np.asarray(direct.cov), rtol=1e-12)
+    assert np.abs(np.asarray(direct.moved) - c.Y[yk]).max() > 0.1  # the kept points moved
 
 
 @pytest.mark.slow

@@ -1,7 +1,8 @@
 """Isotropic non-rigid registration is CPD itself: it equals pycpd's DeformableRegistration.
 
 Same model (alpha = lam, beta, w), normalize=False, tol=0 and the same iteration count: the moved
-points and sigma^2 agree to 1e-8 relative.
+points agree to float64 rounding (RTOL_MOVED, relative to their largest coordinate) and sigma^2
+to rounding amplified by its cancelling sums (RTOL_SIGMA2).
 """
 
 import numpy as np
@@ -13,7 +14,13 @@ from pycpd import DeformableRegistration
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
 
-RTOL = 1e-8
+#: measured max |moved - pycpd| / max |pycpd|: 2.9e-12 (face), 4.3e-13 (fish), 1.5e-13 (blob),
+#: with XLA's optimisations on or off; bound ~7x above the largest
+RTOL_MOVED = 2e-11
+#: measured relative sigma^2 difference: 3.2e-10 (face: its final sigma^2, 1.2e-6, is the
+#: difference of sums 3e5 times larger, so eps * 3e5 ~ 7e-11 per evaluation), 3.6e-11 (fish),
+#: 6.3e-13 (blob); bound ~6x above the largest
+RTOL_SIGMA2 = 2e-9
 
 
 def _fish():
@@ -45,8 +52,8 @@ def _compare(X, Y, *, lam, beta, w, K):
     np.testing.assert_array_equal(cov - np.diag(np.diag(cov)), np.zeros((d, d)))
     dm = np.abs(moved - TY).max() / np.abs(TY).max()
     ds = abs(cov[0, 0] - ref.sigma2) / ref.sigma2
-    assert dm <= RTOL, f"moved differs from pycpd by {dm:.2e} (relative)"
-    assert ds <= RTOL, f"sigma2 differs from pycpd by {ds:.2e} (relative)"
+    assert dm <= RTOL_MOVED, f"moved differs from pycpd by {dm:.2e} (relative)"
+    assert ds <= RTOL_SIGMA2, f"sigma2 differs from pycpd by {ds:.2e} (relative)"
     # the registration did something: the points moved, sigma2 shrank from its start
     assert np.abs(TY - Y).max() > 1e-2 * np.abs(Y).max()
     return dm, ds

@@ -208,11 +208,41 @@ def test_init_pca_rescues_large_rotations():
 def test_default_gradient_with_a_held_parameter():
     """The implicit (jvp-rule) gradient with respect to a hyper-parameter works when the EM map
     holds a parameter constant (rigid+nonrigid's scale; rigid with scale=False): it used to fail
-    to transpose.  Rigid with scale=False converges, so it is checked against FD too."""
+    to transpose.  Both are checked against finite differences where EM reaches its fixed point.
+
+    rigid+nonrigid: on small cases its EM often has no fixed point within reach (the objective
+    keeps falling ~1e-5 per iteration while rotation and deformation trade), and the implicit
+    rule differentiates a fixed point.  This case converges (status 0: E stops changing, at
+    tol=0): a 3-D blob, 60 observed points for 30 model points, noise well above the shape's
+    detail and a stiff field (lam = 200): ~145 iterations (at lam = 2 and 10 E still falls
+    after 3000)."""
+    c = datasets.synthetic_case(60, stds=(0.05, 0.05, 0.05), seed=0, amplitude=0.06)
+    X3, Y3 = jnp.asarray(c.X), jnp.asarray(c.Y[::2])
+
+    def f(b):
+        r = acpd.register(X3, Y3, transform="rigid+nonrigid", beta=b, lam=200.0, tol=0.0,
+                          max_iter=400)
+        return jnp.sum(r.moved[:3] ** 2), r.status
+
+    vg = jax.jit(jax.value_and_grad(f, has_aux=True))  # one program for the gradient and FD
+    (_, status), ad = vg(2.0)
+    assert int(status) == 0
+    fv = lambda b: vg(b)[0]  # noqa: E731
+    # central differences at h and 2h, Richardson-extrapolated (O(h^4) truncation).  The loss is
+    # smooth only to ~1e-9 of its size (EM stops where E stops changing in float64, ~sqrt(eps)
+    # from the fixed point), so a large h.  Measured relative error at h = 2e-2: 2.9e-7 (1.3e-6
+    # with XLA's optimisations on, ACPD_TEST_XLA_OPT=1); at other h 3.7e-7 (4e-2), 5.6e-7
+    # (5e-3), 2.6e-6 (1e-2), 2e-5 (1e-3), 3e-4 (1e-4): noise-limited, not truncation.  Bound
+    # 1e-5, ~8x above the worst at this h
+    h = 2e-2
+    vals = {k: fv(2.0 + k * h) for k in (-2, -1, 1, 2)}
+    assert all(int(st) == 0 for _, st in vals.values())  # every difference point converged too
+    v = {k: float(val) for k, (val, _) in vals.items()}
+    d1, d2 = (v[1] - v[-1]) / (2 * h), (v[2] - v[-2]) / (4 * h)
+    fd = (4.0 * d1 - d2) / 3.0
+    assert abs(fd) > 1e-2  # the check is not vacuous (d/dbeta = 0.064)
+    np.testing.assert_allclose(float(ad), fd, rtol=1e-5)
     X, Y, _, _ = _case(angle=30.0, n=40)
-    f = lambda b: jnp.sum(acpd.register(X, Y, transform="rigid+nonrigid", beta=b,  # noqa: E731
-                                        max_iter=20).moved[:3] ** 2)
-    assert np.isfinite(float(jax.grad(f)(2.0)))
     g = lambda w: jnp.sum(acpd.register(X, Y, transform="rigid", scale=False, w=w,  # noqa: E731
                                         tol=1e-12, max_iter=500).moved[:3] ** 2)
     h = 1e-5

@@ -79,12 +79,18 @@ def _face50_check():
     C = np.asarray(br.result.moved)
     corr_err = np.mean([_rms(C[i], faces[i][sub]) for i in range(40)])
     spread = np.mean([_rms(faces[i][sub], template[sub]) for i in range(40)])
-    assert corr_err < 0.25 * spread, (corr_err, spread)
+    # docs/benchmarks.md: 7.4e-5 against 0.27 RMS between template and face (measured here:
+    # 6.9e-5, with XLA's optimisations on or off); bound 1.5e-4, 2x the documented figure
+    assert corr_err < 1.5e-4 and spread > 0.25, (corr_err, spread)
     # the model's leading modes carry the variance the true correspondences have
     truth_model = sm.pca(sm.generalized_procrustes(jnp.asarray(np.stack([f[sub] for f in faces[:40]])))[0])
     evr_true = np.asarray(truth_model[2] / truth_model[3])
     evr = np.asarray(model.explained_variance_ratio)
-    assert abs(evr[:3].sum() - evr_true[:3].sum()) < 0.15, (evr[:5], evr_true[:5])
+    # docs/benchmarks.md: the first five ratios are identical to three decimals to the truth's
+    # (measured: 5.3e-7 at most, 1.2e-6 on the sum of the first three); bound 1e-5 on each of
+    # the five, ~20x above (and far inside the documented 5e-4)
+    assert np.abs(evr[:5] - evr_true[:5]).max() < 1e-5, (evr[:5], evr_true[:5])
+    assert abs(evr[:3].sum() - evr_true[:3].sum()) < 1e-5, (evr[:5], evr_true[:5])
     errs = []
     for X in shuffled[test]:
         Cc = model.correspond(jnp.asarray(X))

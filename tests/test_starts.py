@@ -13,7 +13,7 @@ from aniso_cpd_jax import datasets
 @pytest.fixture(scope="module")
 def trap():
     """A generated 2-D case under anisotropic noise where the cold start falls into a far worse
-    optimum (measured: RMSE 0.040 against 0.014 for the isotropic start and 0.026 for CPD)."""
+    optimum (measured: RMSE 0.0400 against 0.0136 for the isotropic start and 0.0256 for CPD)."""
     return datasets.synthetic_case(90, stds=(0.003, 0.04), seed=2, shape="fish", amplitude=0.15)
 
 
@@ -29,8 +29,10 @@ def test_cold_trap_is_rescued(trap):
     assert res.starts == ("cold", "isotropic")
     assert res.start_name == "isotropic"
     e_cold, e_def, e_cpd = (rmse(r.moved, trap.X_clean) for r in (cold, res, cpd))
-    assert e_cold > 2.5 * e_def and e_cold > 1.3 * e_cpd  # the trap is real
-    assert e_def <= 0.7 * e_cpd
+    # measured ratios (the same with XLA's optimisations on or off, to 1e-11): cold / default
+    # 2.945, cold / CPD 1.561, default / CPD 0.530; bounds 5 % inside them
+    assert e_cold > 2.8 * e_def and e_cold > 1.48 * e_cpd  # the trap is real
+    assert e_def <= 0.56 * e_cpd
     assert not bool(res.isotropic_fallback)
     # the chosen start has the lowest objective, and the result is that start's
     objs = np.asarray(res.start_objectives)

@@ -49,8 +49,16 @@ def test_transform_equals_dense_formula(low_rank):
                                atol=1e-10)
     # jit and grad through transform
     tr = jax.jit(lambda r, Z: r.transform(Z))
-    g = jax.grad(lambda Z: jnp.sum(tr(res, Z) ** 2))(jnp.asarray(Z))
-    assert np.all(np.isfinite(np.asarray(g)))
+    loss = lambda Z: jnp.sum(tr(res, Z) ** 2)  # noqa: E731
+    Z = jnp.asarray(Z)
+    g = jax.grad(loss)(Z)
+    # against central differences along a random direction, h = 1e-4 (rounding-limited: measured
+    # 1.2e-9 relative exact, 7e-11 low-rank, up to 2e-9 over h = 1e-3 ... 1e-5 and three
+    # directions); bound 2e-8, 10x above
+    v = np.random.default_rng(10).standard_normal(Z.shape)
+    v = jnp.asarray(v / np.linalg.norm(v))
+    fd = float(central_difference(loss, Z, v, 1e-4))
+    np.testing.assert_allclose(float(jnp.vdot(g, v)), fd, rtol=2e-8)
 
 
 def test_transform_memory_does_not_grow_with_Z_times_M():
