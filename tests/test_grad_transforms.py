@@ -33,7 +33,9 @@ UNROLLED_BOUND = 1e-6
 #: the rigid fit with a stiff landmark term (alpha = 1e-3) converges more slowly, its loss is
 #: smooth to ~1e-7 only (finite differences at h = 1e-4 ... 4e-3 scatter by 1e-4 relative):
 #: measured 3.3e-4 (w) and 3.5e-6 (implicit against unrolled)
-LOOSE = {"rigid-landmarks": (1e-3, 1e-5)}
+#: the scale-free rigid fit, compiled with XLA's full optimisation (as .ci/run's slow tests are):
+#: measured 1.08e-4 (w) and 9.4e-6 (implicit against unrolled); 6e-6 / 2e-7 with it mostly off
+LOOSE = {"rigid-landmarks": (1e-3, 1e-5), "rigid-scale-free": (3e-4, 3e-5)}
 
 
 @pytest.fixture(scope="module")
