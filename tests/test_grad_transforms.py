@@ -28,8 +28,10 @@ H = 1e-4
 #: so the loss is smooth only to ~1e-9 of its size; h = 1e-4 (1e-3 for w) with Richardson
 #: extrapolation then leaves up to ~3e-5 (measured over these cases)
 BOUND = 1e-4
-#: implicit against unrolled at the fixed point (measured: up to 2e-7)
-UNROLLED_BOUND = 1e-6
+#: implicit against unrolled at the fixed point: the unrolled derivative converges with the
+#: iterates, linearly, and the loop stops ~sqrt(eps) from the fixed point (measured: up to 2e-7
+#: with XLA's optimisations mostly off, 2.8e-6 for rigid with them on)
+UNROLLED_BOUND = 1e-5
 #: the rigid fit with a stiff landmark term (alpha = 1e-3) converges more slowly, its loss is
 #: smooth to ~1e-7 only (finite differences at h = 1e-4 ... 4e-3 scatter by 1e-4 relative):
 #: measured 3.3e-4 (w) and 3.5e-6 (implicit against unrolled)
