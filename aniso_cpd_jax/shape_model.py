@@ -60,8 +60,8 @@ def _to_tangent(a, mean, s, t):
     """Project a unit-size aligned shape onto the tangent plane at the (unit) mean: a / <a, mean>.
 
     Scaling every shape to unit size is non-linear: a mode orthogonal to the mean changes the size
-    at second order, and PCA then reports a spurious extra mode (measured: 1.6 % of the variance
-    of a 3-mode family).  The tangent projection removes it (Cootes et al.'s standard step).
+    at second order, and PCA then reports a spurious extra mode (figure on the benchmarks
+    page).  The tangent projection removes it (Cootes et al.'s standard step).
     Folded into the alignment: (s, t) -> (k s, k t).
     """
     k = 1.0 / jnp.vdot(a, mean)

@@ -195,12 +195,11 @@ def surface_covariances(P, k: int = 12, tangent_scale: float = 0.25, normal_var:
     Sigma model only the noise across the surface, so residuals are weighed about as
     point-to-plane distances.
 
-    When to use it (measured in benchmarks/results/surface_noise.md, disjoint random halves of
-    a blob, the bunny and a face scan, 20 seeds): for *independently sampled* surfaces it cut
-    CPD's rigid rotation error 3-30x and the non-rigid distance to the true surface about 2x;
-    where X and Y hold the same points (one-to-one correspondence) it made results 4-37x worse,
-    so it is not a default.  tangent_scale 0.25-1 worked on all three shapes; smaller values
-    fit the surface tighter, larger ones let the model slide less along it.
+    When to use it: for *independently sampled* surfaces (no one-to-one correspondence) it makes
+    rigid and non-rigid results markedly better; where X and Y hold the same points it makes
+    them worse, so it is not a default (figures: the benchmarks page, ``python
+    benchmarks/surface_noise.py``).  Smaller tangent_scale fits the surface tighter, larger
+    lets the model slide less along it.
 
     Args:
       P: (n, d) points, d >= 2, sampling a (d-1)-dimensional surface (normally X).

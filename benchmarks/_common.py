@@ -1,6 +1,6 @@
 """Helpers shared by the benchmark scripts (not a benchmark: nothing runs on import).
 
-The scripts are run as ``python benchmarks/X.py`` and import this file by its folder::
+The scripts are run as ``python benchmarks/<script>`` and import this file by its folder::
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _common import rmse  # noqa: E402

@@ -238,7 +238,7 @@ def test_every_benchmark_the_docs_name_exists():
 
 @pytest.mark.slow
 def test_every_benchmark_command_in_the_docs_answers_help():
-    """Every ``python benchmarks/X.py`` command of the README and the docs starts and prints its
+    """Every ``python benchmarks/<script>`` command of the README and the docs starts and prints its
     usage (``--help``: its arguments parse, its imports resolve)."""
     named = sorted({m for p in _doc_files() for m in BENCH_CMD.findall(p.read_text())})
     assert len(named) >= 15

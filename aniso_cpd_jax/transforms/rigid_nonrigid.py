@@ -59,7 +59,7 @@ class RigidNonrigid(TransformModel):
 
     The scale s is not a free EM parameter here: with the penalty on the deformation in the
     model's frame, a larger s makes the deformation's detail cheaper (a residual e in the model
-    frame is s e in X's), and measured EM then keeps inflating s while E decreases without
+    frame is s e in X's), so EM inflates s while E decreases without
     converging.  ``scale=True`` (default) sets s to the ratio of the sets' RMS radii about their
     (weighted) means -- the moment estimate of the size change, which any remaining size
     difference leaves to the deformation; ``scale=False`` keeps s = 1 in the original units."""
