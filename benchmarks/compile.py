@@ -7,6 +7,8 @@ configuration, each in a fresh process (empty in-memory caches; no persistent ca
     python benchmarks/compile.py --list
     python benchmarks/compile.py --float32
     python benchmarks/compile.py --cache /tmp/acpd-cache --only defaults   # run twice: hits
+    python benchmarks/compile.py --only defaults_jit,vmap_grad \
+        --xla-option xla_cpu_use_fusion_emitters=false   # per-program XLA options of jax.jit
     git worktree add /tmp/before <commit>                        # an earlier version of the package
     python benchmarks/compile.py --compare /tmp/before --repeat 2   # before/after, interleaved
 
@@ -20,6 +22,7 @@ within one run.
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import os
@@ -35,9 +38,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 # name: (points, register keyword arguments, mode); modes: "forward" (register), "callback"
 # (register with a progress callback: the chunked programs), "grad" (jit(value_and_grad) of a
 # loss of the moved points w.r.t. Y), "vmap" / "vmap_grad" (8 pairs through jax.vmap(register),
-# max_iter=60, forward or jit(value_and_grad)), "batch" (register_batch of 8 pairs)
+# max_iter=60, forward or jit(value_and_grad)), "batch" (register_batch of 8 pairs), "jit"
+# (register inside the caller's own jax.jit, which is where --xla-option applies to a forward run)
 CONFIGS = {
     "defaults": (1000, {}, "forward"),
+    "defaults_jit": (1000, {}, "jit"),
     "cold": (1000, {"starts": ("cold",)}, "forward"),
     "isotropic": (1000, {"noise": "isotropic"}, "forward"),
     "diagonal": (1000, {"noise": "diagonal"}, "forward"),
@@ -69,8 +74,9 @@ def machine() -> str:
             f"{jax.devices()[0].platform}")
 
 
-def child(name: str, float32: bool, cache: str | None) -> dict:
-    """One configuration in this (fresh) process."""
+def child(name: str, float32: bool, cache: str | None, xla_options: dict | None = None) -> dict:
+    """One configuration in this (fresh) process; ``xla_options`` go to every ``jax.jit`` of the
+    caller's (modes jit, grad, vmap, vmap_grad) as its per-program ``compiler_options``."""
     import jax
 
     jax.config.update("jax_enable_x64", not float32)
@@ -114,7 +120,13 @@ def child(name: str, float32: bool, cache: str | None) -> dict:
         else:  # --compare with a version from before the option objects
             kw["landmarks"], kw["landmark_alpha"] = (idx, idx), 1e-4
 
-    if mode in ("forward", "callback"):
+    jit = functools.partial(jax.jit, compiler_options=xla_options or None)
+    if mode == "jit":
+        f = jit(lambda X, Y: acpd.register(X, Y, **kw).moved)
+
+        def call():
+            return jax.block_until_ready(f(X, Y))
+    elif mode in ("forward", "callback"):
         cb = (lambda *a: None) if mode == "callback" else None
 
         def call():
@@ -127,7 +139,7 @@ def child(name: str, float32: bool, cache: str | None) -> dict:
             r = acpd.register(Xj, Yv, **kw)
             return jnp.mean((r.moved - Xj) ** 2)
 
-        f = jax.jit(jax.value_and_grad(loss))
+        f = jit(jax.value_and_grad(loss))
 
         def call():
             return jax.block_until_ready(f(Yj))
@@ -145,9 +157,9 @@ def child(name: str, float32: bool, cache: str | None) -> dict:
                 return jax.vmap(lambda x, y: acpd.register(x, y, **kw).moved)(Xb, Yb)
 
             if mode == "vmap":
-                f = jax.jit(moved)
+                f = jit(moved)
             else:
-                f = jax.jit(jax.value_and_grad(lambda Yb: jnp.mean((moved(Xs, Yb) - Xs) ** 2)))
+                f = jit(jax.value_and_grad(lambda Yb: jnp.mean((moved(Xs, Yb) - Xs) ** 2)))
 
             def call():
                 return jax.block_until_ready(f(Ys) if mode == "vmap_grad" else f(Xs, Ys))
@@ -186,9 +198,16 @@ def main():
     ap.add_argument("--compare", default=None, metavar="DIR",
                     help="a checkout of another version: each configuration runs with its package "
                     "(PYTHONPATH=DIR, rows 'before') and with this one, interleaved")
+    ap.add_argument("--xla-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="a per-program XLA option for the caller's jax.jit (modes jit, grad, "
+                    "vmap, vmap_grad), e.g. xla_cpu_use_fusion_emitters=false; repeatable")
     a = ap.parse_args()
+    xla_options = {}
+    for kv in a.xla_option:
+        k, _, v = kv.partition("=")
+        xla_options[k] = {"true": True, "false": False}.get(v.lower(), v)
     if a.child:
-        print(json.dumps(child(a.child, a.float32, a.cache)))
+        print(json.dumps(child(a.child, a.float32, a.cache, xla_options)))
         return
     if a.list:
         for k, (n, kw, mode) in CONFIGS.items():
@@ -203,10 +222,16 @@ def main():
           "first/warm | HLO KiB |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
-    versions = [("before", a.compare), ("", None)] if a.compare else [("", None)]
+    versions = [("before", a.compare, ()), ("", None, ())] if a.compare else [("", None, ())]
+    if a.xla_option:  # each configuration without and with the options, interleaved
+        versions = [(t, p, ()) for t, p, _ in versions] + \
+            [((t + ", " if t else "") + "with " + " ".join(a.xla_option), p, tuple(a.xla_option))
+             for t, p, _ in versions]
     for nm in names:
-        for _, (tag, path) in itertools.product(range(a.repeat), versions):
+        for _, (tag, path, opts) in itertools.product(range(a.repeat), versions):
             cmd = [sys.executable, __file__, "--child", nm]
+            for kv in opts:
+                cmd += ["--xla-option", kv]
             if a.float32:
                 cmd.append("--float32")
             if a.cache:
