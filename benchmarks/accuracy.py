@@ -3,6 +3,7 @@
     python benchmarks/accuracy.py --quick        # 4 seeds a cell, about 2 minutes on 2 cores
     python benchmarks/accuracy.py                # 20 seeds a cell (the figures in the README)
     python benchmarks/accuracy.py --datasets generated --seeds 30
+    python benchmarks/accuracy.py --factors ratio   # the base cell and the ratio factor only
 
 Writes ``benchmarks/results/accuracy.md`` (tables), ``benchmarks/results/accuracy_<data>.png``
 (one panel per factor) and, with ``--docs``, ``docs/accuracy.png`` (the README's figure).
@@ -45,7 +46,9 @@ distance of the moved points to the true surface (what matters when the sampling
 independent: sliding along the surface costs RMSE but not this), iterations (the chosen start's;
 ``all`` counts every start), seconds per registration (warm).
 Tables give medians and inter-quartile ranges over seeds and paired Wilcoxon signed-rank tests
-of the default's RMSE against CPD's.
+of the default's RMSE against CPD's.  The headline (printed, and at the top of ``accuracy.md``)
+adds the mean RMSE of the default and of the cold start against CPD's,
+100 (mean / CPD's mean - 1), in the base cell and under isotropic noise (ratio 1).
 
 All point counts are fixed per dataset (outlier slots and cut-away points are weight-0 points,
 which the library removes exactly), so every method compiles once per dataset.
@@ -391,6 +394,25 @@ def headline(rows, datas):
     return lines
 
 
+def mean_vs_cpd(rows, datas):
+    """The mean RMSE against CPD's, 100 (mean RMSE / CPD's mean RMSE - 1) over a cell's seeds
+    (negative: lower than CPD's), of the default and of the cold start, in the base cell and
+    under isotropic noise (ratio 1)."""
+    lines = ["| data | cell | default, mean RMSE against CPD | cold start, mean RMSE against CPD |",
+             "|---|---|---|---|"]
+    for data in datas:
+        for f, v, label in (("base", "", "base: ratio 10"), ("ratio", 1.0, "isotropic noise")):
+            mean = {m: np.mean([r["rmse"] for r in group(rows, data, f, v, m)])
+                    for m in ("CPD (isotropic)", "anisotropic, default starts",
+                              "anisotropic, cold start")
+                    if group(rows, data, f, v, m)}
+            if len(mean) == 3:
+                pct = [100 * (mean[m] / mean["CPD (isotropic)"] - 1)
+                       for m in ("anisotropic, default starts", "anisotropic, cold start")]
+                lines.append(f"| {data} | {label} | {pct[0]:+.1f} % | {pct[1]:+.1f} % |")
+    return lines
+
+
 def plot(rows, data, path):
     import matplotlib
 
@@ -420,7 +442,7 @@ def plot(rows, data, path):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="4 seeds a cell (about 2 minutes)")
-    ap.add_argument("--seeds", type=int, default=None, help="seeds a cell (default 20; --quick 5)")
+    ap.add_argument("--seeds", type=int, default=None, help="seeds a cell (default 20; --quick 4)")
     ap.add_argument("--datasets", default="generated,face50,fish")
     ap.add_argument("--no-pycpd", action="store_true", help="skip the pycpd sanity row")
     ap.add_argument("--docs", action="store_true", help="also write docs/accuracy.png")
@@ -447,6 +469,9 @@ def main():
           f"{seeds} seeds a cell; jax {jax.__version__}; "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
           f"{time.perf_counter() - t0:.0f} s in all.", "", "## Headline", ""] + headline(rows, datas)
+    md += ["", "Mean RMSE against CPD's, 100 (mean / CPD's mean - 1) over the seeds "
+           "(negative: lower than CPD's):", ""] + mean_vs_cpd(rows, datas)
+    n_head = len(md)
     md += ["", "## Tables", ""]
     for data in datas:
         md += tables(rows, data) + [""]
@@ -456,7 +481,7 @@ def main():
     if a.docs and datas:
         (ROOT / "docs").mkdir(exist_ok=True)
         plot(rows, datas[0] if "face50" not in datas else "face50", ROOT / "docs" / "accuracy.png")
-    print("\n".join(md[:12 + 6 * len(datas)]))
+    print("\n".join(md[:n_head]))
     log(f"wrote {out / 'accuracy.md'}")
 
 
