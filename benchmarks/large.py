@@ -1,9 +1,10 @@
-"""Large clouds side by side: aniso_cpd_jax (rank K, downsample) against BCPD / BCPD++ in one run.
+"""Large clouds side by side: aniso_cpd_jax (rank K, downsample) against BCPD / BCPD++ and CPD peers.
 
     python benchmarks/large.py                          # M = N in {20 000, 100 000}
     python benchmarks/large.py --quick                  # M = N in {3000, 10 000}, a fast check
     python benchmarks/large.py --sizes 20000 --bcpd /path/to/bcpd --out benchmarks/results/large.md
     python benchmarks/large.py --sizes 1000000 --methods ours-aniso-ds,ours-iso-ds,bcpd++
+    python benchmarks/large.py --sizes 5000 --methods ours-aniso-k100,ours-iso-k100,rcpd,biocpd,bcpd-A
 
 Data (``aniso_cpd_jax.datasets.synthetic_case``, the same as ``bench_transform.py``): the 3-D
 "blob" surface with M points, its smooth deformation (the noise-free truth) and an observation
@@ -31,11 +32,36 @@ Methods (each in its own subprocess, so the peak RSS is the method's own: the ch
 * rustcpd (rank 300, pivoted Cholesky) where importable, up to ``--full-max`` points.  pycpd is
   not run: it forms the M x N posterior and solves with the dense M x M kernel (20 000^3 flops
   per iteration), far beyond the 10-minute cap at 20 000 points.
+* rcpd (``rcpd.register_deform``, Rust; ``pip install rcpd``) where importable, up to
+  ``--full-max`` points: low rank through 100 kernel eigenmodes (``num_modes=100``, its
+  default; the modes it kept are in the notes), its E-step over all pairs (it has no
+  truncation option; its time per iteration grew 9-14x from 5000 to 20 000 points), float32
+  kernel (its docstring).  Same alpha = lambda, beta, w = 0 and 50 iterations.  What differs:
+  its ``beta`` is a fraction of a radius of the two clouds, so ``BETA / rcpd_radius(X, Y)`` is
+  passed (the largest |coordinate - mean| over both clouds together, found by probing: the fitted
+  ``DeformTransform.beta`` comes back as 2.0 in input units, checked in the worker); its
+  ``tolerance`` is on the relative change of sigma^2 (ours: of the objective), and it also stops
+  when sigma^2 stalls; the timed call includes ``tr.apply(Y)`` (the moved points; ours returns
+  them).
+* biocpd (``biocpd.DeformableRegistration``, NumPy/SciPy; ``pip install biocpd``) where importable,
+  up to ``--bcpd-full-max`` points: its k-NN E-step (``use_kdtree=True, k=10``, its defaults),
+  the kernel at rank 100 by pivoted Cholesky (``num_eig=100, low_rank_method="pivoted_cholesky"``;
+  its default randomized SVD forms the M x M kernel; the rank it kept is in the notes), float32
+  (its default dtype).  Same alpha = lambda, beta, w = 0 and 50 iterations.  What differs: its
+  ``tolerance`` is absolute on |delta sigma^2| (1e-5 stops it after 9 iterations at 5000 points,
+  sigma^2 being ~3e-4 here), so the worker resets it to ``TOL * sigma^2`` after every iteration
+  (its ``register(callback=...)``): the relative change of sigma^2, as rcpd's.  Timed from the
+  constructor (kernel factor, KD-tree) to the moved points.
 
-Columns: wall s = seconds of the call.  For this library it is the warm (second) call when the
-first call took less than ``--warm-below`` seconds, otherwise the first call (compilation
-included) -- ``cold s`` is always the first call.  For BCPD it is the wall time of the whole
-process (text input and output included).  s/iter = wall s / the EM iterations run (this
+Both CPD peers fit plain CPD (isotropic noise, no similarity part), like ``ours, iso`` and
+rustcpd; BCPD's default adds a similarity transform.  Each runs in its own process, first call
+then a warm call when the first took under ``--warm-below`` seconds (nothing compiles there, so
+the two differ only by caches and load).
+
+Columns: wall s = seconds of the call.  For this library (and rcpd, biocpd) it is the warm
+(second) call when the first call took less than ``--warm-below`` seconds, otherwise the first
+call (compilation included) -- ``cold s`` is always the first call.  For BCPD it is the wall
+time of the whole process (text input and output included).  s/iter = wall s / the EM iterations run (this
 library's default runs two starts, "cold" and "isotropic", and the count is their sum; BCPD's
 is its VB loops, on the downsampled sets for BCPD++).  RSS = the method's peak resident set.
 RMSE = the moved model's point RMSE to the noise-free truth (one-to-one).  surface = mean
@@ -152,6 +178,79 @@ def worker_ours(a):
                 fallback=bool(r.isotropic_fallback), refined=r.coarse_n_iter is not None)
 
 
+def _twice(call, warm_below):
+    """(result, first call s, warm call s or None): the warm call only when the first was short."""
+    t = time.perf_counter()
+    r = call()
+    cold = time.perf_counter() - t
+    warm = None
+    if cold < warm_below:
+        t = time.perf_counter()
+        r = call()
+        warm = time.perf_counter() - t
+    return r, cold, warm
+
+
+def rcpd_radius(X, Y):
+    """The length rcpd's ``beta`` is a fraction of: max |coordinate - mean| over X and Y together.
+
+    Found by probing ``register_deform(..., beta=1).beta`` (the kernel width it resolves, in input
+    units) on a cube, a box, a Gaussian, a sphere and translated / scaled pairs of them.
+    """
+    import numpy as np
+
+    U = np.vstack([X, Y])
+    return float(np.max(np.abs(U - U.mean(0))))
+
+
+def worker_rcpd(a):
+    import numpy as np
+    import rcpd
+
+    d = np.load(a.data)
+    X, Y = d["X"], d["Y"]
+    frac = BETA / rcpd_radius(X, Y)
+
+    def call():
+        tr = rcpd.register_deform(Y, X, alpha=LAM, beta=frac, w=0.0, tolerance=TOL,
+                                  max_iterations=MAX_ITER, num_modes=100)
+        return tr, tr.apply(Y)
+
+    (tr, P), cold, warm = _twice(call, a.warm_below)
+    if abs(tr.beta - BETA) > 1e-6 * BETA:
+        raise SystemExit(f"rcpd resolved beta to {tr.beta}, not {BETA}: its radius rule changed")
+    np.save(a.moved, np.asarray(P, np.float64))
+    return dict(cold=cold, warm=warm, iters=int(tr.iterations),
+                note=f"{tr.modes} of 100 modes kept, converged={tr.converged}, "
+                     f"beta passed {frac:.4f} (resolved to {tr.beta:g} in input units)")
+
+
+def worker_biocpd(a):
+    import biocpd
+    import numpy as np
+
+    d = np.load(a.data)
+    X, Y = d["X"], d["Y"]
+
+    def call():
+        reg = biocpd.DeformableRegistration(
+            X=X, Y=Y, alpha=LAM, beta=BETA, w=0.0, max_iterations=MAX_ITER, tolerance=TOL,
+            low_rank=True, num_eig=100, low_rank_method="pivoted_cholesky", use_kdtree=True, k=10)
+
+        def relative_tol(**_):  # its test is |delta sigma^2| <= tolerance: make it relative
+            reg.tolerance = TOL * float(reg.sigma2)
+
+        TY, _ = reg.register(callback=relative_tol)
+        return reg, TY
+
+    (reg, TY), cold, warm = _twice(call, a.warm_below)
+    np.save(a.moved, np.asarray(TY, np.float64))
+    dg = reg.low_rank_diagnostics
+    return dict(cold=cold, warm=warm, iters=int(reg.iteration),
+                note=f"rank {dg['rank']} of {dg['requested_rank']} kept (pivoted Cholesky, "
+                     f"{np.dtype(reg.dtype).name}), k = {reg.k} neighbours")
+
+
 def worker_rustcpd(a):
     import numpy as np
     import rustcpd
@@ -233,11 +332,14 @@ def main():
     ap.add_argument("--quick", action="store_true", help="sizes 3000,10000 (a fast check)")
     ap.add_argument("--bcpd", default=None, help="BCPD binary (default: $BCPD, then PATH)")
     ap.add_argument("--full-max", type=int, default=20000,
-                    help="largest size for the full-resolution rank-100 runs (and rustcpd)")
+                    help="largest size for the full-resolution rank-100 runs (and rustcpd, rcpd)")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per method (killed after)")
     ap.add_argument("--warm-below", type=float, default=150.0,
-                    help="repeat our call (warm timing) when its first call took less than this")
-    ap.add_argument("--methods", default="", help="comma-separated subset of the method keys")
+                    help="repeat the call (warm timing; ours, rcpd, biocpd) when its first call "
+                         "took less than this")
+    ap.add_argument("--methods", default="",
+                    help="comma-separated subset of the method keys: ours-{aniso,iso}-{k100,ds,ref}, "
+                         "bcpd-A, bcpd++, rustcpd, rcpd, biocpd (default: all)")
     ap.add_argument("--out", default=None, help="markdown file to write (default: print only)")
     # worker mode
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -251,11 +353,13 @@ def main():
     ap.add_argument("--refine-max", type=int, default=100000,
                     help="largest M = N for the 'downsample + refine' rows")
     ap.add_argument("--bcpd-full-max", type=int, default=100000,
-                    help="largest M = N for BCPD -A (full resolution; 148-171 s at 100 000)")
+                    help="largest M = N for BCPD -A (full resolution; 148-171 s at 100 000) "
+                         "and biocpd")
     a = ap.parse_args()
 
     if a.worker:
-        fn = {"ours": worker_ours, "rustcpd": worker_rustcpd}[a.worker]
+        fn = {"ours": worker_ours, "rustcpd": worker_rustcpd, "rcpd": worker_rcpd,
+              "biocpd": worker_biocpd}[a.worker]
         res = fn(a)
         res["rss"] = vm_hwm()
         Path(a.json).write_text(json.dumps(res))
@@ -274,15 +378,27 @@ def main():
         notes.append("BCPD skipped: no binary (pass --bcpd PATH or set $BCPD; build with "
                      "../shared/peers/build-bcpd.sh DIR)")
         print(notes[-1], flush=True)
-    try:
-        import importlib.util
+    import importlib.util
 
-        have_rust = importlib.util.find_spec("rustcpd") is not None
-    except Exception:  # noqa: BLE001
-        have_rust = False
-    if not have_rust:
-        notes.append("rustcpd skipped: not installed (pip install -e .[bench])")
-        print(notes[-1], flush=True)
+    def installed(mod):
+        try:
+            return importlib.util.find_spec(mod) is not None
+        except Exception:  # noqa: BLE001
+            return False
+
+    have_rust, have_rcpd, have_bio = (installed(m) for m in ("rustcpd", "rcpd", "biocpd"))
+    for ok, mod in ((have_rust, "rustcpd"), (have_rcpd, "rcpd"), (have_bio, "biocpd")):
+        if not ok and (not only or mod in only):
+            notes.append(f"{mod} skipped: not installed (pip install -e .[bench])")
+            print(notes[-1], flush=True)
+    from importlib.metadata import version
+
+    versions = {}
+    for mod in ("rcpd", "biocpd", "rustcpd"):
+        try:
+            versions[mod] = version(mod)
+        except Exception:  # noqa: BLE001
+            pass
     notes.append("pycpd skipped: dense M x N posterior and M x M solve, far over 10 minutes at "
                  "20 000 points")
 
@@ -323,6 +439,12 @@ def main():
                              ["-A", f"-DB,{ds},0.08"]))
             if have_rust and n <= full_max:
                 jobs.append(("rustcpd", "rustcpd, rank 300, pivoted Cholesky", "rustcpd", {}))
+            if have_rcpd and n <= full_max:
+                jobs.append(("rcpd", f"rcpd {versions.get('rcpd', '')}, 100 modes, float32 kernel",
+                             "rcpd", {}))
+            if have_bio and n <= a.bcpd_full_max:
+                jobs.append(("biocpd", f"biocpd {versions.get('biocpd', '')}, 10-NN E-step, "
+                             "rank 100, float32", "biocpd", {}))
 
             for key, label, kind, extra in jobs:
                 if only and key not in only:
@@ -330,7 +452,7 @@ def main():
                 moved = tmp / f"{key}-{n}.npy"
                 js = tmp / f"{key}-{n}.json"
                 row = dict(n=n, key=key, method=label)
-                if kind in ("ours", "rustcpd"):
+                if kind in ("ours", "rustcpd", "rcpd", "biocpd"):
                     cmd = me + ["--worker", kind, "--data", str(data), "--moved", str(moved),
                                 "--json", str(js), "--warm-below", str(a.warm_below)]
                     if kind == "ours":
@@ -345,6 +467,8 @@ def main():
                                    fallback=info.get("fallback"), refined=info.get("refined"))
                         rss = info["rss"] or rss
                         P = np.load(moved)
+                        if info.get("note"):
+                            notes.append(f"{key} at {_n(n)}: {info['note']}")
                 else:
                     od = tmp / f"{key}-{n}"
                     od.mkdir(exist_ok=True)
