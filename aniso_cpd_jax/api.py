@@ -19,7 +19,7 @@ from jaxtyping import Array, Float
 from . import em
 from .diff import as_grad_mode, run_em_diff, solve_problem
 from .em import StartPlan
-from .estep_local import resolve_estep
+from .estep_local import resolve_estep, resolve_nystrom
 from .landmarks import check_landmarks, make_landmarks, n_landmark_points
 from .noise import NOISE_MODELS
 from .options import INITS as OPT_INITS
@@ -297,7 +297,8 @@ def _problem(su, config: Config):
     return em.make_problem(su["Xn"], su["Yn"], su["x_weights"], su["y_weights"], su["tmodel"],
                            su["nmodel"], su["hyper"], order=cf.order, block=cf.estep.block,
                            callback=cf.callback, estep_mode=cf.estep.kind,
-                           estep_bound=cf.estep.bound, warm_iters=cf.plan.warm_iters)
+                           estep_bound=cf.estep.bound, warm_iters=cf.plan.warm_iters,
+                           estep_rank=cf.estep.nystrom)
 
 
 def _conclude(su, out, sinfo, config: Config):
@@ -455,7 +456,8 @@ def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, config: Config):
                           grad_mode=cf.grad_mode,
                           plan=StartPlan(strategy=cf.plan.strategy, select=cf.plan.select),
                           callback=cf.callback, estep_mode=cf.estep.kind,
-                          estep_bound=cf.estep.bound, theta0=(params0, out.Sigma))
+                          estep_bound=cf.estep.bound, estep_rank=cf.estep.nystrom,
+                          theta0=(params0, out.Sigma))
     return fine, out, Yn
 
 
@@ -679,7 +681,8 @@ def register(
     N_real, M_real = X.shape[0], Y.shape[0]
     if pad_to is not None:
         # the E-step's kind from the real sizes (padding must not flip "auto")
-        estep = replace(estep, kind=resolve_estep(estep.kind, M_real, N_real, X.shape[1]))
+        kind = resolve_estep(estep.kind, M_real, N_real, X.shape[1])
+        estep = replace(estep, kind=kind, nystrom=resolve_nystrom(estep.nystrom, kind))
         Np_ = _padded_size("pad_to", pad_to, N_real, K)
         Mp_ = _padded_size("pad_to", pad_to, M_real, K)
         X, x_weights = pad_set(X, x_weights, Np_)

@@ -49,7 +49,8 @@ from jax import lax
 
 from .estep import EStats, estep
 from .estep_local import BOUND as LOCAL_BOUND
-from .estep_local import estep_local, resolve_estep
+from .estep_local import estep_local, resolve_estep, resolve_nystrom
+from .estep_nystrom import estep_nystrom
 from .landmarks import landmark_energy
 from .noise import Isotropic, NoiseModel, initial_sigma2, relative_floor
 from .percov import estep_cov
@@ -193,6 +194,7 @@ class EMProblem(NamedTuple):
     # fallback inside jit); "auto" is resolved in make_problem
     estep_mode: str = "dense"
     estep_bound: float = LOCAL_BOUND  # the local E-step's accepted error, nats per point
+    estep_rank: int = 0  # landmarks of the Nystrom E-step tried while Sigma is large (0: none)
     # the warm-up: its longest phase (0: none) and its noise model (see the module doc)
     warm_iters: int = 0
     warm_noise: Any = None
@@ -209,12 +211,17 @@ class EMProblem(NamedTuple):
         params, Sigma = theta
         T = self.tmodel.apply(params, self.aux, self.Y)
         C = self.hyper.get("x_cov")
-        if C is None and self.estep_mode == "local":  # per-point covariances stay dense
-            st, _ = estep_local(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights,
-                                self.y_weights, self.block, bound=self.estep_bound)
-        elif C is None:
-            st = estep(self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights,
-                       self.y_weights, self.block)
+        if C is None:  # per-point covariances stay dense
+            args = (self.X, T, _chol(Sigma), self.hyper["w"], self.x_weights, self.y_weights,
+                    self.block)
+            exact = None
+            if self.estep_rank > 0:  # Nystrom while Sigma is large, else the exact pass
+                def exact():
+                    return estep_nystrom(*args, rank=self.estep_rank, bound=self.estep_bound)[0]
+            if self.estep_mode == "local":
+                st, _ = estep_local(*args, bound=self.estep_bound, fallback=exact)
+            else:
+                st = estep(*args) if exact is None else exact()
         else:
             # rows always (the transform step of "cpd", and P1 / PX for the result), the
             # per-point scatter too where the noise step comes first ("paper")
@@ -287,17 +294,21 @@ class EMProblem(NamedTuple):
 def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *,
                  order: str = "cpd", block: int | None = None, callback=None,
                  estep_mode: str = "dense", estep_bound=None, warm_iters: int = 0,
-                 warm_noise: NoiseModel | None = None) -> EMProblem:
+                 warm_noise: NoiseModel | None = None, estep_rank=None) -> EMProblem:
     """The problem of one registration.  ``estep_bound``: the local E-step's accepted error
-    (None: its default).  ``warm_iters`` > 0: a warm-up phase of at most that many iterations
-    (each start may cap it lower) under ``warm_noise`` (default isotropic)."""
+    (None: its default); ``estep_rank``: the Nystrom E-step's landmarks (``EStep.nystrom``;
+    None: 512 where the E-step is local, else none).  ``warm_iters`` > 0: a warm-up phase of
+    at most that many iterations (each start may cap it lower) under ``warm_noise`` (default
+    isotropic)."""
     aux = tmodel.prepare(Y, y_weights, hyper)
+    mode = resolve_estep(estep_mode, Y.shape[0], X.shape[0], X.shape[1])
     s2 = initial_sigma2(X, Y, x_weights, y_weights)
     floor = s2 * relative_floor(X.dtype)
     return EMProblem(X=X, Y=Y, x_weights=x_weights, y_weights=y_weights, hyper=hyper, aux=aux,
                      floor=floor, sigma2_init=s2, tmodel=tmodel, nmodel=nmodel, order=order,
                      block=block, callback=callback,
-                     estep_mode=resolve_estep(estep_mode, Y.shape[0], X.shape[0], X.shape[1]),
+                     estep_mode=mode,
+                     estep_rank=resolve_nystrom(estep_rank, mode),
                      estep_bound=LOCAL_BOUND if estep_bound is None else float(estep_bound),
                      warm_iters=int(warm_iters),
                      warm_noise=(Isotropic() if warm_noise is None else warm_noise)

@@ -63,7 +63,7 @@ from jax import lax
 from .estep import EStats, estep, whiten
 from .linalg import batch_all
 
-__all__ = ["LocalInfo", "estep_local", "local_levels", "resolve_estep", "ESTEPS", "RADIUS",
+__all__ = ["LocalInfo", "estep_local", "local_levels", "resolve_estep", "resolve_nystrom", "ESTEPS", "RADIUS",
            "BOUND", "AUTO_MIN_POINTS"]
 
 #: the E-step choices of ``register(estep=...)``
@@ -309,6 +309,17 @@ def resolve_estep(mode: str, M: int, N: int, d: int) -> str:
     return mode
 
 
+def resolve_nystrom(rank, kind: str) -> int:
+    """The Nystrom E-step's landmarks for ``EStep(nystrom=rank)`` (static): ``None`` is
+    :data:`~aniso_cpd_jax.estep_nystrom.DEFAULT_RANK` where the (resolved) kind is "local",
+    else 0."""
+    if rank is None:
+        from .estep_nystrom import DEFAULT_RANK
+
+        return DEFAULT_RANK if kind == "local" else 0
+    return int(rank)
+
+
 def local_levels(M: int, N: int, d: int, levels=None):
     """Static capacity levels: chunks (of CHUNK slots) per point, ascending.  Default: the
     largest gives every point CHUNK * K = 1/5 of the smaller set's size in candidate slots
@@ -334,14 +345,15 @@ def _logc(d, L, w, Meff, Neff, dtype):
 
 def estep_local(
     X, T, L, w, x_weights, y_weights, block: int | None = None, *,
-    radius: float = RADIUS, bound: float = BOUND, levels=None,
+    radius: float = RADIUS, bound: float = BOUND, levels=None, fallback=None,
 ) -> tuple[EStats, LocalInfo]:
     """E-step statistics from the pairs in neighbouring grid cells, or the dense ones.
 
     Same arguments and statistics as :func:`aniso_cpd_jax.estep.estep` (``block`` is the dense
     fallback's); ``radius`` (static) the cell side in whitened units, ``bound`` the accepted
-    bound on the objective's error per observed point, ``levels`` the static capacities.
-    Returns (EStats, LocalInfo).
+    bound on the objective's error per observed point, ``levels`` the static capacities,
+    ``fallback`` a function of no arguments giving the statistics where the local ones are not
+    accepted (default: the dense pass).  Returns (EStats, LocalInfo).
     """
     N, d = X.shape
     M = T.shape[0]
@@ -425,7 +437,7 @@ def estep_local(
     def dense():
         return estep(X, T, L, w, x_weights, y_weights, block)
 
-    st = lax.cond(use, lambda: st_local, dense)
+    st = lax.cond(use, lambda: st_local, dense if fallback is None else fallback)
     capv = jnp.asarray(caps + (0,), jnp.int32)[level]
     info = LocalInfo(local=use, bound=jnp.where(use, Bn, 0.0), level=jnp.where(use, level, -1),
                      max_count=cmax, capacity=jnp.where(use, capv, 0))

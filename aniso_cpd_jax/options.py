@@ -147,12 +147,20 @@ class EStep(eqx.Module):
       block: observed points per streamed block; None chooses from the problem size.
       bound: the local E-step's largest accepted bound on the objective's error, in nats per
         observed point (default 1e-7): above it the iteration uses the dense pass, so every
-        recorded objective is within ``bound`` N of the exact one.
+        recorded objective is within ``bound`` N of the exact one.  The Nystrom pass below
+        uses it as its largest accepted *measured* error.
+      nystrom: landmarks of the approximate E-step tried while Sigma is large (before the local
+        one can skip anything): the kernel through ``nystrom`` farthest-point landmarks in
+        whitened space, its error measured in every iteration against exact statistics of
+        256 sampled points of each set, the exact pass whenever the error is above ``bound``
+        (:mod:`aniso_cpd_jax.estep_nystrom`).  None (default): 512 where the E-step is local,
+        else 0; 0: never.
     """
 
     kind: str = "auto"
     block: int | None = None
     bound: float = 1e-7
+    nystrom: int | None = None
 
     def __check_init__(self):
         _choice("estep", self.kind, ESTEP_KINDS)
@@ -162,6 +170,9 @@ class EStep(eqx.Module):
         if isinstance(self.bound, bool) or not isinstance(self.bound, numbers.Real) or \
                 not (0.0 < float(self.bound) < np.inf):
             raise ValueError(f"bound: must be a finite number > 0, got {self.bound!r}")
+        r = self.nystrom
+        if r is not None and (not _is_int(r) or r < 0 or r == 1):
+            raise ValueError(f"nystrom: must be None, 0 or an integer >= 2, got {r!r}")
 
 
 class Landmarks(eqx.Module):

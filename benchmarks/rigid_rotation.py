@@ -1,5 +1,6 @@
 """Rigid rotation error under rotated anisotropic noise: CPD's isotropic model against the
-anisotropic one (the setup of ``tests/test_rigid_affine.py::test_anisotropic_rigid_recovers_rotation_better``).
+anisotropic one (the setup of
+``tests/test_rigid_affine.py::test_anisotropic_rigid_recovers_rotation_better``).
 
     python benchmarks/rigid_rotation.py              # 5 seeds (the figures in the docs)
     python benchmarks/rigid_rotation.py --seeds 20

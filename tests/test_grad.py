@@ -142,7 +142,8 @@ def test_unrolled_K_steps_and_agreement(problem, implicit):
     (K0, e0), (K1, e1), (K2, e2) = errs
     assert K0 < K1 < K2 == 120
     assert e0 > 1e-2 and e0 > e1 > e2  # unrolled -> implicit as K grows
-    assert e2 < 1e-5, errs
+    # measured 3.0e-7 at K = 120 (GMRES's relative tol is 1e-8); bound 3e-6, 10x above it
+    assert e2 < 3e-6, errs
 
 
 def test_bad_grad_mode():

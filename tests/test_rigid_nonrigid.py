@@ -247,4 +247,9 @@ def test_default_gradient_with_a_held_parameter():
                                         tol=1e-12, max_iter=500).moved[:3] ** 2)
     h = 1e-5
     fd = (g(0.1 + h) - g(0.1 - h)) / (2 * h)
-    np.testing.assert_allclose(float(jax.grad(g)(0.1)), float(fd), rtol=1e-3, atol=1e-8)
+    # measured: 1.60e-4 relative, the same at h = 1e-4, 1e-5, 1e-6 and with Richardson
+    # extrapolation, so not the difference's error: the scale-free rotation M-step is an inner
+    # iteration, and the implicit rule differentiates its fixed point, not the finite
+    # sequence EM ran (tests/test_grad_transforms.py measures the same 1e-4 level).  Bound
+    # 5e-4, ~3x above it
+    np.testing.assert_allclose(float(jax.grad(g)(0.1)), float(fd), rtol=5e-4, atol=1e-8)
