@@ -8,7 +8,7 @@ Usage, with X (N, d) the fixed points and Y (M, d) the moving ones::
 """
 
 from .api import NOISES, ORDERS, TRANSFORMS, register
-from .batch import BatchResult, register_batch
+from .batch import BatchResult, register_batch, register_batch_distributed
 from .cache import enable_compile_cache
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
@@ -23,6 +23,7 @@ __all__ = [
     "register",
     "RegistrationResult",
     "register_batch",
+    "register_batch_distributed",
     "Starts",
     "Downsample",
     "EStep",

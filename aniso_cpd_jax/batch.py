@@ -13,6 +13,11 @@ float64, tested).  The items run vectorised (``strategy="vmap"``: one EM loop fo
 accelerators) or mapped (``"map"``: ``lax.map``, each loop stopping at its own convergence; the
 CPU default).  With more than one device the batch is sharded over a 1-D mesh ("batch" axis); XLA
 partitions the computation, each device registering its share of the batch.
+
+:func:`register_batch_distributed` spreads a batch over the processes of a ``jax.distributed``
+run (several hosts): each process registers its contiguous share on its own devices, padded to
+the global sizes, and the results are gathered to every process or kept sharded over a global
+mesh of all processes' devices.
 """
 
 from __future__ import annotations
@@ -34,7 +39,8 @@ from .landmarks import check_landmarks
 from .options import Landmarks
 from .result import RegistrationResult, unpad_result
 
-__all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result"]
+__all__ = ["pad_points", "register_batch", "BatchResult", "batch_mesh", "unpad_result",
+           "register_batch_distributed", "DistributedBatchResult"]
 
 
 def pad_points(sets: Sequence, size: int | None = None, weights: Sequence | None = None, dtype=None):
@@ -200,9 +206,11 @@ def _landmark_alphas(landmarks, B, alpha):
     return alpha
 
 
-def _pad_landmarks(landmarks, B, n_x, n_y, dt):
+def _pad_landmarks(landmarks, B, n_x, n_y, dt, K_min=0, ids=None):
     """Per-item landmark lists -> (B, K) y indices, x indices and confidences (padding: index 0,
-    confidence 0), validated against each item's real sizes; None without landmarks."""
+    confidence 0), validated against each item's real sizes; None without landmarks.  ``K_min``:
+    pad to at least that many pairs (a distributed batch's global count); ``ids``: the items'
+    names in error messages (default 0..B-1)."""
     if landmarks is None:
         return None
     if isinstance(landmarks, Landmarks):
@@ -214,21 +222,22 @@ def _pad_landmarks(landmarks, B, n_x, n_y, dt):
     landmarks = [lm.as_tuple() if isinstance(lm, Landmarks) else lm for lm in landmarks]
     items = []
     for i, lm in enumerate(landmarks):
+        name = i if ids is None else ids[i]
         if lm is not None and (not isinstance(lm, (tuple, list)) or len(lm) not in (2, 3)):
-            raise ValueError(f"landmarks {i}: expected (y_index, x_index[, confidence])")
+            raise ValueError(f"landmarks {name}: expected (y_index, x_index[, confidence])")
         # register's own validation, against this item's real sizes
         try:
             chk = None if lm is None or np.size(lm[0]) == 0 else \
                 check_landmarks(tuple(lm), int(n_y[i]), int(n_x[i]), 1.0)
         except ValueError as e:
-            raise ValueError(f"landmarks {i}: {e}") from None
+            raise ValueError(f"landmarks {name}: {e}") from None
         if chk is None:
             items.append((np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0)))
             continue
         yi, xi, c = (np.asarray(v) for v in (chk[0], chk[1],
                                              np.ones(len(chk[0])) if chk[2] is None else chk[2]))
         items.append((yi, xi, c))
-    K = max(len(t[0]) for t in items)
+    K = max(max(len(t[0]) for t in items), K_min)
     if K == 0:
         return None
     ys, xs, cs = (np.zeros((B, K), np.int32), np.zeros((B, K), np.int32), np.zeros((B, K)))
@@ -237,7 +246,7 @@ def _pad_landmarks(landmarks, B, n_x, n_y, dt):
     return jnp.asarray(ys), jnp.asarray(xs), jnp.asarray(cs, dt)
 
 
-def _pad_covariances(x_cov, B, n_x, N, d, dt):
+def _pad_covariances(x_cov, B, n_x, N, d, dt, ids=None):
     """Per-item per-point covariances -> (B, N, d, d), validated against each item's size
     (``register``'s checks); padding rows are zero.  None without covariances."""
     if x_cov is None:
@@ -253,7 +262,7 @@ def _pad_covariances(x_cov, B, n_x, N, d, dt):
         try:
             out[i, :int(n_x[i])] = np.asarray(check_cov("x_cov", c, int(n_x[i]), d, dt))
         except ValueError as e:
-            raise ValueError(f"x_cov {i}: {e}") from None
+            raise ValueError(f"x_cov {i if ids is None else ids[i]}: {e}") from None
     return jnp.asarray(out, dt)
 
 
@@ -323,13 +332,25 @@ def register_batch(
     for k, v in (("starts", st), ("downsample", ds), ("estep", es)):
         if v is not None and (k != "estep" or v != "auto"):
             options[k] = v
+    prep = _prepare_batch(Xs, Ys, beta=beta, lam=lam, w=w, tol=tol, x_weights=x_weights,
+                          y_weights=y_weights, landmarks=landmarks, x_cov=x_cov,
+                          landmark_alpha=landmark_alpha, options=options)
+    return _run_batch(prep, shard=shard, devices=devices, strategy=strategy)
+
+
+def _prepare_batch(Xs, Ys, *, beta, lam, w, tol, x_weights, y_weights, landmarks, x_cov,
+                   landmark_alpha, options, pad_x=None, pad_y=None, pad_landmarks=0, ids=None):
+    """register_batch's Python side (deprecated spellings already folded into ``options`` and
+    ``landmark_alpha``): validate, pad and stack.  Returns a dict for _run_batch.
+    ``pad_x``/``pad_y``/``pad_landmarks``: pad list inputs to at least these sizes (a distributed
+    batch pads every process's share to the global sizes); ``ids``: item names in messages."""
     shared_y = hasattr(Ys, "ndim") and Ys.ndim == 2
     if hasattr(Xs, "ndim") and Xs.ndim == 3:
         X = jnp.asarray(Xs)
         xw = jnp.ones(X.shape[:2], X.dtype) if x_weights is None else jnp.asarray(x_weights, X.dtype)
         n_x = np.full(X.shape[0], X.shape[1])
     else:
-        X, xw, n_x = pad_points(Xs, weights=x_weights)
+        X, xw, n_x = pad_points(Xs, weights=x_weights, size=_pad_size(Xs, pad_x))
     B = X.shape[0]
     dt = jnp.result_type(X.dtype, float)
     if shared_y:
@@ -341,7 +362,7 @@ def register_batch(
         yw = jnp.ones(Y.shape[:2], dt) if y_weights is None else jnp.asarray(y_weights, dt)
         n_y = np.full(Y.shape[0], Y.shape[1])
     else:
-        Y, yw, n_y = pad_points(Ys, weights=y_weights, dtype=dt)
+        Y, yw, n_y = pad_points(Ys, weights=y_weights, dtype=dt, size=_pad_size(Ys, pad_y))
     if not shared_y and Y.shape[0] != B:
         raise ValueError(f"Xs and Ys: {B} fixed sets but {Y.shape[0]} moving sets")
     X, xw = jnp.asarray(X, dt), jnp.asarray(xw, dt)
@@ -350,7 +371,7 @@ def register_batch(
     hvals = [h[0] for h in hy]
     haxes = tuple(h[1] for h in hy)
 
-    lm_args = _pad_landmarks(landmarks, B, n_x, n_y, dt)
+    lm_args = _pad_landmarks(landmarks, B, n_x, n_y, dt, K_min=pad_landmarks, ids=ids)
     if lm_args is not None:
         la, la_ax = _hyper(landmark_alpha, B, "landmark_alpha", dt)
         if np.any(np.asarray(la) <= 0) or not np.all(np.isfinite(np.asarray(la))):
@@ -358,12 +379,36 @@ def register_batch(
         haxes = haxes + (la_ax,)
         hvals = hvals + list(lm_args) + [la]
 
-    xc = _pad_covariances(x_cov, B, n_x, X.shape[1], X.shape[2], dt)
+    xc = _pad_covariances(x_cov, B, n_x, X.shape[1], X.shape[2], dt, ids=ids)
     if xc is not None:
         if lm_args is None:  # keep the positional layout of _batched
             hvals = hvals + [None, None, None, None]
         hvals = hvals + [xc]
 
+    args = [X, Y, xw, yw] + hvals
+    batched = [True, not shared_y, True, not shared_y] + [a == 0 for a in haxes[:4]]
+    if lm_args is not None:
+        batched = batched + [True, True, True, haxes[4] == 0]
+    elif xc is not None:
+        batched = batched + [False] * 4
+    if xc is not None:
+        batched = batched + [True]
+    return dict(args=args, batched=batched, haxes=haxes, shared_y=bool(shared_y), B=B, n_x=n_x,
+                n_y=n_y, opts=tuple(sorted(options.items())))
+
+
+def _pad_size(sets, size):
+    """The pad size of a list of point sets: its largest set, or ``size`` when that is larger."""
+    if size is None:
+        return None
+    return max([int(size)] + [int(np.shape(a)[0]) for a in sets])
+
+
+def _run_batch(prep, *, shard, devices, strategy):
+    """register_batch's device side: batch padding, sharding over ``devices``, the compiled call
+    and un-padding of the batch."""
+    args, batched, haxes, B = prep["args"], prep["batched"], prep["haxes"], prep["B"]
+    n_x, n_y = prep["n_x"], prep["n_y"]
     devs = list(jax.devices() if devices is None else devices)
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy: must be one of {STRATEGIES}, got {strategy!r}")
@@ -373,14 +418,6 @@ def register_batch(
         shard = len(devs) > 1
     n_dev = len(devs) if shard else 1
     Bp = -(-B // n_dev) * n_dev
-    args = [X, Y, xw, yw] + hvals
-    batched = [True, not shared_y, True, not shared_y] + [a == 0 for a in haxes[:4]]
-    if lm_args is not None:
-        batched = batched + [True, True, True, haxes[4] == 0]
-    elif xc is not None:
-        batched = batched + [False] * 4
-    if xc is not None:
-        batched = batched + [True]
     if Bp != B:  # pad the batch with copies of item 0 (finite, cheap, dropped below)
         args = [jnp.concatenate([a, jnp.broadcast_to(a[:1], (Bp - B,) + a.shape[1:])]) if b else a
                 for a, b in zip(args, batched)]
@@ -389,9 +426,275 @@ def register_batch(
         sh = NamedSharding(mesh, P("batch"))
         rep = NamedSharding(mesh, P())
         args = [jax.device_put(a, sh if b else rep) for a, b in zip(args, batched)]
-    opts = tuple(sorted(options.items()))
-    res = _batched(*args, opts=opts, shared_y=bool(shared_y), hyper_axes=haxes, strategy=strategy,
-                   n_dev=n_dev)
+    res = _batched(*args, opts=prep["opts"], shared_y=prep["shared_y"], hyper_axes=haxes,
+                   strategy=strategy, n_dev=n_dev)
     if Bp != B:
         res = jax.tree_util.tree_map(lambda a: a[:B], res)
     return BatchResult(result=res, n_x=tuple(int(v) for v in n_x), n_y=tuple(int(v) for v in n_y))
+
+
+# -- batches across processes and hosts (jax.distributed) -----------------------------------------
+
+
+class DistributedBatchResult(eqx.Module):
+    """Result of :func:`register_batch_distributed` with ``gather=False``.
+
+    ``result`` is a :class:`RegistrationResult` of *global* ``jax.Array`` s: every array has a
+    leading axis of ``n_rows`` (the B items, then copies of item 0 that even out the processes'
+    shares) sharded over all processes' devices (a 1-D "batch" mesh, processes in order), so
+    process p holds rows ``p * rows_per_process`` to ``(p + 1) * rows_per_process - 1``; jitted
+    code over that mesh can reduce across the batch without gathering it.  ``local`` is this
+    process's real items as an ordinary :class:`BatchResult` (``local[j]`` is item
+    ``indices[j]``).  :meth:`gather` (every process must call it) returns what
+    ``gather=True`` returns.  ``n_x``/``n_y``: the real sizes of all B items.
+    """
+
+    result: RegistrationResult
+    local: BatchResult
+    n_x: tuple = eqx.field(static=True)
+    n_y: tuple = eqx.field(static=True)
+    indices: tuple = eqx.field(static=True)
+    rows_per_process: int = eqx.field(static=True)
+
+    def __len__(self):
+        return len(self.n_x)
+
+    @property
+    def n_rows(self) -> int:
+        return int(jax.tree_util.tree_leaves(self.result)[0].shape[0])
+
+    def gather(self) -> BatchResult:
+        """All B items on every process, as the :class:`BatchResult` that ``register_batch`` on
+        the same items returns (a collective: every process must call it)."""
+        mesh = _global_mesh()
+        full = jax.jit(_identity, out_shardings=NamedSharding(mesh, P()))(self.result)
+        B = len(self)
+        res = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a.addressable_data(0))[:B]),
+                                     full)
+        return BatchResult(result=res, n_x=self.n_x, n_y=self.n_y)
+
+
+def _identity(tree):  # module level: gather's jit is compiled once per shape
+    return tree
+
+
+def _global_mesh():
+    """All processes' devices on a 1-D "batch" mesh, process by process (each process's devices
+    one contiguous block, as jax.make_array_from_process_local_data's batch split needs)."""
+    devs = sorted(jax.devices(), key=lambda dv: (dv.process_index, dv.id))
+    return jax.sharding.Mesh(np.array(devs), ("batch",), axis_types=(AxisType.Auto,))
+
+
+def _n_items(v, name):
+    if hasattr(v, "ndim") and not isinstance(v, (list, tuple)):
+        if v.ndim == 0:
+            raise ValueError(f"{name}: expected a list of arrays or a stacked array, got a scalar")
+        return int(v.shape[0])
+    return len(v)
+
+
+def _take(v, idx):
+    """Items ``idx`` of a per-item argument: a stacked array's rows or a list's entries."""
+    if hasattr(v, "ndim") and not isinstance(v, (list, tuple)):
+        return v[np.asarray(idx)]
+    return [v[i] for i in idx]
+
+
+def _check_sets(name, sets, d=None):
+    """Shapes of every point set of a list (only the shapes are read): (sizes, d)."""
+    sizes = []
+    for i, a in enumerate(sets):
+        sh = np.shape(a)
+        if len(sh) != 2 or sh[0] == 0 or (d is not None and sh[1] != d):
+            want = "d" if d is None else d
+            raise ValueError(f"{name} {i}: expected shape (n, {want}) with n > 0, got {sh}")
+        d = sh[1]
+        sizes.append(sh[0])
+    return sizes, d
+
+
+def _check_weights(name, weights, sizes):
+    if weights is None:
+        return
+    if hasattr(weights, "ndim") and not isinstance(weights, (list, tuple)):
+        if weights.ndim != 2 or weights.shape[0] != len(sizes):
+            raise ValueError(f"{name}: expected shape ({len(sizes)}, n), got {weights.shape}")
+        return
+    if len(weights) != len(sizes):
+        raise ValueError(f"{name}: expected one entry per item ({len(sizes)}), got {len(weights)}")
+    for i, (wi, n) in enumerate(zip(weights, sizes)):
+        if wi is not None and np.shape(wi) != (n,):
+            raise ValueError(f"{name} {i}: expected shape ({n},), got {np.shape(wi)}")
+
+
+def _landmark_count(landmarks, B):
+    """The largest number of landmark pairs of any item (the batch's padded landmark count)."""
+    if landmarks is None:
+        return 0
+    if isinstance(landmarks, Landmarks):
+        return int(np.size(landmarks.as_tuple()[0]))
+    if isinstance(landmarks, tuple) and len(landmarks) in (2, 3) and np.ndim(landmarks[0]) == 1:
+        return int(np.size(landmarks[0]))
+    if len(landmarks) != B:
+        raise ValueError(f"landmarks: expected one entry per item ({B}), got {len(landmarks)}")
+    K = 0
+    for i, lm in enumerate(landmarks):
+        if isinstance(lm, Landmarks):
+            lm = lm.as_tuple()
+        if lm is None:
+            continue
+        if not isinstance(lm, (tuple, list)) or len(lm) not in (2, 3):
+            raise ValueError(f"landmarks {i}: expected (y_index, x_index[, confidence])")
+        K = max(K, int(np.size(lm[0])))
+    return K
+
+
+def register_batch_distributed(
+    Xs: Sequence | Any,
+    Ys: Sequence | Any,
+    *,
+    beta=2.0,
+    lam=2.0,
+    w=0.0,
+    tol=1e-5,
+    x_weights: Sequence | None = None,
+    y_weights: Sequence | None = None,
+    shard: bool | None = None,
+    strategy: str = "auto",
+    landmarks=None,
+    x_cov=None,
+    gather: bool = True,
+    **options,
+) -> BatchResult | DistributedBatchResult:
+    """:func:`register_batch` over the processes of a ``jax.distributed`` run.
+
+    Every process calls it with the same arguments: the *full* lists of B items (of any other
+    item only the shapes of ``Xs``/``Ys`` and the landmark counts are read, so lazily loaded
+    arrays are loaded by their own process only).  The items are split into contiguous shares
+    by ``jax.process_index()``: process p registers items ``p * s`` to ``(p + 1) * s - 1`` with
+    s = ceil(ceil(B / P) / L) * L (P processes of L local devices each; the last shares are
+    filled up with copies of item 0, which are dropped).  Every share is padded to the global
+    largest sizes, so every process runs the same compiled program, on its local devices only
+    (sharded over them as ``register_batch`` does): no communication during EM, one small
+    all-gather beforehand (checking that the processes agree on the batch, and passing a
+    ValueError of one process on to all) and, with ``gather=True``, one after.
+
+    The caller initialises the distributed system (``jax.distributed.initialize(...)``, before
+    any JAX computation); this function never does.  With one process it runs the whole batch
+    locally.  Not differentiable (use ``register_batch`` inside a gradient).
+
+    Args:
+      Xs, Ys, beta, lam, w, tol, x_weights, y_weights, landmarks, x_cov, strategy, **options: as
+        :func:`register_batch` (the deprecated spellings of options are not taken).
+      shard: shard each process's share over its local devices (None: when it has several).
+      gather: True (default): return every item on every process, as the :class:`BatchResult`
+        ``register_batch`` returns for the same items (equal to 1e-12, tested with 2 CPU
+        processes).  False: keep the result sharded over the processes and return a
+        :class:`DistributedBatchResult` (this process's items in ``.local``, their global
+        indices in ``.indices``, ``.gather()`` to collect them later).
+    """
+    from jax.experimental import multihost_utils
+
+    legacy = sorted(k for k in options if k in DEPRECATED)
+    if legacy:
+        raise ValueError(f"{legacy[0]}: deprecated spelling, not taken by "
+                         f"register_batch_distributed; pass {DEPRECATED[legacy[0]][0]}="
+                         f"aniso_cpd_jax.{DEPRECATED[legacy[0]][1].__name__}("
+                         f"{DEPRECATED[legacy[0]][2]}=...) instead")
+    if not isinstance(gather, (bool, np.bool_)):
+        raise ValueError(f"gather: expected True or False, got {gather!r}")
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy: must be one of {STRATEGIES}, got {strategy!r}")
+    n_proc, rank = jax.process_count(), jax.process_index()
+    n_local = jax.local_device_count()
+    err, summary = None, [0] * 7
+    try:
+        B = _n_items(Xs, "Xs")
+        if B == 0:
+            raise ValueError("Xs: empty batch")
+        shared_y = hasattr(Ys, "ndim") and Ys.ndim == 2
+        if hasattr(Xs, "ndim") and not isinstance(Xs, (list, tuple)):
+            if Xs.ndim != 3:
+                raise ValueError(f"Xs: expected a list of (n, d) arrays or a (B, N, d) array, got "
+                                 f"shape {Xs.shape}")
+            n_x, d = [Xs.shape[1]] * B, Xs.shape[2]
+        else:
+            n_x, d = _check_sets("Xs", Xs)
+        if shared_y:
+            n_y, dy = [Ys.shape[0]] * B, Ys.shape[1]
+        elif hasattr(Ys, "ndim") and not isinstance(Ys, (list, tuple)):
+            if Ys.ndim != 3:
+                raise ValueError(f"Ys: expected a list of (m, d) arrays, a (B, M, d) array or one "
+                                 f"(M, d) template, got shape {Ys.shape}")
+            n_y, dy = [Ys.shape[1]] * Ys.shape[0], Ys.shape[2]
+        else:
+            n_y, dy = _check_sets("Ys", Ys, d)
+        if len(n_y) != B:
+            raise ValueError(f"Xs and Ys: {B} fixed sets but {len(n_y)} moving sets")
+        if dy != d:
+            raise ValueError(f"Xs and Ys: fixed sets of dimension {d} but moving sets of {dy}")
+        _check_weights("x_weights", x_weights, n_x)
+        if not shared_y:
+            _check_weights("y_weights", y_weights, n_y)
+        for name, v in (("beta", beta), ("lam", lam), ("w", w), ("tol", tol)):
+            if np.ndim(v) != 0 and np.shape(v) != (B,):
+                raise ValueError(f"{name}: expected a scalar or shape ({B},), got {np.shape(v)}")
+        K = _landmark_count(landmarks, B)
+        if x_cov is not None and _n_items(x_cov, "x_cov") != B:
+            raise ValueError(f"x_cov: expected one entry per item ({B}), got "
+                             f"{_n_items(x_cov, 'x_cov')}")
+
+        per_process = -(-B // n_proc)
+        s = -(-per_process // n_local) * n_local  # rows per process: a multiple of its devices
+        rows = range(rank * s, (rank + 1) * s)
+        idx = [i if i < B else 0 for i in rows]  # filled up with copies of item 0
+
+        def per_item(v):
+            return None if v is None else _take(v, idx)
+
+        def hyper(v):
+            return v if np.ndim(v) == 0 else np.asarray(v)[np.asarray(idx)]
+
+        lms = landmarks
+        if not (lms is None or isinstance(lms, Landmarks) or (
+                isinstance(lms, tuple) and len(lms) in (2, 3) and np.ndim(lms[0]) == 1)):
+            lms = _take(lms, idx)
+        landmark_alpha = _landmark_alphas(lms, None, 1e-8)
+        prep = _prepare_batch(
+            per_item(Xs), Ys if shared_y else per_item(Ys), beta=hyper(beta), lam=hyper(lam),
+            w=hyper(w), tol=hyper(tol), x_weights=per_item(x_weights),
+            y_weights=y_weights if shared_y else per_item(y_weights), landmarks=lms,
+            x_cov=per_item(x_cov), landmark_alpha=landmark_alpha, options=options,
+            pad_x=max(n_x), pad_y=max(n_y), pad_landmarks=K, ids=idx)
+        summary = [1, B, max(n_x), max(n_y), K, d, s]
+    except Exception as e:  # re-raised below, after the other processes have heard of it
+        err = e
+    # one collective before the registrations: the processes agree on the batch, and a process
+    # whose arguments were rejected makes every process raise (instead of the others waiting)
+    table = np.asarray(multihost_utils.process_allgather(np.asarray(summary + [n_local], np.int32)))
+    table = table.reshape(n_proc, -1)
+    if err is not None:
+        raise err
+    failed = [p for p in range(n_proc) if table[p, 0] == 0]
+    if failed:
+        raise ValueError(f"register_batch_distributed: process(es) {failed} rejected their "
+                         "arguments (their ValueError says why); every process must pass the same "
+                         "arguments")
+    if not np.all(table == table[:1]):
+        raise ValueError("register_batch_distributed: the processes disagree on (batch size, N, M, "
+                         f"landmarks, d, rows per process, local devices): {table[:, 1:].tolist()}; "
+                         "every process must pass the same full lists and hold as many devices")
+
+    local = _run_batch(prep, shard=shard, devices=jax.local_devices(), strategy=strategy)
+    mesh = _global_mesh()
+    sh = NamedSharding(mesh, P("batch"))
+    glob = jax.tree_util.tree_map(
+        lambda a: jax.make_array_from_process_local_data(sh, a, (n_proc * s,) + a.shape[1:]),
+        local.result)
+    real = [i for i in rows if i < B]
+    mine = BatchResult(result=jax.tree_util.tree_map(lambda a: a[:len(real)], local.result),
+                       n_x=local.n_x[:len(real)], n_y=local.n_y[:len(real)])
+    out = DistributedBatchResult(result=glob, local=mine, n_x=tuple(int(v) for v in n_x),
+                                 n_y=tuple(int(v) for v in n_y), indices=tuple(real),
+                                 rows_per_process=s)
+    return out.gather() if gather else out
