@@ -682,7 +682,8 @@ def register(
     if pad_to is not None:
         # the E-step's kind from the real sizes (padding must not flip "auto")
         kind = resolve_estep(estep.kind, M_real, N_real, X.shape[1])
-        estep = replace(estep, kind=kind, nystrom=resolve_nystrom(estep.nystrom, kind))
+        estep = replace(estep, kind=kind,
+                        nystrom=resolve_nystrom(estep.nystrom, kind, M_real, N_real))
         Np_ = _padded_size("pad_to", pad_to, N_real, K)
         Mp_ = _padded_size("pad_to", pad_to, M_real, K)
         X, x_weights = pad_set(X, x_weights, Np_)

@@ -297,7 +297,7 @@ def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, 
                  warm_noise: NoiseModel | None = None, estep_rank=None) -> EMProblem:
     """The problem of one registration.  ``estep_bound``: the local E-step's accepted error
     (None: its default); ``estep_rank``: the Nystrom E-step's landmarks (``EStep.nystrom``;
-    None: 512 where the E-step is local, else none).  ``warm_iters`` > 0: a warm-up phase of
+    None: see ``estep_local.resolve_nystrom``).  ``warm_iters`` > 0: a warm-up phase of
     at most that many iterations (each start may cap it lower) under ``warm_noise`` (default
     isotropic)."""
     aux = tmodel.prepare(Y, y_weights, hyper)
@@ -308,7 +308,7 @@ def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, 
                      floor=floor, sigma2_init=s2, tmodel=tmodel, nmodel=nmodel, order=order,
                      block=block, callback=callback,
                      estep_mode=mode,
-                     estep_rank=resolve_nystrom(estep_rank, mode),
+                     estep_rank=resolve_nystrom(estep_rank, mode, Y.shape[0], X.shape[0]),
                      estep_bound=LOCAL_BOUND if estep_bound is None else float(estep_bound),
                      warm_iters=int(warm_iters),
                      warm_noise=(Isotropic() if warm_noise is None else warm_noise)
