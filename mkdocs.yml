@@ -55,6 +55,7 @@ nav:
       - aniso_cpd_jax.noise: api/noise.md
       - aniso_cpd_jax.em: api/em.md
       - aniso_cpd_jax.percov: api/percov.md
+      - aniso_cpd_jax.estep_nystrom: api/estep_nystrom.md
       - aniso_cpd_jax.surface: api/surface.md
 
 markdown_extensions:

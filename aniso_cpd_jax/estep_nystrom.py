@@ -1,7 +1,7 @@
 """An approximate E-step for the phase of EM in which Sigma is large: Nystrom on the kernel.
 
 While Sigma is large relative to the shape, every pair of points is within reach, so the local
-E-step (:mod:`aniso_cpd_jax.estep_local`) has nothing to skip and the dense pass touches all
+E-step (``aniso_cpd_jax.estep_local``) has nothing to skip and the dense pass touches all
 M x N pairs.  But then the kernel k(a, b) = exp(-|a - b|^2 / 2) between whitened points is
 smooth over the whole cloud, and a few hundred landmark points z_1..z_r represent it well:
 
@@ -21,7 +21,7 @@ lies within the *cover radius* h of a landmark.  The approximation error is gove
 whitened units (the measured relation is on the user guide's large-point-sets page): as Sigma
 shrinks, h grows and the approximation fails, which is what the checks below detect.  K_ZZ^+
 is applied as a regularised solve (a Cholesky factor of K_ZZ + eps I, see
-:func:`_regularised_solver`) and held constant under differentiation (the gradient flows
+``_regularised_solver``) and held constant under differentiation (the gradient flows
 through K_TZ and K_ZX).
 
 **The error, and when the exact pass runs instead.**  There is no cheap rigorous bound for the
@@ -32,7 +32,9 @@ c_n).  The iteration keeps the approximation only when
 
 * the cover radius is at most ``COVER_MAX`` (else nothing but the farthest-point sampling runs),
 * every den_n is positive and finite, and
-* the largest sampled error of log den_n and of log P1_m is at most ``bound`` (the E-step
+* the largest sampled error of log den_n and of log P1_m (over the sampled model points with
+  at least 1e-3 of the largest P1; at least one of each set must be sampled) is at most
+  ``bound`` (the E-step
   option's accepted error, 1e-7 by default; at least ``ROUNDING_ULPS`` ulps of the dtype, so
   that float32 runs can use it).
 
@@ -234,10 +236,12 @@ def estep_nystrom(
         jm = _probe_index(M, PROBES)
         p1_ex = _kernel(Tw[jm], Xw) @ c
         big = tv[jm] & (p1_ex > 1e-3 * jnp.max(p1_ex))  # rows with posterior mass
-        e_row = jnp.where(big, jnp.abs(jnp.log(jnp.maximum(P1[jm], 1e-300) / jnp.where(
+        e_row = jnp.where(big, jnp.abs(jnp.log(jnp.maximum(P1[jm], jnp.finfo(dtype).tiny) / jnp.where(
             big, p1_ex, 1.0))), 0.0)
         err = sg(jnp.maximum(jnp.max(e_col), jnp.max(e_row)))
-        err = jnp.where(okden & jnp.isfinite(err), err, jnp.inf)
+        # no valid sampled point (a set mostly of padding) checks nothing: not accepted
+        sampled = jnp.any(xv[jn]) & jnp.any(big)
+        err = jnp.where(okden & sampled & jnp.isfinite(err), err, jnp.inf)
         return st, err
 
     def skip():

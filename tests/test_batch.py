@@ -270,6 +270,7 @@ def test_vmap_of_grad_with_factored_solve(monkeypatch):
     jax.clear_caches()
 
 
+@pytest.mark.slow
 def test_float32_batch_and_shape_model_print_no_dtype_warning():
     """JAX's default dtype (x64 off, a fresh process): register_batch and build_shape_model on
     float64 NumPy inputs run in float32 without JAX's "float64 requested ... truncated"

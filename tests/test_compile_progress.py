@@ -74,6 +74,7 @@ def test_callback_under_jit_reports_from_inside(case):
     assert sorted(calls) == list(range(int(r0.n_iter)))
 
 
+@pytest.mark.slow
 def test_chunked_refine_and_landmarks(case):
     """The chunked path through downsample + refine and landmarks equals the one program."""
     lm = (np.array([0, 5, 9]), np.array([0, 5, 9]))
@@ -85,16 +86,21 @@ def test_chunked_refine_and_landmarks(case):
     assert int(r1.coarse_n_iter) == int(r0.coarse_n_iter)
 
 
+# the quick suite keeps the default and the low-rank kernel; the other models run with the slow
+# tests (the quick suite's time budget)
+SLOW = pytest.mark.slow
+
+
 @pytest.mark.parametrize("kw,tol,stol", [
     ({}, 1e-12, 1e-11),
-    ({"transform": "rigid"}, 1e-12, 1e-11),
-    ({"transform": "affine", "noise": "diagonal"}, 1e-12, 1e-11),
+    pytest.param({"transform": "rigid"}, 1e-12, 1e-11, marks=SLOW),
+    pytest.param({"transform": "affine", "noise": "diagonal"}, 1e-12, 1e-11, marks=SLOW),
     ({"low_rank": 20}, 1e-12, 1e-11),
-    ({"transform": "rigid+nonrigid", "noise": "isotropic"}, 1e-12, 1e-11),
+    pytest.param({"transform": "rigid+nonrigid", "noise": "isotropic"}, 1e-12, 1e-11, marks=SLOW),
     # per-point covariances: the GEMM form of the quadratic x'Ax - 2t'Ax + t'At cancels, and the
     # padded blocks round differently (measured at 200 points: moved <= 3e-11, Sigma up to 5.4e-10
     # with XLA's optimisations off as in the quick suite, 1.8e-10 with them on; P1 up to 2.5e-8)
-    ({"x_cov": np.full(200, 1e-4)}, 2e-9, 1e-7),
+    pytest.param({"x_cov": np.full(200, 1e-4)}, 2e-9, 1e-7, marks=SLOW),
 ])
 def test_pad_to_equals_unpadded(case, kw, tol, stol):
     """Moved points, Sigma, the transform of new points to ``tol``; the posterior statistics

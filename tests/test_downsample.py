@@ -15,6 +15,7 @@ def case():
     return datasets.synthetic_case(300, stds=(0.005, 0.005, 0.03), seed=0)
 
 
+@pytest.mark.slow
 def test_downsample_maps_every_model_point_through_the_fit(case):
     r = acpd.register(case.X, case.Y, downsample=120, max_iter=40)
     yi, xi = np.asarray(r.y_index), np.asarray(r.x_index)

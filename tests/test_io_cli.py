@@ -206,6 +206,7 @@ def _case_files(tmp_path, c):
     return X, Y, out
 
 
+@pytest.mark.slow
 def test_cli_surface_cov(tmp_path, monkeypatch):
     """--surface-cov TS registers with x_cov = surface_covariances(FIXED, tangent_scale=TS)."""
     monkeypatch.setenv("ACPD_CACHE_DIR", "off")
