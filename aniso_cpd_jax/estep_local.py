@@ -312,12 +312,12 @@ def resolve_estep(mode: str, M: int, N: int, d: int) -> str:
 def resolve_nystrom(rank, kind: str, M: int, N: int) -> int:
     """The Nystrom E-step's landmarks for ``EStep(nystrom=rank)`` (static): ``None`` is
     :data:`~aniso_cpd_jax.estep_nystrom.DEFAULT_RANK` where the (resolved) kind is "local" and
-    both sets have at least 8 times that many points (below, the landmarks' kernel columns cost
-    a good part of a dense pass), else 0; an integer is taken as given."""
+    both sets have at least :data:`~aniso_cpd_jax.estep_nystrom.AUTO_MIN_POINTS` points, else
+    0; an integer is taken as given."""
     if rank is None:
-        from .estep_nystrom import DEFAULT_RANK
+        from .estep_nystrom import AUTO_MIN_POINTS, DEFAULT_RANK
 
-        return DEFAULT_RANK if kind == "local" and min(M, N) >= 8 * DEFAULT_RANK else 0
+        return DEFAULT_RANK if kind == "local" and min(M, N) >= AUTO_MIN_POINTS else 0
     return int(rank)
 
 

@@ -67,7 +67,7 @@ from .estep import EStats, estep, whiten
 from .linalg import batch_all
 
 __all__ = ["NystromInfo", "estep_nystrom", "landmarks_fps", "COVER_MAX", "PROBES",
-           "DEFAULT_RANK"]
+           "DEFAULT_RANK", "AUTO_MIN_POINTS"]
 
 #: the approximation is not tried when the landmarks leave a point farther than this from every
 #: landmark (whitened units; the sampled error is then above 1e-5 on the measured shapes)
@@ -84,6 +84,10 @@ ROUNDING_ULPS = 64
 FPS_POINTS = 2048
 #: landmarks of ``EStep(nystrom=...)``'s automatic choice
 DEFAULT_RANK = 512
+#: the automatic choice uses it where both sets have at least this many points: below, the
+#: landmarks' fixed cost (sampling, kernel columns, factor, check) is not won back against the
+#: dense pass (the crossover is measured on the user guide's large-point-sets page)
+AUTO_MIN_POINTS = 16000
 
 
 #: diagnostics: None, or a host function f(info: NystromInfo of NumPy values) called (through

@@ -154,7 +154,7 @@ class EStep(eqx.Module):
         whitened space, its error measured in every iteration against exact statistics of
         256 sampled points of each set, the exact pass whenever the error is above ``bound``
         (:mod:`aniso_cpd_jax.estep_nystrom`).  None (default): 512 where the E-step is local
-        and both sets have >= 4096 points, else 0; 0: never.
+        and both sets have >= 16000 points, else 0; 0: never.
     """
 
     kind: str = "auto"

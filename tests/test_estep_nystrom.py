@@ -197,8 +197,8 @@ def test_option_is_checked(bad):
 def test_default_rank():
     from aniso_cpd_jax.estep_local import resolve_nystrom
 
-    assert resolve_nystrom(None, "local", 5000, 4096) == en.DEFAULT_RANK == 512
-    assert resolve_nystrom(None, "local", 400, 400) == 0  # landmarks would cost a dense pass
+    assert resolve_nystrom(None, "local", 20000, 16000) == en.DEFAULT_RANK == 512
+    assert resolve_nystrom(None, "local", 10000, 10000) == 0  # not faster than the dense pass
     assert resolve_nystrom(None, "dense", 20000, 20000) == 0  # "dense" means exact
     assert resolve_nystrom(64, "dense", 10, 10) == 64  # explicit: as given
     assert resolve_nystrom(0, "local", 20000, 20000) == 0
