@@ -147,8 +147,9 @@ class EStep(eqx.Module):
       block: observed points per streamed block; None chooses from the problem size.
       bound: the local E-step's largest accepted bound on the objective's error, in nats per
         observed point (default 1e-7): above it the iteration uses the dense pass, so every
-        recorded objective is within ``bound`` N of the exact one.  The Nystrom pass below
-        uses it as its largest accepted *measured* error.
+        recorded objective of a local iteration is within ``bound`` N of the exact one.  The
+        Nystrom pass below uses it as its largest accepted *measured* error (an estimate from
+        sampled points, not a bound).
       nystrom: landmarks of the approximate E-step tried while Sigma is large (before the local
         one can skip anything): the kernel through ``nystrom`` farthest-point landmarks in
         whitened space, its error measured in every iteration against exact statistics of
