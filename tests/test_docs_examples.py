@@ -10,6 +10,9 @@ that runs but warns (a dtype truncation, a deprecation) fails too.
 * docs/index.md and each page of docs/guide/: each page in its own namespace, seeded with the
   README's quick start (the guide says its examples run once ``X`` and ``Y`` are point arrays;
   a page that sets up its own data overrides them).
+* The exception: blocks fenced ``py`` instead of ``python`` need a launch of several processes
+  (``jax.distributed``); they are compiled, not run, and only the batching page has them
+  (tests/test_distributed.py runs that path with two processes).
 
 The quick set runs the README's quick start alone in the default dtype and checks the
 convergence promise (status 0 in at most 1.5x the float64 iterations, RMSE within 1.2x); the
@@ -123,8 +126,14 @@ def test_the_docs_have_code_blocks():
     assert sum(len(code_blocks(p)) for p in GUIDE) >= 25
     assert len(cli_lines(README)) >= 2
     for p in [README, *GUIDE]:
-        for line, code in code_blocks(p):
+        for line, code in code_blocks(p, ("python", "py")):
             compile(code, f"{_rel(p)}:{line}", "exec")  # every block is valid Python
+    # ``py`` fences mark the blocks that need a launch of several processes (they call
+    # jax.distributed.initialize): compiled above, not run; only the batching page has them,
+    # and tests/test_distributed.py runs that path with two processes
+    for p in [README, *GUIDE]:
+        n = len(code_blocks(p, ("py",)))
+        assert n == (3 if p.name == "batching.md" else 0), (_rel(p), n)
 
 
 def test_the_guide_lists_every_default_of_register():
