@@ -18,14 +18,14 @@ instead of O(M N d):
 ``stop_gradient``), over an evenly strided subset of at most ``FPS_POINTS`` of them: each new
 landmark is the point farthest from those already taken, so after r picks every sampled point
 lies within the *cover radius* h of a landmark.  The approximation error is governed by h in
-whitened units (the measured relation is on the user guide's large-point-sets page): as Sigma
+whitened units: as Sigma
 shrinks, h grows and the approximation fails, which is what the checks below detect.  K_ZZ^+
 is applied as a regularised solve (a Cholesky factor of K_ZZ + eps I, see
 ``_regularised_solver``) and held constant under differentiation (the gradient flows
 through K_TZ and K_ZX).
 
 **The error, and when the exact pass runs instead.**  There is no cheap rigorous bound for the
-Nystrom error, so it is *measured* in every iteration against the exact pass on a fixed,
+Nystrom error, so it is *estimated* in every iteration against the exact pass on a fixed,
 strided sample of ``PROBES`` observed points (their column sums over all M model points) and
 the same number of model points (their P1 over all N observed points, with the approximate
 c_n).  The iteration keeps the approximation only when
@@ -64,13 +64,14 @@ import jax.numpy as jnp
 from jax import lax
 
 from .estep import EStats, estep, whiten
+from .estep_local import _logc
 from .linalg import batch_all
 
 __all__ = ["NystromInfo", "estep_nystrom", "landmarks_fps", "COVER_MAX", "PROBES",
            "DEFAULT_RANK", "AUTO_MIN_POINTS"]
 
 #: the approximation is not tried when the landmarks leave a point farther than this from every
-#: landmark (whitened units; the sampled error is then above 1e-5 on the measured shapes)
+#: landmark (whitened units): beyond it the approximation is too coarse to pass the check
 COVER_MAX = 0.4
 #: observed points and model points whose statistics are computed exactly as the error check
 PROBES = 256
@@ -86,7 +87,7 @@ FPS_POINTS = 2048
 DEFAULT_RANK = 512
 #: the automatic choice uses it where both sets have at least this many points: below, the
 #: landmarks' fixed cost (sampling, kernel columns, factor, check) is not won back against the
-#: dense pass (the crossover is measured on the user guide's large-point-sets page)
+#: dense pass
 AUTO_MIN_POINTS = 16000
 
 
@@ -195,10 +196,7 @@ def estep_nystrom(
     tv = y_weights > 0
     Meff = jnp.sum(y_weights)
     Neff = jnp.sum(x_weights)
-    logdetS = 2.0 * jnp.sum(jnp.log(jnp.diag(L)))
-    logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
-    logc = (0.5 * d * math.log(2.0 * math.pi) + 0.5 * logdetS + logw - jnp.log1p(-w)
-            + jnp.log(Meff) - jnp.log(Neff)).astype(dtype)
+    logc, logdetS = _logc(d, L, w, Meff, Neff, dtype)  # the outlier term, as the local E-step
     center = sg(jnp.sum(X * x_weights[:, None], axis=0) / Neff)
     Xw = whiten(X, L, center)
     Tw = whiten(T, L, center)

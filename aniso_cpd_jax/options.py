@@ -148,11 +148,11 @@ class EStep(eqx.Module):
       bound: the local E-step's largest accepted bound on the objective's error, in nats per
         observed point (default 1e-7): above it the iteration uses the dense pass, so every
         recorded objective of a local iteration is within ``bound`` N of the exact one.  The
-        Nystrom pass below uses it as its largest accepted *measured* error (an estimate from
+        Nystrom pass below uses it as its largest accepted *estimated* error (from
         sampled points, not a bound).
       nystrom: landmarks of the approximate E-step tried while Sigma is large (before the local
         one can skip anything): the kernel through ``nystrom`` farthest-point landmarks in
-        whitened space, its error measured in every iteration against exact statistics of
+        whitened space, its error checked in every iteration against exact statistics of
         256 sampled points of each set, the exact pass whenever the error is above ``bound``
         (:mod:`aniso_cpd_jax.estep_nystrom`).  None (default): 512 where the E-step is local
         and both sets have >= 16000 points, else 0; 0: never.
