@@ -196,6 +196,19 @@ def _block_stats(A, logc, Xb, Xwb, xb_w, exp=None):
     return R[:, d], Pt1, R[:, :d], ll
 
 
+def outlier_logc(d: int, L, w, Meff, Neff, dtype):
+    """The uniform outlier term's log constant and log|Sigma|, shared by every E-step kind.
+
+    log c = (d/2) log 2 pi + 1/2 log|Sigma| + log(w/(1-w)) + log(M/N) with M, N the weighted
+    counts; -inf when w = 0 (no outlier term).  ``L`` is Sigma's Cholesky factor.
+    """
+    logdetS = 2.0 * jnp.sum(jnp.log(jnp.diag(L)))
+    logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
+    logc = (0.5 * d * math.log(2.0 * math.pi) + 0.5 * logdetS + logw - jnp.log1p(-w)
+            + jnp.log(Meff) - jnp.log(Neff)).astype(dtype)
+    return logc, logdetS
+
+
 def estep(
     X: Float[Array, "N d"],
     T: Float[Array, "M d"],
@@ -226,11 +239,7 @@ def estep(
 
     Meff = jnp.sum(y_weights)
     Neff = jnp.sum(x_weights)
-    logdetS = 2.0 * jnp.sum(jnp.log(jnp.diag(L)))
-    # log c = (d/2) log 2 pi + 1/2 log|Sigma| + log(w/(1-w)) + log(M/N); -inf when w = 0
-    logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
-    logc = (0.5 * d * math.log(2.0 * math.pi) + 0.5 * logdetS + logw - jnp.log1p(-w)
-            + jnp.log(Meff) - jnp.log(Neff)).astype(dtype)
+    logc, logdetS = outlier_logc(d, L, w, Meff, Neff, dtype)
 
     # centre on a common point (weighted mean of X) before whitening: keeps the GEMM form exact
     center = jnp.sum(X * x_weights[:, None], axis=0) / Neff

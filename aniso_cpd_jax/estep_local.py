@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .estep import EStats, estep, whiten
+from .estep import EStats, estep, outlier_logc, whiten
 from .linalg import batch_all
 
 __all__ = ["LocalInfo", "estep_local", "local_levels", "resolve_estep", "resolve_nystrom", "ESTEPS", "RADIUS",
@@ -336,14 +336,6 @@ def local_levels(M: int, N: int, d: int, levels=None):
     return tuple(sorted(set(out)))
 
 
-def _logc(d, L, w, Meff, Neff, dtype):
-    logdetS = 2.0 * jnp.sum(jnp.log(jnp.diag(L)))
-    logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
-    logc = (0.5 * d * math.log(2.0 * math.pi) + 0.5 * logdetS + logw - jnp.log1p(-w)
-            + jnp.log(Meff) - jnp.log(Neff)).astype(dtype)
-    return logc, logdetS
-
-
 def estep_local(
     X, T, L, w, x_weights, y_weights, block: int | None = None, *,
     radius: float = RADIUS, bound: float = BOUND, levels=None, fallback=None,
@@ -366,7 +358,7 @@ def estep_local(
     tv = y_weights > 0
     Meff = jnp.sum(y_weights)
     Neff = jnp.sum(x_weights)
-    logc, logdetS = _logc(d, L, w, Meff, Neff, dtype)
+    logc, logdetS = outlier_logc(d, L, w, Meff, Neff, dtype)
     center = sg(jnp.sum(X * x_weights[:, None], axis=0) / Neff)
     Xw = whiten(X, L, center)
     Tw = whiten(T, L, center)

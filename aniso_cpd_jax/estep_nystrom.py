@@ -63,8 +63,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .estep import EStats, estep, whiten
-from .estep_local import _logc
+from .estep import EStats, estep, outlier_logc, whiten
 from .linalg import batch_all
 
 __all__ = ["NystromInfo", "estep_nystrom", "landmarks_fps", "COVER_MAX", "PROBES",
@@ -196,7 +195,7 @@ def estep_nystrom(
     tv = y_weights > 0
     Meff = jnp.sum(y_weights)
     Neff = jnp.sum(x_weights)
-    logc, logdetS = _logc(d, L, w, Meff, Neff, dtype)  # the outlier term, as the local E-step
+    logc, logdetS = outlier_logc(d, L, w, Meff, Neff, dtype)
     center = sg(jnp.sum(X * x_weights[:, None], axis=0) / Neff)
     Xw = whiten(X, L, center)
     Tw = whiten(T, L, center)
