@@ -37,7 +37,7 @@ from .options import (
     as_starts,
 )
 from .result import Frame, RegistrationResult, unpad_result
-from .transforms import TRANSFORM_MODELS, make_transform, transform_class
+from .transforms import TRANSFORM_MODELS, TransformModel, TransformSpec, make_transform, transform_class
 
 __all__ = ["register", "RegistrationResult", "bucket_size", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
            "STARTS_STRATEGIES", "SELECTIONS"]
@@ -216,7 +216,7 @@ class Config:
     """Every static option of one registration, checked and resolved (the one static argument
     of the compiled programs; :func:`register` builds it, ``register_batch`` passes it on)."""
 
-    transform: str
+    transform: str | TransformModel
     noise: str
     max_iter: int
     normalize: bool
@@ -235,7 +235,7 @@ class Config:
 
 
 def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landmark_alpha=None,
-           x_cov=None, *, config: Config):
+           x_cov=None, tdata=None, *, config: Config):
     """Everything before the EM loop: normalisation, landmarks, per-point covariances, the
     downsampling, the models and the hyper-parameters.  Returns a dict (a pytree)."""
     cf = config
@@ -286,6 +286,9 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
         hyper["lm"] = lm
     if Cn is not None:
         hyper["x_cov"] = Cn
+    if tdata is not None:  # a TransformSpec's arrays (register(transform=spec))
+        hyper["transform_data"] = tdata
+        hyper["y_scale"] = frame.y_scale
     return dict(frame=frame, full=full, Yn_all=Yn_all, Xn=Xn, Yn=Yn, x_weights=x_weights,
                 y_weights=y_weights, lm_full=lm_full, Cn_full=Cn_full, y_index=y_index,
                 x_index=x_index, tmodel=tmodel, nmodel=nmodel, hyper=hyper)
@@ -347,10 +350,10 @@ def _conclude(su, out, sinfo, config: Config):
 
 @partial(jax.jit, static_argnames=("config",))
 def _register_impl(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None,
-                   landmark_alpha=None, x_cov=None, *, config: Config):
+                   landmark_alpha=None, x_cov=None, tdata=None, *, config: Config):
     """The whole registration as one program (``config`` static, see :func:`register`)."""
     su = _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks, landmark_alpha, x_cov,
-                config=config)
+                tdata, config=config)
     out, sinfo = solve_problem(_problem(su, config), max_iter=config.max_iter,
                                grad_mode=config.grad_mode, plan=config.plan)
     return _conclude(su, out, sinfo, config)
@@ -642,6 +645,16 @@ def register(
     Y = _check_points("Y", Y)
     if X.shape[1] != Y.shape[1]:
         raise ValueError(f"X and Y: dimension mismatch, X has d={X.shape[1]} and Y has d={Y.shape[1]}")
+    tdata = None
+    if isinstance(transform, TransformSpec):  # a model with arrays: static model + traced data
+        tdata = transform.transform_data(Y)
+        transform = transform.transform_model()
+        if downsample is not None:
+            raise ValueError("downsample: not supported with a shape-model transform (its modes "
+                             "are defined on every model point); register all points")
+    elif isinstance(transform, TransformModel):
+        raise ValueError(f"transform: pass a name {TRANSFORMS} or a TransformSpec, not a "
+                         f"{type(transform).__name__} model")
     _check_options(transform, noise, max_iter, low_rank, order)
     tcls = transform_class(transform)
     scale = _scale_option(transform, scale)
@@ -692,7 +705,7 @@ def register(
             x_cov = jnp.concatenate([x_cov, jnp.zeros((Np_ - N_real,) + x_cov.shape[1:], dt)])
     scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
     args = (X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
-            lms, None if lms is None else scal(lm_alpha), x_cov)
+            lms, None if lms is None else scal(lm_alpha), x_cov, tdata)
     config = Config(transform=transform, noise=noise, max_iter=int(max_iter),
                     normalize=bool(normalize),
                     low_rank=None if low_rank is None else int(low_rank), order=order,

@@ -27,7 +27,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .io import Outputs, PointFileError, _check_input, _ext, is_saved_result
-from .transforms import TRANSFORM_MODELS
+from .transforms import SAVED_MODELS
 
 __all__ = ["Frame", "RegistrationResult", "unpad_result", "save_result", "load_result",
            "is_saved_result", "describe_result", "STATUS_TEXT"]
@@ -171,6 +171,17 @@ class RegistrationResult(eqx.Module):
         """Affine: linear part, T(y) = B y + t."""
         return self._parameter("B")
 
+    @property
+    def b(self) -> Float[Array, " K"]:
+        """Shape-model prior: the mode coefficients, T(y) = s R (y + sum_k b_k mode_k) + t."""
+        return self._parameter("b")
+
+    @property
+    def mahalanobis(self) -> Array:
+        """Shape-model prior: the fitted shape's Mahalanobis distance under the model,
+        sqrt(sum_k b_k^2 / lambda_k)."""
+        return self._parameter("mahalanobis")
+
     def correspondences(self) -> Float[Array, "M d"]:
         """Posterior-mean target of each model point, (PX)_m / P1_m, in X's frame.
 
@@ -255,7 +266,7 @@ def _pack(prefix, x, arrays, meta):
 
 def _namedtuples():
     """The pytree classes of every registered model's parameters, by name."""
-    return {c.__name__: c for m in TRANSFORM_MODELS.values() for c in m.saved_types}
+    return {c.__name__: c for m in SAVED_MODELS.values() for c in m.saved_types}
 
 
 def _unpack(prefix, arrays, meta, classes):
@@ -329,7 +340,7 @@ def load_result(path):
     """Read a registration written by :func:`save_result` / ``RegistrationResult.save``."""
     arrays, header = _read_saved(path)
     meta, classes = header["fields"], _namedtuples()
-    tms = {c.__name__: c for c in TRANSFORM_MODELS.values()}
+    tms = {c.__name__: c for c in SAVED_MODELS.values()}
     tm = header["tmodel"]
     tmodel = tms[tm["cls"]](**tm["options"])
     names = {k.split(".")[0] for k in meta}

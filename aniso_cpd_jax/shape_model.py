@@ -27,9 +27,10 @@ from jaxtyping import Array, Float
 
 from .api import register
 from .batch import register_batch
+from .transforms.shape_prior import ShapeModelTransform
 
 __all__ = ["procrustes", "generalized_procrustes", "ShapeModel", "build_shape_model", "pca",
-           "correspondences"]
+           "correspondences", "ShapeModelTransform"]
 
 
 def procrustes(A: Float[Array, "M d"], B: Float[Array, "M d"], scale: bool = True):

@@ -1,8 +1,8 @@
 """Every closed-form M-step zeroes the gradient of the EM objective Q: one table over the
-registries, every transform model x noise model x {plain, landmarks, x_cov}, and every noise
-model x {plain, x_cov}.
+registries, every transform model (the shape-model prior included) x noise model x {plain,
+landmarks, x_cov}, and every noise model x {plain, x_cov}.
 
-The parameter lists are built from ``TRANSFORM_MODELS`` and ``NOISE_MODELS``, so a model added
+The parameter lists are built from ``SAVED_MODELS`` and ``NOISE_MODELS``, so a model added
 to a registry is in the table at once; a transform model also needs its directions of descent
 (``DIRECTIONS`` below: how its parameters move while staying valid, e.g. a rotation on SO(d)),
 and the table fails for a model without them.
@@ -34,7 +34,7 @@ from aniso_cpd_jax.estep import estep
 from aniso_cpd_jax.landmarks import landmark_energy, make_landmarks
 from aniso_cpd_jax.noise import NOISE_MODELS, relative_floor
 from aniso_cpd_jax.percov import estep_cov, percov_objective
-from aniso_cpd_jax.transforms import TRANSFORM_MODELS
+from aniso_cpd_jax.transforms import SAVED_MODELS, ShapePrior, ShapePriorData
 
 M, N, D = 14, 17, 3
 
@@ -62,7 +62,16 @@ DIRECTIONS = {
     "rigid+nonrigid": [("R", 3, lambda p, p0, v: p._replace(R=_rot(p.R, v), W=p0.W)),
                        ("t", D, lambda p, p0, v: p._replace(t=p.t + v, W=p0.W)),
                        ("W", M * D, lambda p, p0, v: p._replace(W=p.W + v.reshape(M, D)))],
+    # the shape-model prior's sweep: the similarity at the previous b, then b
+    "shape_model": [("R", 3, lambda p, p0, v: p._replace(R=_rot(p.R, v), b=p0.b)),
+                    ("s", 1, lambda p, p0, v: p._replace(s=p.s + v[0], b=p0.b)),
+                    ("t", D, lambda p, p0, v: p._replace(t=p.t + v, b=p0.b)),
+                    ("b", 4, lambda p, p0, v: p._replace(b=p.b + v))],
 }
+
+#: every transform model: the named ones and those built from arrays (the shape-model prior)
+MODELS = SAVED_MODELS
+N_MODES = 4
 
 
 def _sigma(noise, rng):
@@ -93,8 +102,15 @@ def _problem(name, noise, variant, seed=0):
         B = rng.normal(size=(N, D, D)) * 0.1
         C = jnp.asarray(np.einsum("nij,nkj->nik", B, B))
         hyper["x_cov"] = C
-    cls = TRANSFORM_MODELS[name]
+    cls = MODELS[name]
     tm = cls.build()
+    if cls is ShapePrior:  # random orthonormal modes and their prior variances, as data
+        Q, _ = np.linalg.qr(rng.normal(size=(M * D, N_MODES)))
+        hyper["transform_data"] = ShapePriorData(
+            modes=jnp.asarray(Q.T.reshape(N_MODES, M, D)),
+            variances=jnp.asarray([0.3, 0.1, 0.05, 0.01]))
+        hyper["y_scale"] = jnp.asarray(1.3)
+        tm = ShapePrior(n_modes=N_MODES)
     if any(f.name == "n_inner" for f in dataclasses.fields(tm)):
         tm = dataclasses.replace(tm, n_inner=40)  # the rotation's Newton iterations converge
     ones_x, ones_y = jnp.ones(N), jnp.ones(M)
@@ -128,13 +144,13 @@ def _transform_cases():
     """Every combination; the quick suite keeps the anisotropic noise model's (every transform
     and variant), the rest run with the slow tests."""
     return [(t, n, v) if n == "anisotropic" else pytest.param(t, n, v, marks=pytest.mark.slow)
-            for t in TRANSFORM_MODELS for n in NOISE_MODELS for v in ("plain", "landmarks", "x_cov")]
+            for t in MODELS for n in NOISE_MODELS for v in ("plain", "landmarks", "x_cov")]
 
 
 def test_every_registered_transform_has_its_directions():
     """A transform model added to the registry must say how its parameters move here."""
-    assert set(DIRECTIONS) == set(TRANSFORM_MODELS), \
-        f"add the directions of {sorted(set(TRANSFORM_MODELS) - set(DIRECTIONS))} to DIRECTIONS"
+    assert set(DIRECTIONS) == set(MODELS), \
+        f"add the directions of {sorted(set(MODELS) - set(DIRECTIONS))} to DIRECTIONS"
 
 
 @pytest.mark.parametrize("name,noise,variant", _transform_cases())
@@ -145,7 +161,7 @@ def test_transform_mstep_zeroes_grad_Q(name, noise, variant):
     p0 = tm.update(p_init, aux, Y, X, st, Sigma, nm, hyper)
     p0 = jax.tree_util.tree_map(lambda a: a + 0.03 * jnp.sin(jnp.arange(a.size).reshape(a.shape)
                                                              + 1.0), p0)
-    if name in ("rigid", "rigid+nonrigid"):
+    if name in ("rigid", "rigid+nonrigid", "shape_model"):
         p0 = p0._replace(R=_rot(jnp.eye(D), jnp.array([0.2, -0.1, 0.15])))
     if name == "rigid+nonrigid":
         p0 = p0._replace(s=p_init.s)  # held (aux's s_fixed)

@@ -45,6 +45,12 @@ Capabilities, as class attributes (read by ``register``, the command line and sa
 * ``build(low_rank=None, scale=True)``: the model for ``register``'s options.
 
 New models are added to :data:`aniso_cpd_jax.transforms.TRANSFORM_MODELS`.
+
+A model that needs arrays the user supplies (a shape model's modes) is passed to ``register``
+as a :class:`TransformSpec`: an object holding those arrays, which ``register`` splits into the
+static model (:meth:`TransformSpec.transform_model`) and traced data
+(:meth:`TransformSpec.transform_data`, given to the model as ``hyper["transform_data"]``), so
+one compiled program serves every set of arrays of the same shapes.
 """
 
 from __future__ import annotations
@@ -55,7 +61,7 @@ from typing import Any, ClassVar
 
 import jax
 
-__all__ = ["TransformModel"]
+__all__ = ["TransformModel", "TransformSpec"]
 
 
 @dataclass(frozen=True)
@@ -133,3 +139,18 @@ class TransformModel(abc.ABC):
 
     def parameters(self, fitted, frame) -> dict:
         return {}
+
+
+class TransformSpec(abc.ABC):
+    """A transform model together with the arrays it needs (``register(transform=spec)``).
+
+    Required: ``transform_model() -> TransformModel`` (static, hashable) and
+    ``transform_data(Y) -> pytree`` (the arrays, traced; raises ``ValueError`` when they do not
+    fit the moving set Y).  Options the model fixes itself (``scale``) are not ``register``'s.
+    """
+
+    @abc.abstractmethod
+    def transform_model(self) -> TransformModel: ...
+
+    @abc.abstractmethod
+    def transform_data(self, Y) -> Any: ...

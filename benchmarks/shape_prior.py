@@ -1,0 +1,139 @@
+"""Registration under a shape-model prior on held-out partial faces (face50).
+
+A shape model is built (``shape_model.build_shape_model``: batched registration of the template,
+Procrustes, PCA) from 40 of the 50 CPD faces; each of the other 10 is seen only partially -- the
+points on one side of a random plane, a ``--visible`` fraction of the face -- with rotated
+anisotropic noise.  Methods, each scored by the RMSE over *every* vertex of the held-out face
+(the unseen part included) against the noise-free face:
+
+* ``before``: the template itself (no registration);
+* ``nonrigid``: ``register(X, template)`` with defaults (non-rigid CPD, anisotropic noise);
+* ``mean``: the model's mean placed in the template's frame (no registration);
+* ``prior``: ``register(X, model.mean, transform=ShapeModelTransform(model, n_modes=k))``,
+  defaults (anisotropic noise);
+* ``prior-iso``: the same with ``noise="isotropic"``;
+* oracles, for scale: the mean at the truth's best similarity (``mean@pose``) and the truth's
+  best k-mode approximation (``k-modes@pose``), both computed from the full noise-free face.
+
+Prints one row per case, then the medians and the ratios the issue's targets name
+(prior / nonrigid, prior / mean, prior / prior-iso).
+
+    python benchmarks/shape_prior.py                 # 10 faces x 3 views, 40 % visible
+    python benchmarks/shape_prior.py --visible 0.3 0.4 0.5 --views 2
+
+Needs ../shared/data/cpd/face50 (the CPD face set); exits with a message without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+
+import aniso_cpd_jax as acpd  # noqa: E402
+from aniso_cpd_jax import datasets  # noqa: E402
+from aniso_cpd_jax import shape_model as sm  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "cpd" / "face50"
+
+
+def rms(A, B):
+    return float(np.sqrt(np.mean(np.sum((np.asarray(A) - np.asarray(B)) ** 2, axis=1))))
+
+
+def partial_view(face, visible, rng, stds):
+    """The points of ``face`` on one side of a random plane (a ``visible`` fraction), with
+    anisotropic noise of ``stds`` along random axes."""
+    v = rng.standard_normal(3)
+    v /= np.linalg.norm(v)
+    proj = (face - face.mean(0)) @ v
+    keep = np.argsort(-proj)[: max(8, int(round(visible * len(face))))]
+    R = datasets.random_rotation(3, rng)
+    noise = datasets.anisotropic_noise(len(keep), stds, rotation=R, seed=int(rng.integers(1 << 30)))
+    return face[keep] + noise
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--visible", type=float, nargs="+", default=[0.4],
+                    help="visible fractions of each held-out face (default 0.4)")
+    ap.add_argument("--views", type=int, default=3, help="random views per face and fraction")
+    ap.add_argument("--n-modes", type=int, default=20, help="modes of the prior (default 20)")
+    ap.add_argument("--noise", type=float, nargs=3, default=[0.01, 0.01, 0.05],
+                    help="noise standard deviations along random axes (face RMS radius ~1.05)")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    if not (DATA / "X.txt").exists():
+        print(f"needs the CPD face set at {DATA} (not found)")
+        return 0
+    template = np.loadtxt(DATA / "X.txt")
+    faces = [np.loadtxt(DATA / f"Y_{k:02d}.txt") for k in range(1, 51)]
+    rng = np.random.default_rng(a.seed)
+    train = [f[rng.permutation(len(f))] for f in faces[:40]]  # raw scans: no point order
+    t0 = time.perf_counter()
+    model, br = sm.build_shape_model(train, template, beta=2.0, lam=2.0, max_iter=80, tol=1e-6)
+    print(f"shape model from 40 faces: {model.n_modes} modes, first 5 explain "
+          f"{float(jnp.sum(model.explained_variance_ratio[:5])):.3f}; built in "
+          f"{time.perf_counter() - t0:.1f} s (converged {int(np.sum(br.converged))}/40)")
+    # the mean in the template's frame: the similarity taking it onto the template
+    s0, R0, t0_ = sm.procrustes(model.mean, jnp.asarray(template))
+    mean_tf = np.asarray(s0 * model.mean @ R0.T + t0_)
+    spec = sm.ShapeModelTransform(model, n_modes=a.n_modes)
+    spec_iso = spec
+    cols = ["before", "nonrigid", "mean", "prior", "prior-iso", "mean@pose", "k-modes@pose"]
+    rows = []
+    print(f"{'face':>4} {'vis':>4} {'view':>4} " + " ".join(f"{c:>12}" for c in cols)
+          + f" {'b_maha':>7} {'s':>6}")
+    times = {"nonrigid": [], "prior": [], "prior-iso": []}
+    for i in range(40, 50):
+        truth = faces[i]
+        s1, R1, t1 = sm.procrustes(model.mean, jnp.asarray(truth))
+        oracle_mean = np.asarray(s1 * model.mean @ R1.T + t1)
+        oracle_k = np.asarray(model.approximate(jnp.asarray(truth), a.n_modes))
+        for vis in a.visible:
+            for v in range(a.views):
+                X = partial_view(truth, vis, rng, np.asarray(a.noise))
+                tt = time.perf_counter()
+                r_nr = acpd.register(X, template)
+                r_nr.moved.block_until_ready()
+                times["nonrigid"].append(time.perf_counter() - tt)
+                tt = time.perf_counter()
+                r_p = acpd.register(X, model.mean, transform=spec)
+                r_p.moved.block_until_ready()
+                times["prior"].append(time.perf_counter() - tt)
+                tt = time.perf_counter()
+                r_i = acpd.register(X, model.mean, transform=spec_iso, noise="isotropic")
+                r_i.moved.block_until_ready()
+                times["prior-iso"].append(time.perf_counter() - tt)
+                row = [rms(template, truth), rms(r_nr.moved, truth), rms(mean_tf, truth),
+                       rms(r_p.moved, truth), rms(r_i.moved, truth), rms(oracle_mean, truth),
+                       rms(oracle_k, truth)]
+                rows.append(row)
+                print(f"{i + 1:>4} {vis:>4.2f} {v:>4} " + " ".join(f"{x:>12.4f}" for x in row)
+                      + f" {float(r_p.mahalanobis):>7.2f} {float(r_p.s):>6.3f}")
+                sys.stdout.flush()
+    R = np.asarray(rows)
+    med = np.median(R, axis=0)
+    print("median      " + " ".join(f"{x:>12.4f}" for x in med))
+    c = {k: med[j] for j, k in enumerate(cols)}
+    print(f"ratios (medians): prior / nonrigid {c['prior'] / c['nonrigid']:.3f}, "
+          f"prior / mean {c['prior'] / c['mean']:.3f}, prior / prior-iso "
+          f"{c['prior'] / c['prior-iso']:.3f}; nonrigid / before {c['nonrigid'] / c['before']:.3f}")
+    per = R[:, cols.index("prior")] / R[:, cols.index("prior-iso")]
+    print(f"per case prior / prior-iso: median {np.median(per):.3f}, better in "
+          f"{int(np.sum(per < 1))} of {len(per)}")
+    print("seconds per registration (median, warm after the first): "
+          + ", ".join(f"{k} {np.median(v[1:] if len(v) > 1 else v):.3f}" for k, v in times.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
