@@ -121,15 +121,18 @@ def main(argv=None):
                       + f" {float(r_p.mahalanobis):>7.2f} {float(r_p.s):>6.3f}")
                 sys.stdout.flush()
     R = np.asarray(rows)
-    med = np.median(R, axis=0)
-    print("median      " + " ".join(f"{x:>12.4f}" for x in med))
-    c = {k: med[j] for j, k in enumerate(cols)}
-    print(f"ratios (medians): prior / nonrigid {c['prior'] / c['nonrigid']:.3f}, "
-          f"prior / mean {c['prior'] / c['mean']:.3f}, prior / prior-iso "
-          f"{c['prior'] / c['prior-iso']:.3f}; nonrigid / before {c['nonrigid'] / c['before']:.3f}")
-    per = R[:, cols.index("prior")] / R[:, cols.index("prior-iso")]
-    print(f"per case prior / prior-iso: median {np.median(per):.3f}, better in "
-          f"{int(np.sum(per < 1))} of {len(per)}")
+    fr = np.repeat(np.tile(np.asarray(a.visible, float), 10), a.views)
+    for vis in a.visible:
+        S = R[fr == vis]
+        med = np.median(S, axis=0)
+        print(f"median {vis:>4.2f} " + " ".join(f"{x:>12.4f}" for x in med))
+        c = {k: med[j] for j, k in enumerate(cols)}
+        j = {k: i for i, k in enumerate(cols)}
+        print(f"  {vis:.0%} visible, ratios of medians: prior / nonrigid "
+              f"{c['prior'] / c['nonrigid']:.3f}, prior / mean {c['prior'] / c['mean']:.3f}, "
+              f"prior / prior-iso {c['prior'] / c['prior-iso']:.3f}; prior better than nonrigid "
+              f"in {int(np.sum(S[:, j['prior']] < S[:, j['nonrigid']]))} of {len(S)}, than the "
+              f"mean in {int(np.sum(S[:, j['prior']] < S[:, j['mean']]))}")
     print("seconds per registration (median, warm after the first): "
           + ", ".join(f"{k} {np.median(v[1:] if len(v) > 1 else v):.3f}" for k, v in times.items()))
     return 0
