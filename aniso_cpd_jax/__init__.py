@@ -12,6 +12,7 @@ from .batch import BatchResult, register_batch, register_batch_distributed
 from .cache import enable_compile_cache
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
+from .geodesic import GeodesicKernel
 from .io import PointFileError, load_points, save_points
 from .options import Downsample, EStep, Landmarks, Starts
 from .result import RegistrationResult, load_result, save_result
@@ -20,6 +21,7 @@ from .surface import surface_covariances
 __version__ = "0.1.0"
 
 __all__ = [
+    "GeodesicKernel",
     "register",
     "RegistrationResult",
     "register_batch",

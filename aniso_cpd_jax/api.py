@@ -20,6 +20,7 @@ from . import em
 from .diff import as_grad_mode, run_em_diff, solve_problem
 from .em import StartPlan
 from .estep_local import resolve_estep, resolve_nystrom
+from .geodesic import GeodesicKernel
 from .landmarks import check_landmarks, make_landmarks, n_landmark_points
 from .noise import NOISE_MODELS
 from .options import INITS as OPT_INITS
@@ -38,6 +39,7 @@ from .options import (
 )
 from .result import Frame, RegistrationResult, unpad_result
 from .transforms import TRANSFORM_MODELS, TransformModel, TransformSpec, make_transform, transform_class
+from .transforms.geodesic import GeodesicNonrigid
 
 __all__ = ["register", "RegistrationResult", "bucket_size", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
            "STARTS_STRATEGIES", "SELECTIONS"]
@@ -496,6 +498,7 @@ def register(
     x_cov=None,
     callback=None,
     pad_to: int | str | None = None,
+    kernel="gaussian",
     **deprecated,
 ) -> RegistrationResult:
     """Register the moving set Y (M, d) onto the fixed set X (N, d) by Coherent Point Drift.
@@ -605,6 +608,13 @@ def register(
         of them, all in the one compiled program, the best objective winning as for ``starts``
         (names such as ``"isotropic+pca2"``).  For rotations far outside EM's basin of
         convergence (beyond about 90 degrees), at 2^(d-1) + 1 times the cost.
+      kernel: the non-rigid field's kernel (``transform="nonrigid"``).  ``"gaussian"``
+        (default): exp(-|y_i - y_j|^2 / (2 beta^2)), CPD's.  A
+        :class:`~aniso_cpd_jax.geodesic.GeodesicKernel` (``faces=`` Y's triangles, or
+        ``neighbors=k``): the heat kernel of Y's mesh or graph, the Gaussian of the distance
+        *along* the surface with the same beta, so parts close in space but far apart on the
+        surface move independently.  With ``low_rank=K`` its K smoothest modes.  Not with
+        ``downsample``; new points get the displacement interpolated from the model points.
       x_cov: None, or the known localisation error of each observed point, in X's squared
         units: (N, d, d) symmetric PSD covariances C_n, (N, d) per-axis variances or (N,)
         isotropic variances.  The component density of x_n becomes N(x_n; T(y_m), Sigma + C_n):
@@ -655,6 +665,19 @@ def register(
     elif isinstance(transform, TransformModel):
         raise ValueError(f"transform: pass a name {TRANSFORMS} or a TransformSpec, not a "
                          f"{type(transform).__name__} model")
+    geodesic = None
+    if not (isinstance(kernel, str) and kernel == "gaussian"):
+        if not isinstance(kernel, GeodesicKernel):
+            raise ValueError(f"kernel: must be 'gaussian' or a GeodesicKernel, got {kernel!r}")
+        if transform != "nonrigid":
+            raise ValueError(f"kernel: a geodesic kernel applies to transform='nonrigid', got "
+                             f"transform={transform!r}")
+        if downsample is not None:
+            raise ValueError("downsample: not supported with a geodesic kernel (the kernel "
+                             "is built on every model point's mesh or graph)")
+        kernel.check(Y.shape[0])
+        geodesic = kernel
+        tdata = kernel.faces
     _check_options(transform, noise, max_iter, low_rank, order)
     tcls = transform_class(transform)
     scale = _scale_option(transform, scale)
@@ -706,6 +729,9 @@ def register(
     scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
     args = (X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
             lms, None if lms is None else scal(lm_alpha), x_cov, tdata)
+    if geodesic is not None:  # the non-rigid model with the geodesic kernel
+        transform = GeodesicNonrigid(low_rank=None if low_rank is None else int(low_rank),
+                                     neighbors=geodesic.neighbors or 0, dim=geodesic.dim)
     config = Config(transform=transform, noise=noise, max_iter=int(max_iter),
                     normalize=bool(normalize),
                     low_rank=None if low_rank is None else int(low_rank), order=order,

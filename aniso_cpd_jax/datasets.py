@@ -28,6 +28,9 @@ __all__ = [
     "depth_sensor_covariances",
     "ShapeFamily",
     "shape_family",
+    "HandCase",
+    "hand2d",
+    "articulated_case",
 ]
 
 
@@ -305,3 +308,58 @@ def shape_family(n_shapes: int = 20, n: int = 120, n_modes: int = 3, stds=(0.25,
     # returned modes: orthonormal as flattened (M d) vectors; stds: RMS displacement per point
     return ShapeFamily(template=Y, shapes=shapes, truth=truth, coefficients=C,
                        modes=modes / np.sqrt(M), stds=stds)
+
+
+class HandCase(NamedTuple):
+    """An articulated registration problem (:func:`articulated_case`)."""
+
+    Y: np.ndarray  # (M, 2) the model: a hand-like shape (palm and fingers that nearly touch)
+    X: np.ndarray  # (N, 2) the observation: one finger bent, noise, shuffled
+    truth: np.ndarray  # (M, 2) the model's points after the bend (known correspondence)
+    part: np.ndarray  # (M,) int: 0 palm, k the k-th finger
+    bent: int  # the finger that was bent
+
+
+def hand2d(spacing: float = 0.035, fingers: int = 4, gap: float = 0.08, width: float = 0.16,
+           length: float = 1.1, seed: int = 0):
+    """Points filling a 2-D hand-like shape: a palm (the unit square) and ``fingers`` parallel
+    strips of ``width`` and ``length`` on its top edge, ``gap`` apart -- parts close in space
+    but far apart along the shape.  Jittered grid samples at ``spacing``.  Returns
+    (points (M, 2), part (M,) with 0 the palm and k = 1..fingers the fingers)."""
+    rng = np.random.default_rng(seed)
+    span = fingers * width + (fingers - 1) * gap
+    x0 = 0.5 - span / 2
+    g = np.arange(-0.5, 1.5 + length, spacing)
+    P = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    P = P + rng.uniform(-0.25, 0.25, P.shape) * spacing
+    part = np.full(len(P), -1)
+    palm = (P[:, 0] >= 0) & (P[:, 0] <= 1) & (P[:, 1] >= 0) & (P[:, 1] <= 1)
+    part[palm] = 0
+    for k in range(fingers):
+        a = x0 + k * (width + gap)
+        f = (P[:, 0] >= a) & (P[:, 0] <= a + width) & (P[:, 1] > 1) & (P[:, 1] <= 1 + length)
+        part[f] = k + 1
+    keep = part >= 0
+    return P[keep], part[keep]
+
+
+def articulated_case(seed: int = 0, angle: float = 35.0, noise: float = 0.01,
+                     spacing: float = 0.035) -> HandCase:
+    """The hand of :func:`hand2d` with its first finger rotated outwards by ``angle`` degrees
+    (+-25 % at random) about the base of its outer edge, isotropic noise of std ``noise``, a
+    small random rotation and shift of the whole, and the points shuffled."""
+    rng = np.random.default_rng(seed)
+    Y, part = hand2d(spacing=spacing, seed=seed)
+    bent = 1
+    f = part == bent
+    pivot = np.array([Y[f, 0].min(), 1.0])
+    a = np.deg2rad(angle * rng.uniform(0.75, 1.25))
+    R = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])  # clockwise: outwards
+    R = R.T  # counter-clockwise about the left edge moves the first finger away from the rest
+    truth = Y.copy()
+    truth[f] = (Y[f] - pivot) @ R.T + pivot
+    b = np.deg2rad(rng.uniform(-5, 5))
+    Rg = np.array([[np.cos(b), -np.sin(b)], [np.sin(b), np.cos(b)]])
+    truth = truth @ Rg.T + rng.uniform(-0.05, 0.05, 2)
+    X = truth + noise * rng.standard_normal(truth.shape)
+    return HandCase(Y=Y, X=X[rng.permutation(len(X))], truth=truth, part=part, bent=bent)

@@ -1,5 +1,5 @@
 """Every closed-form M-step zeroes the gradient of the EM objective Q: one table over the
-registries, every transform model (the shape-model prior included) x noise model x {plain,
+registries, every transform model (the shape-model prior and the geodesic kernel included) x noise model x {plain,
 landmarks, x_cov}, and every noise model x {plain, x_cov}.
 
 The parameter lists are built from ``SAVED_MODELS`` and ``NOISE_MODELS``, so a model added
@@ -34,7 +34,7 @@ from aniso_cpd_jax.estep import estep
 from aniso_cpd_jax.landmarks import landmark_energy, make_landmarks
 from aniso_cpd_jax.noise import NOISE_MODELS, relative_floor
 from aniso_cpd_jax.percov import estep_cov, percov_objective
-from aniso_cpd_jax.transforms import SAVED_MODELS, ShapePrior, ShapePriorData
+from aniso_cpd_jax.transforms import SAVED_MODELS, GeodesicNonrigid, ShapePrior, ShapePriorData
 
 M, N, D = 14, 17, 3
 
@@ -62,6 +62,7 @@ DIRECTIONS = {
     "rigid+nonrigid": [("R", 3, lambda p, p0, v: p._replace(R=_rot(p.R, v), W=p0.W)),
                        ("t", D, lambda p, p0, v: p._replace(t=p.t + v, W=p0.W)),
                        ("W", M * D, lambda p, p0, v: p._replace(W=p.W + v.reshape(M, D)))],
+    "nonrigid-geodesic": [("W", M * D, lambda p, p0, v: p._replace(W=p.W + v.reshape(M, D)))],
     # the shape-model prior's sweep: the similarity at the previous b, then b
     "shape_model": [("R", 3, lambda p, p0, v: p._replace(R=_rot(p.R, v), b=p0.b)),
                     ("s", 1, lambda p, p0, v: p._replace(s=p.s + v[0], b=p0.b)),
@@ -111,6 +112,8 @@ def _problem(name, noise, variant, seed=0):
             variances=jnp.asarray([0.3, 0.1, 0.05, 0.01]))
         hyper["y_scale"] = jnp.asarray(1.3)
         tm = ShapePrior(n_modes=N_MODES)
+    if cls is GeodesicNonrigid:  # the heat kernel of Y's 4-nearest-neighbour graph
+        tm = GeodesicNonrigid(neighbors=4)
     if any(f.name == "n_inner" for f in dataclasses.fields(tm)):
         tm = dataclasses.replace(tm, n_inner=40)  # the rotation's Newton iterations converge
     ones_x, ones_y = jnp.ones(N), jnp.ones(M)

@@ -2,6 +2,7 @@
 
 from .affine import Affine, AffineParams
 from .base import TransformModel, TransformSpec
+from .geodesic import GeodesicFitted, GeodesicNonrigid
 from .nonrigid import Nonrigid, NonrigidFitted, NonrigidParams
 from .rigid import Rigid, RigidParams
 from .rigid_nonrigid import RigidNonrigid, RigidNonrigidFitted, RigidNonrigidParams
@@ -10,7 +11,8 @@ from .shape_prior import ShapePrior, ShapePriorData, ShapePriorFitted, ShapePrio
 __all__ = ["TransformModel", "TransformSpec", "Nonrigid", "NonrigidParams", "NonrigidFitted",
            "Rigid", "RigidParams", "Affine", "AffineParams", "RigidNonrigid",
            "RigidNonrigidParams", "RigidNonrigidFitted", "ShapePrior", "ShapePriorParams",
-           "ShapePriorFitted", "ShapePriorData", "TRANSFORM_MODELS", "SAVED_MODELS",
+           "ShapePriorFitted", "ShapePriorData", "GeodesicNonrigid", "GeodesicFitted",
+           "TRANSFORM_MODELS", "SAVED_MODELS",
            "make_transform", "transform_class"]
 
 #: every transform ``register(transform=...)`` accepts, by name (the command line's choices, the
@@ -18,9 +20,11 @@ __all__ = ["TransformModel", "TransformSpec", "Nonrigid", "NonrigidParams", "Non
 TRANSFORM_MODELS: dict[str, type[TransformModel]] = {
     c.name: c for c in (Nonrigid, Rigid, Affine, RigidNonrigid)}
 
-#: every model a saved result may hold: the named ones and those built from a
-#: :class:`TransformSpec` (a shape model's prior), which ``register`` takes as an object
-SAVED_MODELS: dict[str, type[TransformModel]] = {**TRANSFORM_MODELS, ShapePrior.name: ShapePrior}
+#: every model a saved result may hold: the named ones and those ``register`` builds from an
+#: object (a shape model's prior, a :class:`TransformSpec`; the non-rigid model with a
+#: geodesic kernel, ``register(kernel=GeodesicKernel(...))``)
+SAVED_MODELS: dict[str, type[TransformModel]] = {
+    **TRANSFORM_MODELS, ShapePrior.name: ShapePrior, GeodesicNonrigid.name: GeodesicNonrigid}
 
 
 def transform_class(name) -> type[TransformModel]:

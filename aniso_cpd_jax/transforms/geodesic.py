@@ -1,0 +1,92 @@
+"""Non-rigid CPD with the geodesic (heat) kernel of the model's mesh or graph: T = Y + G W.
+
+The same model and M-W step as :class:`~.nonrigid.Nonrigid`; only the kernel G differs -- the
+heat kernel of :mod:`aniso_cpd_jax.geodesic`, built once per registration from the model points
+in the normalised frame (its eigendecomposition is the whole cost).  ``low_rank=K`` keeps the
+K smoothest modes (the same low-rank M-W solve as the Gaussian kernel's), None the exact kernel
+(solved, as the Gaussian's, through its leading modes when they resolve it to rounding, else by
+d Cholesky factorisations of M x M per iteration).
+
+New points: the kernel is defined on the model's points only (a point off the mesh has no
+geodesic distance), so ``transform(Z)`` adds the displacement interpolated from the model
+points' (:func:`~.shape_prior.shape_interpolate`: inverse-distance weights over the 8 nearest,
+exact at the model points), and ``inverse_transform`` inverts that by a fixed-point iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ..geodesic import graph_operator, heat_kernel, mesh_operator
+from .nonrigid import EXACT_TOL, FACTORED_MIN_M, Nonrigid, NonrigidParams, _exact_rank
+from .shape_prior import shape_interpolate
+
+__all__ = ["GeodesicNonrigid", "GeodesicFitted"]
+
+
+class GeodesicFitted(NamedTuple):
+    Y: jax.Array  # (M, d) model points (normalised frame)
+    U: jax.Array  # (M, d) their fitted displacement G W
+
+
+@dataclass(frozen=True)
+class GeodesicNonrigid(Nonrigid):
+    """T = Y + G W with G the heat kernel of Y's mesh (``neighbors`` 0: the faces arrive as
+    ``hyper["transform_data"]``) or of its ``neighbors``-nearest-neighbour graph (intrinsic
+    dimension ``dim``)."""
+
+    name: str = "nonrigid-geodesic"
+    low_rank: int | None = None
+    neighbors: int = 0
+    dim: int = 2
+
+    saved_types = (NonrigidParams, GeodesicFitted)
+
+    def prepare(self, Y, y_weights, hyper):
+        valid = y_weights > 0
+        Ys = lax.stop_gradient(Y)
+        if self.neighbors:
+            C, a = graph_operator(Ys, self.neighbors, self.dim, valid)
+        else:
+            C, a = mesh_operator(Ys, hyper["transform_data"], valid)
+        beta = lax.stop_gradient(hyper["beta"])
+        out = heat_kernel(C, a, beta, valid, self.low_rank)
+        if self.low_rank is None:
+            # the exact kernel, and for the factored exact solve its leading modes (the heat
+            # kernel's spectrum decays as exp(-t lambda)): used when they resolve G to rounding
+            # (the tail's largest diagonal <= EXACT_TOL), else the d Cholesky factorisations
+            G = out @ out.T
+            M = Y.shape[0]
+            if M < FACTORED_MIN_M:
+                return {"G": G}
+            F = out[:, :_exact_rank(M)]
+            tail = jnp.max(jnp.diag(G) - jnp.sum(F * F, axis=1))
+            return {"G": G, "F": F, "F_ok": tail <= EXACT_TOL}
+        Q, lam = out
+        return {"Q": Q, "lam": lam}
+
+    def embed(self, params, aux, index, M: int):
+        raise NotImplementedError("the geodesic kernel does not support downsample")
+
+    def export(self, params, aux, Y, hyper):
+        return GeodesicFitted(Y=Y, U=self._GW(aux, params.W))
+
+    def apply_new(self, fitted, Z):
+        return Z + shape_interpolate(fitted.Y, fitted.U, Z)
+
+    def inverse_new(self, fitted, Z, iters: int = 20):
+        def body(_, Yi):
+            return Z - shape_interpolate(fitted.Y, fitted.U, Yi)
+
+        Yi = lax.fori_loop(0, iters, body, Z - shape_interpolate(fitted.Y, fitted.U, Z))
+        return Yi, jnp.linalg.norm(self.apply_new(fitted, Yi) - Z, axis=1)
+
+    def parameters(self, fitted, frame):
+        """U, the fitted displacement of every model point in Y's units (moved = y + U before
+        the change of frame to X's)."""
+        return {"U": fitted.U * frame.y_scale[..., None, None]}

@@ -1,0 +1,84 @@
+"""Geodesic against Gaussian motion coherence on an articulated shape.
+
+The package's 2-D hand (``datasets.articulated_case``: a palm and four fingers 0.04 apart, the
+first finger rotated outwards by 26-44 degrees about its base, noise 0.01, a small global motion)
+is registered with non-rigid CPD (defaults otherwise: anisotropic noise, two starts) under the
+Gaussian kernel and under ``GeodesicKernel(neighbors=8)`` (the heat kernel of the model's
+8-nearest-neighbour graph), each at several beta and the same rank.  Prints per seed and kernel
+the RMSE of the bent finger and of all points against the known truth, then per kernel and beta
+the successes (bent finger RMSE below ``--success``), the medians, and the time per EM iteration
+(warm: second call, same shapes).
+
+    python benchmarks/geodesic.py                       # 10 seeds, beta 2 and 1, rank 100
+    python benchmarks/geodesic.py --seeds 20 --betas 2 1 0.7 --rank 0   # 0: the exact kernel
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import aniso_cpd_jax as acpd  # noqa: E402
+from aniso_cpd_jax import datasets  # noqa: E402
+
+
+def rms(A, B):
+    return float(np.sqrt(np.mean(np.sum((np.asarray(A) - np.asarray(B)) ** 2, axis=1))))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--betas", type=float, nargs="+", default=[2.0, 1.0])
+    ap.add_argument("--rank", type=int, default=100, help="low_rank of both kernels (0: exact)")
+    ap.add_argument("--neighbors", type=int, default=8)
+    ap.add_argument("--success", type=float, default=0.05,
+                    help="a run succeeds when the bent finger's RMSE is below this (finger "
+                         "width 0.16, noise 0.01)")
+    a = ap.parse_args(argv)
+    rank = None if a.rank == 0 else a.rank
+    kernels = {"gaussian": "gaussian", "geodesic": acpd.GeodesicKernel(neighbors=a.neighbors)}
+    res = {}
+    per_it = {}
+    print(f"{'seed':>4} {'beta':>5} {'kernel':>9} {'finger':>8} {'all':>8} {'iters':>5} {'s':>6}")
+    for seed in range(a.seeds):
+        c = datasets.articulated_case(seed)
+        f = c.part == c.bent
+        for beta in a.betas:
+            for name, kern in kernels.items():
+                t0 = time.perf_counter()
+                r = acpd.register(c.X, c.Y, beta=beta, low_rank=rank, kernel=kern)
+                r.moved.block_until_ready()
+                dt = time.perf_counter() - t0
+                iters = int(np.sum(np.asarray(r.start_iters)))
+                if seed > 0:  # warm (seed 0 compiled)
+                    per_it.setdefault((name, beta), []).append(dt / max(iters, 1))
+                m = np.asarray(r.moved)
+                ef, ea = rms(m[f], c.truth[f]), rms(m, c.truth)
+                res.setdefault((name, beta), []).append((ef, ea))
+                print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
+                      f"{dt:>6.2f}")
+                sys.stdout.flush()
+    print(f"\n{len(datasets.hand2d()[0])} model points; rank {a.rank or 'exact'}; success: bent "
+          f"finger RMSE < {a.success}")
+    for beta in a.betas:
+        g, k = np.asarray(res[("gaussian", beta)]), np.asarray(res[("geodesic", beta)])
+        for name, v in (("gaussian", g), ("geodesic", k)):
+            t = per_it.get((name, beta), [np.nan])
+            print(f"beta {beta:>4.2f} {name:>9}: success {int(np.sum(v[:, 0] < a.success)):>2}/"
+                  f"{len(v)}, median finger {np.median(v[:, 0]):.4f}, all {np.median(v[:, 1]):.4f}, "
+                  f"s per EM iteration {np.median(t):.4f}")
+        print(f"beta {beta:>4.2f} geodesic / gaussian: finger median "
+              f"{np.median(k[:, 0]) / np.median(g[:, 0]):.3f}, per-iteration time "
+              f"{np.median(per_it.get(('geodesic', beta), [np.nan])) / np.median(per_it.get(('gaussian', beta), [np.nan])):.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
