@@ -74,9 +74,11 @@ def main(argv=None):
             print(f"beta {beta:>4.2f} {name:>9}: success {int(np.sum(v[:, 0] < a.success)):>2}/"
                   f"{len(v)}, median finger {np.median(v[:, 0]):.4f}, all {np.median(v[:, 1]):.4f}, "
                   f"s per EM iteration {np.median(t):.4f}")
+        t_geo = np.median(per_it.get(("geodesic", beta), [np.nan]))
+        t_gau = np.median(per_it.get(("gaussian", beta), [np.nan]))
         print(f"beta {beta:>4.2f} geodesic / gaussian: finger median "
               f"{np.median(k[:, 0]) / np.median(g[:, 0]):.3f}, per-iteration time "
-              f"{np.median(per_it.get(('geodesic', beta), [np.nan])) / np.median(per_it.get(('gaussian', beta), [np.nan])):.3f}")
+              f"{t_geo / t_gau:.3f}")
     return 0
 
 

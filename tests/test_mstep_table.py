@@ -1,6 +1,6 @@
 """Every closed-form M-step zeroes the gradient of the EM objective Q: one table over the
-registries, every transform model (the shape-model prior and the geodesic kernel included) x noise model x {plain,
-landmarks, x_cov}, and every noise model x {plain, x_cov}.
+registries, every transform model (the shape-model prior and the geodesic kernel included) x
+noise model x {plain, landmarks, x_cov}, and every noise model x {plain, x_cov}.
 
 The parameter lists are built from ``SAVED_MODELS`` and ``NOISE_MODELS``, so a model added
 to a registry is in the table at once; a transform model also needs its directions of descent
