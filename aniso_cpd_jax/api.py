@@ -731,7 +731,8 @@ def register(
             lms, None if lms is None else scal(lm_alpha), x_cov, tdata)
     if geodesic is not None:  # the non-rigid model with the geodesic kernel
         transform = GeodesicNonrigid(low_rank=None if low_rank is None else int(low_rank),
-                                     neighbors=geodesic.neighbors or 0, dim=geodesic.dim)
+                                     neighbors=geodesic.neighbors or 0, dim=geodesic.dim,
+                                     method=geodesic.method)
     config = Config(transform=transform, noise=noise, max_iter=int(max_iter),
                     normalize=bool(normalize),
                     low_rank=None if low_rank is None else int(low_rank), order=order,

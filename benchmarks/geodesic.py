@@ -3,8 +3,9 @@
 The package's 2-D hand (``datasets.articulated_case``: a palm and four fingers 0.04 apart, the
 first finger rotated outwards by 26-44 degrees about its base, noise 0.01, a small global motion)
 is registered with non-rigid CPD (defaults otherwise: anisotropic noise, two starts) under the
-Gaussian kernel and under ``GeodesicKernel(neighbors=8)`` (the heat kernel of the model's
-8-nearest-neighbour graph), each at several beta and the same rank.  Prints per seed and kernel
+Gaussian kernel, under ``GeodesicKernel(neighbors=8)`` (the Gaussian of the model's
+8-nearest-neighbour graph distances, ``"geodesic"``) and under its heat-kernel form
+(``method="heat"``), each at several beta and the same rank.  Prints per seed and kernel
 the RMSE of the bent finger and of all points against the known truth, then per kernel and beta
 the successes (bent finger RMSE below ``--success``), the medians, and the time per EM iteration
 (warm: second call, same shapes).
@@ -43,7 +44,9 @@ def main(argv=None):
                          "width 0.16, noise 0.01)")
     a = ap.parse_args(argv)
     rank = None if a.rank == 0 else a.rank
-    kernels = {"gaussian": "gaussian", "geodesic": acpd.GeodesicKernel(neighbors=a.neighbors)}
+    kernels = {"gaussian": "gaussian",
+               "geodesic": acpd.GeodesicKernel(neighbors=a.neighbors),
+               "heat": acpd.GeodesicKernel(neighbors=a.neighbors, method="heat")}
     res = {}
     per_it = {}
     print(f"{'seed':>4} {'beta':>5} {'kernel':>9} {'finger':>8} {'all':>8} {'iters':>5} {'s':>6}")
@@ -68,17 +71,16 @@ def main(argv=None):
     print(f"\n{len(datasets.hand2d()[0])} model points; rank {a.rank or 'exact'}; success: bent "
           f"finger RMSE < {a.success}")
     for beta in a.betas:
-        g, k = np.asarray(res[("gaussian", beta)]), np.asarray(res[("geodesic", beta)])
-        for name, v in (("gaussian", g), ("geodesic", k)):
-            t = per_it.get((name, beta), [np.nan])
+        g = np.asarray(res[("gaussian", beta)])
+        t_gau = np.median(per_it.get(("gaussian", beta), [np.nan]))
+        for name in kernels:
+            v = np.asarray(res[(name, beta)])
+            t = np.median(per_it.get((name, beta), [np.nan]))
             print(f"beta {beta:>4.2f} {name:>9}: success {int(np.sum(v[:, 0] < a.success)):>2}/"
                   f"{len(v)}, median finger {np.median(v[:, 0]):.4f}, all {np.median(v[:, 1]):.4f}, "
-                  f"s per EM iteration {np.median(t):.4f}")
-        t_geo = np.median(per_it.get(("geodesic", beta), [np.nan]))
-        t_gau = np.median(per_it.get(("gaussian", beta), [np.nan]))
-        print(f"beta {beta:>4.2f} geodesic / gaussian: finger median "
-              f"{np.median(k[:, 0]) / np.median(g[:, 0]):.3f}, per-iteration time "
-              f"{t_geo / t_gau:.3f}")
+                  f"s per EM iteration {t:.4f}; against gaussian: finger median "
+                  f"{np.median(v[:, 0]) / np.median(g[:, 0]):.3f}, per-iteration time "
+                  f"{t / t_gau:.3f}")
     return 0
 
 

@@ -10,7 +10,8 @@ d Cholesky factorisations of M x M per iteration).
 New points: the kernel is defined on the model's points only (a point off the mesh has no
 geodesic distance), so ``transform(Z)`` adds the displacement interpolated from the model
 points' (:func:`~.shape_prior.shape_interpolate`: inverse-distance weights over the 8 nearest,
-exact at the model points), and ``inverse_transform`` inverts that by a fixed-point iteration.
+exact at the model points), and ``inverse_transform`` inverts that
+(:func:`~.shape_prior.interpolate_inverse`).
 """
 
 from __future__ import annotations
@@ -22,9 +23,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from ..geodesic import graph_operator, heat_kernel, mesh_operator
+from ..geodesic import distance_kernel, graph_distances, graph_operator, heat_kernel, mesh_operator
 from .nonrigid import EXACT_TOL, FACTORED_MIN_M, Nonrigid, NonrigidParams, _exact_rank
-from .shape_prior import shape_interpolate
+from .shape_prior import interpolate_inverse, shape_interpolate
 
 __all__ = ["GeodesicNonrigid", "GeodesicFitted"]
 
@@ -44,6 +45,7 @@ class GeodesicNonrigid(Nonrigid):
     low_rank: int | None = None
     neighbors: int = 0
     dim: int = 2
+    method: str = "distance"
 
     saved_types = (NonrigidParams, GeodesicFitted)
 
@@ -51,11 +53,14 @@ class GeodesicNonrigid(Nonrigid):
         valid = y_weights > 0
         Ys = lax.stop_gradient(Y)
         if self.neighbors:
-            C, a = graph_operator(Ys, self.neighbors, self.dim, valid)
+            C, a, adj = graph_operator(Ys, self.neighbors, self.dim, valid)
         else:
-            C, a = mesh_operator(Ys, hyper["transform_data"], valid)
+            C, a, adj = mesh_operator(Ys, hyper["transform_data"], valid)
         beta = lax.stop_gradient(hyper["beta"])
-        out = heat_kernel(C, a, beta, valid, self.low_rank)
+        if self.method == "heat":
+            out = heat_kernel(C, a, beta, valid, self.low_rank)
+        else:
+            out = distance_kernel(graph_distances(Ys, adj), beta, valid, self.low_rank)
         if self.low_rank is None:
             # the exact kernel, and for the factored exact solve its leading modes (the heat
             # kernel's spectrum decays as exp(-t lambda)): used when they resolve G to rounding
@@ -80,10 +85,7 @@ class GeodesicNonrigid(Nonrigid):
         return Z + shape_interpolate(fitted.Y, fitted.U, Z)
 
     def inverse_new(self, fitted, Z, iters: int = 20):
-        def body(_, Yi):
-            return Z - shape_interpolate(fitted.Y, fitted.U, Yi)
-
-        Yi = lax.fori_loop(0, iters, body, Z - shape_interpolate(fitted.Y, fitted.U, Z))
+        Yi, _ = interpolate_inverse(fitted.Y, fitted.U, Z, iters)
         return Yi, jnp.linalg.norm(self.apply_new(fitted, Yi) - Z, axis=1)
 
     def parameters(self, fitted, frame):

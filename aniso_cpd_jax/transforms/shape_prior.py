@@ -49,8 +49,8 @@ from ..landmarks import fold_landmarks
 from .base import TransformModel, TransformSpec
 from .rigid import Rigid, RigidParams, _precision, rotation_candidates
 
-__all__ = ["ShapeModelTransform", "ShapePrior", "ShapePriorParams", "ShapePriorFitted", "ShapePriorData",
-           "shape_interpolate"]
+__all__ = ["ShapeModelTransform", "ShapePrior", "ShapePriorParams", "ShapePriorFitted",
+           "ShapePriorData", "shape_interpolate", "interpolate_inverse"]
 
 #: model points whose displacements a new point's displacement interpolates (transform(Z))
 NEIGHBOURS = 8
@@ -100,6 +100,46 @@ def shape_interpolate(Yc, U, Z, k: int = NEIGHBOURS, block: int = 256):
 
     out = lax.map(one, Zp.reshape(nb, block, d))
     return out.reshape(nb * block, d)[:n]
+
+
+def interpolate_inverse(Yc, U, Z, iters: int = 20, block: int = 256):
+    """Y with Y + u(Y) = Z for the interpolated displacement u of :func:`shape_interpolate`.
+
+    Each point starts at the model point whose moved position y_m + U_m is nearest to z,
+    shifted by the remaining offset (exact for z a moved model point), then takes steps
+    y <- y + h (z - y - u(y)), h halved (down to 1/16) wherever a step would not lower the
+    residual.  Returns (Y, residual |Y + u(Y) - Z|)."""
+    n, d = Z.shape
+    nb = -(-n // block)
+    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
+    Tm = Yc + U
+
+    def nearest(Zb):
+        D2 = jnp.sum((Zb[:, None, :] - Tm[None, :, :]) ** 2, -1)
+        m = jnp.argmin(D2, axis=1)
+        return Yc[m] + (Zb - Tm[m])
+
+    Y0 = lax.map(nearest, Zp.reshape(nb, block, d)).reshape(nb * block, d)[:n]
+
+    def res(Yi):
+        return Z - Yi - shape_interpolate(Yc, U, Yi)
+
+    def body(_, carry):
+        Yi, r = carry
+        rn = jnp.linalg.norm(r, axis=1)
+        best, best_r = Yi, r
+        done = jnp.zeros((n,), bool)
+        for h in (1.0, 0.5, 0.25, 0.125, 0.0625):
+            Yt = Yi + h * r
+            rt = res(Yt)
+            better = (~done) & (jnp.linalg.norm(rt, axis=1) < rn)
+            best = jnp.where(better[:, None], Yt, best)
+            best_r = jnp.where(better[:, None], rt, best_r)
+            done = done | better
+        return best, best_r
+
+    Yi, r = lax.fori_loop(0, iters, body, (Y0, res(Y0)))
+    return Yi, jnp.linalg.norm(r, axis=1)
 
 
 @dataclass(frozen=True)
@@ -216,16 +256,11 @@ class ShapePrior(TransformModel):
         return m.s * (Zd @ m.R.T) + m.t
 
     def inverse_new(self, fitted, Z, iters: int = 20):
-        """Y with T(Y) = Z: undo the similarity, then the fixed-point iteration
-        y <- z^ - u(y) (u: the interpolated displacement), which converges where u's local
-        slope is below 1 (smooth modes); returns the residual |T(Y) - Z|."""
+        """Y with T(Y) = Z: undo the similarity, then :func:`interpolate_inverse` (from the
+        nearest moved model point, damped steps); returns the residual |T(Y) - Z|."""
         m = fitted.motion
         Zh = ((Z - m.t) @ m.R) / m.s
-
-        def body(_, Yi):
-            return Zh - shape_interpolate(fitted.Y, fitted.U, Yi)
-
-        Yi = lax.fori_loop(0, iters, body, Zh - shape_interpolate(fitted.Y, fitted.U, Zh))
+        Yi, _ = interpolate_inverse(fitted.Y, fitted.U, Zh, iters)
         return Yi, jnp.linalg.norm(self.apply_new(fitted, Yi) - Z, axis=1)
 
     def parameters(self, fitted, frame):
