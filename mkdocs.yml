@@ -41,6 +41,7 @@ nav:
       - Gradients: guide/gradients.md
       - Batching and sharding: guide/batching.md
       - Shape models: guide/shape-models.md
+      - Geodesic kernels: guide/geodesic.md
       - Large point sets: guide/large.md
   - Benchmarks and measurements: benchmarks.md
   - The mathematics: mathematics.md
@@ -52,6 +53,7 @@ nav:
       - aniso_cpd_jax.datasets: api/datasets.md
       - aniso_cpd_jax.shape_model: api/shape_model.md
       - aniso_cpd_jax.transforms: api/transforms.md
+      - aniso_cpd_jax.geodesic: api/geodesic.md
       - aniso_cpd_jax.noise: api/noise.md
       - aniso_cpd_jax.em: api/em.md
       - aniso_cpd_jax.percov: api/percov.md

@@ -13,7 +13,7 @@ from .cache import enable_compile_cache
 from .em import STATUS_MAX_ITER, STATUS_NONFINITE, STATUS_OK
 from .estep import EStats, estep
 from .geodesic import GeodesicKernel
-from .io import PointFileError, load_points, save_points
+from .io import PointFileError, load_mesh, load_points, save_points
 from .options import Downsample, EStep, Landmarks, Starts
 from .result import RegistrationResult, load_result, save_result
 from .surface import surface_covariances
@@ -22,6 +22,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "GeodesicKernel",
+    "load_mesh",
     "register",
     "RegistrationResult",
     "register_batch",

@@ -338,12 +338,25 @@ def register_batch(
     return _run_batch(prep, shard=shard, devices=devices, strategy=strategy)
 
 
+def _check_static_options(options):
+    """Options that carry arrays (a shape-model transform, a geodesic kernel with faces) cannot
+    be static options of the batch's one compiled program."""
+    for k, v in options.items():
+        if any(isinstance(leaf, (jax.Array, np.ndarray))
+               for leaf in jax.tree_util.tree_leaves(v)):
+            raise ValueError(f"{k}: {type(v).__name__} carries arrays and cannot be a batch "
+                             f"option; batch with jax.vmap over register with it closed over "
+                             f"(as the batching guide shows), or for a graph kernel use "
+                             f"GeodesicKernel(neighbors=k)")
+
+
 def _prepare_batch(Xs, Ys, *, beta, lam, w, tol, x_weights, y_weights, landmarks, x_cov,
                    landmark_alpha, options, pad_x=None, pad_y=None, pad_landmarks=0, ids=None):
     """register_batch's Python side (deprecated spellings already folded into ``options`` and
     ``landmark_alpha``): validate, pad and stack.  Returns a dict for _run_batch.
     ``pad_x``/``pad_y``/``pad_landmarks``: pad list inputs to at least these sizes (a distributed
     batch pads every process's share to the global sizes); ``ids``: item names in messages."""
+    _check_static_options(options)
     shared_y = hasattr(Ys, "ndim") and Ys.ndim == 2
     if hasattr(Xs, "ndim") and Xs.ndim == 3:
         X = jnp.asarray(Xs)

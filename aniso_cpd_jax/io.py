@@ -11,6 +11,8 @@
   of ``mesh_file``, so a registered mesh stays a mesh;
 * ``.pcd`` -- PCL point clouds, ascii and binary (pypcd4).
 
+``load_mesh(path)`` reads a mesh's vertices and triangles (for the geodesic kernel).
+
 meshio and pypcd4 are the optional extra ``[io]``.  Why these: meshio reads and writes PLY, OBJ,
 STL and OFF (and more) with their faces in one small pure-Python package on NumPy; plyfile does
 PLY only; trimesh is larger and reorders or merges vertices of some meshes on load (which breaks
@@ -43,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["PointFileError", "load_points", "save_points", "POINT_FORMATS", "FIGURE_FORMATS",
-           "check_output", "Outputs", "is_saved_result"]
+           "check_output", "Outputs", "is_saved_result", "load_mesh"]
 
 TEXT = (".txt", ".xyz", ".pts", ".asc")
 MESH = (".ply", ".obj", ".stl", ".off")
@@ -336,6 +338,33 @@ def load_points(path, *, dim: int | None = None) -> np.ndarray:
     if dim is not None and A.shape[1] != dim:
         raise PointFileError(f"{path}: points have dimension {A.shape[1]}, expected {dim}")
     return A
+
+
+def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a triangle mesh (``.ply``, ``.obj``, ``.stl``, ``.off``; meshio): (vertices (n, d)
+    float64, triangles (n_faces, 3) int64), the vertices as :func:`load_points` returns them.
+    Quadrilaterals are split into two triangles; a file with no triangles or quads raises
+    :class:`PointFileError`.  For ``register(kernel=GeodesicKernel(faces=...))``."""
+    p = Path(path)
+    if _ext(p) not in MESH:
+        raise PointFileError(f"{path}: a mesh file is one of {', '.join(sorted(MESH))}")
+    P = load_points(p)
+    meshio = _need("meshio", p)
+    with _quiet():
+        m = meshio.read(str(p))
+    tris = []
+    for block in m.cells:
+        c = np.asarray(block.data)
+        if block.type == "triangle":
+            tris.append(c)
+        elif block.type == "quad":
+            tris += [c[:, [0, 1, 2]], c[:, [0, 2, 3]]]
+    if not tris:
+        raise PointFileError(f"{path}: no triangles or quadrilaterals (a point cloud?)")
+    F = np.concatenate(tris).astype(np.int64)
+    if F.min() < 0 or F.max() >= len(P):
+        raise PointFileError(f"{path}: a face refers to a vertex out of range")
+    return P, F
 
 
 def _check_input(p: Path) -> None:

@@ -7,8 +7,9 @@ Gaussian kernel, under ``GeodesicKernel(neighbors=8)`` (the Gaussian of the mode
 8-nearest-neighbour graph distances, ``"geodesic"``) and under its heat-kernel form
 (``method="heat"``), each at several beta and the same rank.  Prints per seed and kernel
 the RMSE of the bent finger and of all points against the known truth, then per kernel and beta
-the successes (bent finger RMSE below ``--success``), the medians, and the time per EM iteration
-(warm: second call, same shapes).
+the successes (bent finger RMSE below ``--success``), the medians, the whole registration's
+time per EM iteration against the Gaussian kernel's (warm), and the EM iteration's own cost
+and the kernel's one-off set-up, from warm runs of 10 and 60 iterations.
 
     python benchmarks/geodesic.py                       # 10 seeds, beta 2 and 1, rank 100
     python benchmarks/geodesic.py --seeds 20 --betas 2 1 0.7 --rank 0   # 0: the exact kernel
@@ -68,6 +69,21 @@ def main(argv=None):
                 print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
                       f"{dt:>6.2f}")
                 sys.stdout.flush()
+    # the EM iteration's own cost and the kernel's one-off cost, from two warm runs of
+    # different lengths (one start, tol=0: every iteration runs)
+    c = datasets.articulated_case(0)
+    cost = {}
+    for beta in a.betas:
+        for name, kern in kernels.items():
+            ts = []
+            for n in (10, 60, 10, 60):
+                t0 = time.perf_counter()
+                r = acpd.register(c.X, c.Y, beta=beta, low_rank=rank, kernel=kern, tol=0.0,
+                                  max_iter=n, starts=("cold",))
+                r.moved.block_until_ready()
+                ts.append(time.perf_counter() - t0)
+            it = (ts[3] - ts[2]) / 50
+            cost[(name, beta)] = (it, ts[2] - 10 * it)
     print(f"\n{len(datasets.hand2d()[0])} model points; rank {a.rank or 'exact'}; success: bent "
           f"finger RMSE < {a.success}")
     for beta in a.betas:
@@ -76,11 +92,12 @@ def main(argv=None):
         for name in kernels:
             v = np.asarray(res[(name, beta)])
             t = np.median(per_it.get((name, beta), [np.nan]))
+            it, setup = cost[(name, beta)]
             print(f"beta {beta:>4.2f} {name:>9}: success {int(np.sum(v[:, 0] < a.success)):>2}/"
-                  f"{len(v)}, median finger {np.median(v[:, 0]):.4f}, all {np.median(v[:, 1]):.4f}, "
-                  f"s per EM iteration {t:.4f}; against gaussian: finger median "
-                  f"{np.median(v[:, 0]) / np.median(g[:, 0]):.3f}, per-iteration time "
-                  f"{t / t_gau:.3f}")
+                  f"{len(v)}, median finger {np.median(v[:, 0]):.4f}, all {np.median(v[:, 1]):.4f}; "
+                  f"against gaussian: finger median {np.median(v[:, 0]) / np.median(g[:, 0]):.3f}, "
+                  f"whole registration {t / t_gau:.2f}x, EM iteration "
+                  f"{it / cost[('gaussian', beta)][0]:.2f}x, kernel set-up {setup:.2f} s")
     return 0
 
 

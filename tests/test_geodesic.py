@@ -184,3 +184,21 @@ def test_boundary_errors():
         acpd.register(X, P, downsample=10, kernel=acpd.GeodesicKernel(neighbors=4))
     with pytest.raises(ValueError, match="kernel"):
         acpd.register(X, P, kernel="laplace")
+    with pytest.raises(ValueError, match="carries arrays"):  # a static batch option cannot
+        acpd.register_batch([X, X[:-2]], P, kernel=acpd.GeodesicKernel(faces=F))
+
+
+def test_load_mesh_reads_the_faces_a_kernel_takes(tmp_path):
+    meshio = pytest.importorskip("meshio")
+    P, F = _sheet(5)
+    meshio.write_points_cells(str(tmp_path / "sheet.obj"), P, [("triangle", F)])
+    quads = np.array([[0, 1, 6, 5]])
+    meshio.write_points_cells(str(tmp_path / "quad.ply"), P, [("quad", quads.astype(np.int32))])
+    P2, F2 = acpd.load_mesh(tmp_path / "sheet.obj")
+    np.testing.assert_allclose(P2, P)
+    np.testing.assert_array_equal(F2, F)
+    _, Fq = acpd.load_mesh(tmp_path / "quad.ply")
+    np.testing.assert_array_equal(Fq, [[0, 1, 6], [0, 6, 5]])
+    acpd.GeodesicKernel(faces=F2).check(len(P2))
+    with pytest.raises(ValueError, match="mesh file"):
+        acpd.load_mesh(tmp_path / "sheet.txt")
