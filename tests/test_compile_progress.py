@@ -95,7 +95,7 @@ SLOW = pytest.mark.slow
     ({}, 1e-12, 1e-11),
     pytest.param({"transform": "rigid"}, 1e-12, 1e-11, marks=SLOW),
     pytest.param({"transform": "affine", "noise": "diagonal"}, 1e-12, 1e-11, marks=SLOW),
-    ({"low_rank": 20}, 1e-12, 1e-11),
+    pytest.param({"low_rank": 20}, 1e-12, 1e-11, marks=SLOW),
     pytest.param({"transform": "rigid+nonrigid", "noise": "isotropic"}, 1e-12, 1e-11, marks=SLOW),
     # per-point covariances: the GEMM form of the quadratic x'Ax - 2t'Ax + t'At cancels, and the
     # padded blocks round differently (measured at 200 points: moved <= 3e-11, Sigma up to 5.4e-10

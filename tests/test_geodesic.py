@@ -36,7 +36,7 @@ def _gaussian(P, beta):
     return np.exp(-np.sum((P[:, None] - P[None]) ** 2, -1) / (2 * beta**2))
 
 
-@pytest.mark.parametrize("graph", ["mesh", "knn"])
+@pytest.mark.parametrize("graph", ["mesh", pytest.param("knn", marks=pytest.mark.slow)])
 def test_flat_sheet_gives_the_gaussian_kernel_and_converges(graph):
     """On a flat sheet geodesic = Euclidean distance: away from the boundary (2 beta) the heat
     kernel equals the Gaussian kernel to the discretisation, which shrinks as the mesh is
@@ -59,7 +59,8 @@ def test_flat_sheet_gives_the_gaussian_kernel_and_converges(graph):
     assert errs[1] < 0.02 and errs[1] < 0.6 * errs[0], errs
 
 
-@pytest.mark.parametrize("graph,bound", [("mesh", 0.09), ("knn", 0.045)])
+@pytest.mark.parametrize("graph,bound", [("mesh", 0.09),
+                                         pytest.param("knn", 0.045, marks=pytest.mark.slow)])
 def test_flat_sheet_distance_kernel(graph, bound):
     """The default kernel, the Gaussian of graph distances over 2-rings: on a flat sheet the
     paths are at most 8 % (mesh) / 3 % (8-neighbour graph) longer than straight lines, and the

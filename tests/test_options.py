@@ -63,6 +63,7 @@ def _same(a, b):
         np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
 
 
+@pytest.mark.slow  # the deprecated spellings' quick tests below check the same objects
 def test_plain_forms_equal_the_objects(case):
     X, Y = case.X, case.Y
     _same(acpd.register(X, Y, starts=("cold",)), acpd.register(X, Y, starts=acpd.Starts("cold")))
@@ -107,6 +108,7 @@ def test_earlier_keywords_beside_an_object_and_unknown_keywords_fail(case):
         acpd.register(X, Y, iso_iter=3)
 
 
+@pytest.mark.slow
 def test_register_batch_takes_the_same_objects(case):
     c2 = datasets.synthetic_case(80, seed=5)
     Xs, Ys = [case.X, c2.X], [case.Y, c2.Y]
