@@ -9,7 +9,7 @@ Gaussian kernel, under ``GeodesicKernel(neighbors=8)`` (the Gaussian of the mode
 the RMSE of the bent finger and of all points against the known truth, then per kernel and beta
 the successes (bent finger RMSE below ``--success``), the medians, the whole registration's
 time per EM iteration against the Gaussian kernel's (warm), and the EM iteration's own cost
-and the kernel's one-off set-up, from warm runs of 10 and 60 iterations.
+and the kernel's one-off set-up, from warm runs of 10 and 210 iterations (the faster of two).
 
     python benchmarks/geodesic.py                       # 10 seeds, beta 2 and 1, rank 100
     python benchmarks/geodesic.py --seeds 20 --betas 2 1 0.7 --rank 0   # 0: the exact kernel
@@ -40,6 +40,8 @@ def main(argv=None):
     ap.add_argument("--betas", type=float, nargs="+", default=[2.0, 1.0])
     ap.add_argument("--rank", type=int, default=100, help="low_rank of both kernels (0: exact)")
     ap.add_argument("--neighbors", type=int, default=8)
+    ap.add_argument("--cost-only", action="store_true",
+                    help="only the EM iteration's cost and the kernel set-up (no seeds)")
     ap.add_argument("--success", type=float, default=0.05,
                     help="a run succeeds when the bent finger's RMSE is below this (finger "
                          "width 0.16, noise 0.01)")
@@ -51,7 +53,7 @@ def main(argv=None):
     res = {}
     per_it = {}
     print(f"{'seed':>4} {'beta':>5} {'kernel':>9} {'finger':>8} {'all':>8} {'iters':>5} {'s':>6}")
-    for seed in range(a.seeds):
+    for seed in range(0 if a.cost_only else a.seeds):
         c = datasets.articulated_case(seed)
         f = c.part == c.bent
         for beta in a.betas:
@@ -69,23 +71,30 @@ def main(argv=None):
                 print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
                       f"{dt:>6.2f}")
                 sys.stdout.flush()
-    # the EM iteration's own cost and the kernel's one-off cost, from two warm runs of
-    # different lengths (one start, tol=0: every iteration runs)
+    # the EM iteration's own cost and the kernel's one-off cost, from warm runs of two
+    # lengths (one start, tol=0: every iteration runs; the faster of two runs of each)
     c = datasets.articulated_case(0)
     cost = {}
     for beta in a.betas:
         for name, kern in kernels.items():
-            ts = []
-            for n in (10, 60, 10, 60):
+            ts = {10: [], 210: []}
+            for n in (10, 210, 10, 210, 10, 210):  # the first of each length compiles
                 t0 = time.perf_counter()
                 r = acpd.register(c.X, c.Y, beta=beta, low_rank=rank, kernel=kern, tol=0.0,
                                   max_iter=n, starts=("cold",))
                 r.moved.block_until_ready()
-                ts.append(time.perf_counter() - t0)
-            it = (ts[3] - ts[2]) / 50
-            cost[(name, beta)] = (it, ts[2] - 10 * it)
+                ts[n].append(time.perf_counter() - t0)
+            short, long_ = min(ts[10][1:]), min(ts[210][1:])
+            it = (long_ - short) / 200
+            cost[(name, beta)] = (it, short - 10 * it)
     print(f"\n{len(datasets.hand2d()[0])} model points; rank {a.rank or 'exact'}; success: bent "
           f"finger RMSE < {a.success}")
+    if a.cost_only:
+        for (name, beta), (it, setup) in cost.items():
+            print(f"beta {beta:>4.2f} {name:>9}: EM iteration "
+                  f"{it / cost[('gaussian', beta)][0]:.2f}x the Gaussian kernel's "
+                  f"({it * 1e3:.2f} ms), kernel set-up {setup:.2f} s")
+        return 0
     for beta in a.betas:
         g = np.asarray(res[("gaussian", beta)])
         t_gau = np.median(per_it.get(("gaussian", beta), [np.nan]))

@@ -13,7 +13,10 @@ anisotropic noise.  Methods, each scored by the RMSE over *every* vertex of the 
   defaults (anisotropic noise);
 * ``prior-iso``: the same with ``noise="isotropic"``;
 * oracles, for scale: the mean at the truth's best similarity (``mean@pose``) and the truth's
-  best k-mode approximation (``k-modes@pose``), both computed from the full noise-free face.
+  best k-mode approximation (``k-modes@pose``), both computed from the full noise-free face;
+* ``nonrigid+3lm``, ``prior+3lm``, ``prior-iso+3lm``: the same registrations with three
+  landmarks, scan points spread over the visible part with their model points (as a user
+  marks them), variance ``--landmark-alpha``.
 
 Prints one row per case, then the medians and the ratios the issue's targets name
 (prior / nonrigid, prior / mean, prior / prior-iso).
@@ -51,14 +54,24 @@ def rms(A, B):
 
 def partial_view(face, visible, rng, stds):
     """The points of ``face`` on one side of a random plane (a ``visible`` fraction), with
-    anisotropic noise of ``stds`` along random axes."""
+    anisotropic noise of ``stds`` along random axes; returns (points, their vertex indices)."""
     v = rng.standard_normal(3)
     v /= np.linalg.norm(v)
     proj = (face - face.mean(0)) @ v
     keep = np.argsort(-proj)[: max(8, int(round(visible * len(face))))]
     R = datasets.random_rotation(3, rng)
     noise = datasets.anisotropic_noise(len(keep), stds, rotation=R, seed=int(rng.integers(1 << 30)))
-    return face[keep] + noise
+    return face[keep] + noise, keep
+
+
+def three_landmarks(X, keep, alpha):
+    """Three scan points spread over the visible part (farthest-point picks) with their model
+    points (the template's vertex order is the faces'), as a user marks them."""
+    pick = [0]
+    for _ in range(2):
+        d = np.min(np.linalg.norm(X[:, None] - X[pick][None], axis=2), axis=1)
+        pick.append(int(np.argmax(d)))
+    return acpd.Landmarks(keep[pick], pick, alpha=alpha)
 
 
 def main(argv=None):
@@ -70,6 +83,8 @@ def main(argv=None):
     ap.add_argument("--noise", type=float, nargs=3, default=[0.01, 0.01, 0.05],
                     help="noise standard deviations along random axes (face RMS radius ~1.05)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--landmark-alpha", type=float, default=1e-3,
+                    help="the landmarks' variance (the faces' squared units; default 1e-3)")
     a = ap.parse_args(argv)
     if not (DATA / "X.txt").exists():
         print(f"needs the CPD face set at {DATA} (not found)")
@@ -88,9 +103,10 @@ def main(argv=None):
     mean_tf = np.asarray(s0 * model.mean @ R0.T + t0_)
     spec = sm.ShapeModelTransform(model, n_modes=a.n_modes)
     spec_iso = spec
-    cols = ["before", "nonrigid", "mean", "prior", "prior-iso", "mean@pose", "k-modes@pose"]
+    cols = ["before", "nonrigid", "mean", "prior", "prior-iso", "mean@pose", "k-modes@pose",
+            "nonrigid+3lm", "prior+3lm", "prior-iso+3lm"]
     rows = []
-    print(f"{'face':>4} {'vis':>4} {'view':>4} " + " ".join(f"{c:>12}" for c in cols)
+    print(f"{'face':>4} {'vis':>4} {'view':>4} " + " ".join(f"{c:>13}" for c in cols)
           + f" {'b_maha':>7} {'s':>6}")
     times = {"nonrigid": [], "prior": [], "prior-iso": []}
     for i in range(40, 50):
@@ -100,7 +116,8 @@ def main(argv=None):
         oracle_k = np.asarray(model.approximate(jnp.asarray(truth), a.n_modes))
         for vis in a.visible:
             for v in range(a.views):
-                X = partial_view(truth, vis, rng, np.asarray(a.noise))
+                X, keep = partial_view(truth, vis, rng, np.asarray(a.noise))
+                lm = three_landmarks(X, keep, a.landmark_alpha)
                 tt = time.perf_counter()
                 r_nr = acpd.register(X, template)
                 r_nr.moved.block_until_ready()
@@ -113,11 +130,15 @@ def main(argv=None):
                 r_i = acpd.register(X, model.mean, transform=spec_iso, noise="isotropic")
                 r_i.moved.block_until_ready()
                 times["prior-iso"].append(time.perf_counter() - tt)
+                with_lm = [acpd.register(X, template, landmarks=lm),
+                           acpd.register(X, model.mean, transform=spec, landmarks=lm),
+                           acpd.register(X, model.mean, transform=spec, noise="isotropic",
+                                         landmarks=lm)]
                 row = [rms(template, truth), rms(r_nr.moved, truth), rms(mean_tf, truth),
                        rms(r_p.moved, truth), rms(r_i.moved, truth), rms(oracle_mean, truth),
-                       rms(oracle_k, truth)]
+                       rms(oracle_k, truth)] + [rms(r.moved, truth) for r in with_lm]
                 rows.append(row)
-                print(f"{i + 1:>4} {vis:>4.2f} {v:>4} " + " ".join(f"{x:>12.4f}" for x in row)
+                print(f"{i + 1:>4} {vis:>4.2f} {v:>4} " + " ".join(f"{x:>13.4f}" for x in row)
                       + f" {float(r_p.mahalanobis):>7.2f} {float(r_p.s):>6.3f}")
                 sys.stdout.flush()
     R = np.asarray(rows)
@@ -125,7 +146,7 @@ def main(argv=None):
     for vis in a.visible:
         S = R[fr == vis]
         med = np.median(S, axis=0)
-        print(f"median {vis:>4.2f} " + " ".join(f"{x:>12.4f}" for x in med))
+        print(f"median {vis:>4.2f}    " + " ".join(f"{x:>13.4f}" for x in med))
         c = {k: med[j] for j, k in enumerate(cols)}
         j = {k: i for i, k in enumerate(cols)}
         print(f"  {vis:.0%} visible, ratios of medians: prior / nonrigid "
@@ -133,6 +154,11 @@ def main(argv=None):
               f"prior / prior-iso {c['prior'] / c['prior-iso']:.3f}; prior better than nonrigid "
               f"in {int(np.sum(S[:, j['prior']] < S[:, j['nonrigid']]))} of {len(S)}, than the "
               f"mean in {int(np.sum(S[:, j['prior']] < S[:, j['mean']]))}")
+        print(f"  with 3 landmarks: prior+3lm / nonrigid {c['prior+3lm'] / c['nonrigid']:.3f}, "
+              f"/ nonrigid+3lm {c['prior+3lm'] / c['nonrigid+3lm']:.3f}, / mean "
+              f"{c['prior+3lm'] / c['mean']:.3f}, / prior-iso+3lm "
+              f"{c['prior+3lm'] / c['prior-iso+3lm']:.3f}; better than the mean in "
+              f"{int(np.sum(S[:, j['prior+3lm']] < S[:, j['mean']]))} of {len(S)}")
     print("seconds per registration (median, warm after the first): "
           + ", ".join(f"{k} {np.median(v[1:] if len(v) > 1 else v):.3f}" for k, v in times.items()))
     return 0
