@@ -477,7 +477,7 @@ def register(
     X: Float[Array, "N d"],
     Y: Float[Array, "M d"],
     *,
-    transform: str = "nonrigid",
+    transform: str | TransformSpec = "nonrigid",
     noise: str = "anisotropic",
     beta: float = 2.0,
     lam: float = 2.0,
@@ -509,7 +509,10 @@ def register(
       transform: ``"nonrigid"`` (Gaussian-kernel displacement field T = Y + G W), ``"rigid"``
         (T = s R Y + t, R a rotation), ``"affine"`` (T = B Y + t) or ``"rigid+nonrigid"``
         (T = s R (Y + G W) + t: a similarity and a deformation in the model's frame, fitted
-        jointly; for large rotations, where plain non-rigid CPD fails).
+        jointly; for large rotations, where plain non-rigid CPD fails); or a
+        :class:`~aniso_cpd_jax.transforms.TransformSpec` carrying arrays, e.g.
+        ``shape_model.ShapeModelTransform(model, n_modes=k)`` (Y: the model's mean; the moved
+        shape is a similarity of the mean and k modes under the model's prior).
       noise: ``"isotropic"`` (CPD's sigma^2 I), ``"diagonal"`` or ``"anisotropic"`` (full Sigma,
         Min et al. 2019).
       beta: width of the Gaussian kernel (normalised frame when ``normalize``).
