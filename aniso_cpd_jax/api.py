@@ -614,10 +614,11 @@ def register(
       kernel: the non-rigid field's kernel (``transform="nonrigid"``).  ``"gaussian"``
         (default): exp(-|y_i - y_j|^2 / (2 beta^2)), CPD's.  A
         :class:`~aniso_cpd_jax.geodesic.GeodesicKernel` (``faces=`` Y's triangles, or
-        ``neighbors=k``): the heat kernel of Y's mesh or graph, the Gaussian of the distance
-        *along* the surface with the same beta, so parts close in space but far apart on the
-        surface move independently.  With ``low_rank=K`` its K smoothest modes.  Not with
-        ``downsample``; new points get the displacement interpolated from the model points.
+        ``neighbors=k``): the Gaussian of the distance *along* Y's mesh or graph, with the
+        same beta, made positive semi-definite (or, ``method="heat"``, its heat kernel), so
+        parts close in space but far apart on the surface move independently.  With
+        ``low_rank=K`` its K leading modes.  Not with ``downsample``; new points get the
+        displacement interpolated from the model points.
       x_cov: None, or the known localisation error of each observed point, in X's squared
         units: (N, d, d) symmetric PSD covariances C_n, (N, d) per-axis variances or (N,)
         isotropic variances.  The component density of x_n becomes N(x_n; T(y_m), Sigma + C_n):
