@@ -344,12 +344,13 @@ def hand2d(spacing: float = 0.035, fingers: int = 4, gap: float = 0.08, width: f
 
 
 def articulated_case(seed: int = 0, angle: float = 35.0, noise: float = 0.01,
-                     spacing: float = 0.035) -> HandCase:
+                     spacing: float = 0.035, gap: float = 0.08) -> HandCase:
     """The hand of :func:`hand2d` with its first finger rotated outwards by ``angle`` degrees
     (+-25 % at random) about the base of its outer edge, isotropic noise of std ``noise``, a
-    small random rotation and shift of the whole, and the points shuffled."""
+    small random rotation and shift of the whole, and the points shuffled.  ``spacing`` and
+    ``gap`` as :func:`hand2d`'s."""
     rng = np.random.default_rng(seed)
-    Y, part = hand2d(spacing=spacing, seed=seed)
+    Y, part = hand2d(spacing=spacing, gap=gap, seed=seed)
     bent = 1
     f = part == bent
     pivot = np.array([Y[f, 0].min(), 1.0])

@@ -3,8 +3,8 @@
 The package's 2-D hand (``datasets.articulated_case``: a palm and four fingers 0.04 apart, the
 first finger rotated outwards by 26-44 degrees about its base, noise 0.01, a small global motion)
 is registered with non-rigid CPD (defaults otherwise: anisotropic noise, two starts) under the
-Gaussian kernel, under ``GeodesicKernel(neighbors=8)`` (the Gaussian of the model's
-8-nearest-neighbour graph distances, ``"geodesic"``) and under its heat-kernel form
+Gaussian kernel, under ``GeodesicKernel(neighbors=6)`` (the Gaussian of the model's
+6-nearest-neighbour graph distances, ``"geodesic"``) and under its heat-kernel form
 (``method="heat"``), each at several beta and the same rank.  Prints per seed and kernel
 the RMSE of the bent finger and of all points against the known truth, then per kernel and beta
 the successes (bent finger RMSE below ``--success``), the medians, the whole registration's
@@ -39,7 +39,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--betas", type=float, nargs="+", default=[2.0, 1.0])
     ap.add_argument("--rank", type=int, default=100, help="low_rank of both kernels (0: exact)")
-    ap.add_argument("--neighbors", type=int, default=8)
+    ap.add_argument("--neighbors", type=int, default=6,
+                    help="the graph's k (6: no edge between fingers at this spacing; 8 has one)")
     ap.add_argument("--cost-only", action="store_true",
                     help="only the EM iteration's cost and the kernel set-up (no seeds)")
     ap.add_argument("--success", type=float, default=0.05,
