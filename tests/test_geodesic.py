@@ -94,6 +94,7 @@ def test_low_rank_is_the_smoothest_modes_of_the_exact_kernel():
     assert np.abs((Q * lam) @ Q.T - Fk @ Fk.T).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_parts_close_in_space_are_far_apart_on_the_graph():
     """Two fingers of the generated hand, 0.08 apart: the Gaussian kernel couples their tips
     strongly, the geodesic one hardly at all."""
@@ -138,6 +139,7 @@ def test_registration_with_the_geodesic_kernel():
     np.testing.assert_allclose(np.asarray(pad.moved), np.asarray(geo.moved), atol=1e-10)
 
 
+@pytest.mark.slow
 def test_mesh_kernel_jit_and_gradient():
     """faces=: a jitted registration of a small sheet equals the plain call; the implicit
     gradient of a loss of the result w.r.t. X is finite and matches central differences."""
