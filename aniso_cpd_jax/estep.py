@@ -209,6 +209,21 @@ def outlier_logc(d: int, L, w, Meff, Neff, dtype):
     return logc, logdetS
 
 
+def whitened_frame(X, T, L, w, x_weights, y_weights):
+    """What the sparse E-steps (local, Nystrom) start from: the real points' masks (xv, tv),
+    the weighted counts (Meff, Neff), the outlier constant and log|Sigma|
+    (:func:`outlier_logc`), the centre (weighted mean of X, no gradient) and both sets
+    whitened about it.  Returns a dict."""
+    d = X.shape[1]
+    Meff = jnp.sum(y_weights)
+    Neff = jnp.sum(x_weights)
+    logc, logdetS = outlier_logc(d, L, w, Meff, Neff, X.dtype)
+    center = lax.stop_gradient(jnp.sum(X * x_weights[:, None], axis=0) / Neff)
+    return dict(xv=x_weights > 0, tv=y_weights > 0, Meff=Meff, Neff=Neff, logc=logc,
+                logdetS=logdetS, center=center, Xw=whiten(X, L, center),
+                Tw=whiten(T, L, center))
+
+
 def estep(
     X: Float[Array, "N d"],
     T: Float[Array, "M d"],

@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .estep import EStats, estep, outlier_logc, whiten
+from .estep import EStats, estep, whitened_frame
 from .linalg import batch_all
 
 __all__ = ["LocalInfo", "estep_local", "local_levels", "resolve_estep", "resolve_nystrom", "ESTEPS", "RADIUS",
@@ -354,14 +354,9 @@ def estep_local(
     caps = local_levels(M, N, d, levels)
     sg = lax.stop_gradient
 
-    xv = x_weights > 0
-    tv = y_weights > 0
-    Meff = jnp.sum(y_weights)
-    Neff = jnp.sum(x_weights)
-    logc, logdetS = outlier_logc(d, L, w, Meff, Neff, dtype)
-    center = sg(jnp.sum(X * x_weights[:, None], axis=0) / Neff)
-    Xw = whiten(X, L, center)
-    Tw = whiten(T, L, center)
+    fr = whitened_frame(X, T, L, w, x_weights, y_weights)
+    xv, tv, Meff, Neff = fr["xv"], fr["tv"], fr["Meff"], fr["Neff"]
+    logc, logdetS, center, Xw, Tw = fr["logc"], fr["logdetS"], fr["center"], fr["Xw"], fr["Tw"]
 
     # --- grid, sort, ranges (integers, no gradient) ---
     lo, h, dims, strides = _grid(sg(Xw), sg(Tw), xv, tv, radius)

@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .estep import EStats, estep, outlier_logc, whiten
+from .estep import EStats, estep, whitened_frame
 from .linalg import batch_all
 
 __all__ = ["NystromInfo", "estep_nystrom", "landmarks_fps", "COVER_MAX", "PROBES",
@@ -191,14 +191,9 @@ def estep_nystrom(
             return estep(X, T, L, w, x_weights, y_weights, block)
     r = int(min(rank, min(M, FPS_POINTS // 2) + min(N, FPS_POINTS // 2)))
 
-    xv = x_weights > 0
-    tv = y_weights > 0
-    Meff = jnp.sum(y_weights)
-    Neff = jnp.sum(x_weights)
-    logc, logdetS = outlier_logc(d, L, w, Meff, Neff, dtype)
-    center = sg(jnp.sum(X * x_weights[:, None], axis=0) / Neff)
-    Xw = whiten(X, L, center)
-    Tw = whiten(T, L, center)
+    fr = whitened_frame(X, T, L, w, x_weights, y_weights)
+    xv, tv, Meff, Neff = fr["xv"], fr["tv"], fr["Meff"], fr["Neff"]
+    logc, logdetS, Xw, Tw = fr["logc"], fr["logdetS"], fr["Xw"], fr["Tw"]
 
     # the landmarks: farthest-point sampling over an evenly strided subset of both sets (at most
     # FPS_POINTS; the probes check the points outside it)

@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Int
 
+from .kernels import factor_eig
 from .linalg import sym_eigh
 
 __all__ = ["GeodesicKernel", "mesh_operator", "graph_operator", "heat_kernel",
@@ -139,7 +140,6 @@ def mesh_operator(Y, faces, valid):
         C = C.at[fi, fj].add(-w).at[fj, fi].add(-w)
         adj = adj.at[fi, fj].set(True).at[fj, fi].set(True)
         area = area.at[faces[:, k]].add(cr / 6.0)  # a third of the triangle's area |u x v| / 2
-    C = C - jnp.diag(jnp.diag(C))
     C = C - jnp.diag(jnp.sum(C, axis=1))  # rows sum to 0: C = D - W
     keep = valid & (area > 0)
     both = keep[:, None] & keep[None, :]
@@ -189,10 +189,7 @@ def heat_kernel(C, a, beta, valid, rank: int | None):
     F = F * (s * vf)[:, None]
     if rank is None:
         return F
-    Qf, R = jnp.linalg.qr(F, mode="reduced")
-    ev, V = sym_eigh(R @ R.T)
-    ev, V = ev[::-1], V[:, ::-1]
-    return Qf @ V, jnp.maximum(ev, 0.0)
+    return factor_eig(F, K)
 
 
 def graph_distances(Y, adj, rings: int = 2):
@@ -233,7 +230,4 @@ def distance_kernel(D, beta, valid, rank: int | None):
     F = F * s[:, None]
     if rank is None:
         return F
-    Qf, R = jnp.linalg.qr(F[:, :int(rank)], mode="reduced")
-    ev, V = sym_eigh(R @ R.T)
-    ev, V = ev[::-1], V[:, ::-1]
-    return Qf @ V, jnp.maximum(ev, 0.0)
+    return factor_eig(F[:, :int(rank)], int(rank))

@@ -273,3 +273,71 @@ def factor_eig(F: Float[Array, "M r"], K: int) -> tuple[Float[Array, "M K"], Flo
     V = V[:, ::-1][:, :K]
     noise = jnp.finfo(F.dtype).eps * jnp.maximum(lam[0], 0.0)
     return Qf @ V, jnp.where(lam > noise, lam, 0.0)
+
+
+# --- displacements known at the model points only, carried to new points ---------------------
+#: model points whose displacements a new point's displacement interpolates
+NEIGHBOURS = 8
+
+
+def shape_interpolate(Yc, U, Z, k: int = NEIGHBOURS, block: int = 256):
+    """The displacement at points Z (n, d) interpolated from the model points' displacements U:
+    inverse-distance weights 1 / |z - y_m|^4 over the k nearest model points, so a point equal
+    to a model point gets that point's displacement (to rounding) and others a smooth local
+    average.  Streamed over blocks of Z (memory O(block M))."""
+    k = int(min(k, Yc.shape[0]))
+    n, d = Z.shape
+    nb = -(-n // block)
+    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
+    scale2 = jnp.mean(jnp.sum((Yc - jnp.mean(Yc, 0)) ** 2, 1)) + jnp.finfo(Z.dtype).tiny
+    tiny = (jnp.finfo(Z.dtype).eps ** 2) * scale2
+
+    def one(Zb):
+        D2 = jnp.sum((Zb[:, None, :] - Yc[None, :, :]) ** 2, -1)
+        negd, idx = lax.top_k(-D2, k)
+        wgt = 1.0 / (jnp.maximum(-negd, 0.0) + tiny) ** 2
+        wgt = wgt / jnp.sum(wgt, axis=1, keepdims=True)
+        return jnp.einsum("bk,bkd->bd", wgt, U[idx])
+
+    out = lax.map(one, Zp.reshape(nb, block, d))
+    return out.reshape(nb * block, d)[:n]
+
+
+def interpolate_inverse(Yc, U, Z, iters: int = 20, block: int = 256):
+    """Y with Y + u(Y) = Z for the interpolated displacement u of :func:`shape_interpolate`.
+
+    Each point starts at the model point whose moved position y_m + U_m is nearest to z,
+    shifted by the remaining offset (exact for z a moved model point), then takes steps
+    y <- y + h (z - y - u(y)), h halved (down to 1/16) wherever a step would not lower the
+    residual.  Returns (Y, residual |Y + u(Y) - Z|)."""
+    n, d = Z.shape
+    nb = -(-n // block)
+    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
+    Tm = Yc + U
+
+    def nearest(Zb):
+        D2 = jnp.sum((Zb[:, None, :] - Tm[None, :, :]) ** 2, -1)
+        m = jnp.argmin(D2, axis=1)
+        return Yc[m] + (Zb - Tm[m])
+
+    Y0 = lax.map(nearest, Zp.reshape(nb, block, d)).reshape(nb * block, d)[:n]
+
+    def res(Yi):
+        return Z - Yi - shape_interpolate(Yc, U, Yi)
+
+    def body(_, carry):
+        Yi, r = carry
+        rn = jnp.linalg.norm(r, axis=1)
+        best, best_r = Yi, r
+        done = jnp.zeros((n,), bool)
+        for h in (1.0, 0.5, 0.25, 0.125, 0.0625):
+            Yt = Yi + h * r
+            rt = res(Yt)
+            better = (~done) & (jnp.linalg.norm(rt, axis=1) < rn)
+            best = jnp.where(better[:, None], Yt, best)
+            best_r = jnp.where(better[:, None], rt, best_r)
+            done = done | better
+        return best, best_r
+
+    Yi, r = lax.fori_loop(0, iters, body, (Y0, res(Y0)))
+    return Yi, jnp.linalg.norm(r, axis=1)

@@ -102,7 +102,6 @@ def main(argv=None):
     s0, R0, t0_ = sm.procrustes(model.mean, jnp.asarray(template))
     mean_tf = np.asarray(s0 * model.mean @ R0.T + t0_)
     spec = sm.ShapeModelTransform(model, n_modes=a.n_modes)
-    spec_iso = spec
     cols = ["before", "nonrigid", "mean", "prior", "prior-iso", "mean@pose", "k-modes@pose",
             "nonrigid+3lm", "prior+3lm", "prior-iso+3lm"]
     rows = []
@@ -127,7 +126,7 @@ def main(argv=None):
                 r_p.moved.block_until_ready()
                 times["prior"].append(time.perf_counter() - tt)
                 tt = time.perf_counter()
-                r_i = acpd.register(X, model.mean, transform=spec_iso, noise="isotropic")
+                r_i = acpd.register(X, model.mean, transform=spec, noise="isotropic")
                 r_i.moved.block_until_ready()
                 times["prior-iso"].append(time.perf_counter() - tt)
                 with_lm = [acpd.register(X, template, landmarks=lm),

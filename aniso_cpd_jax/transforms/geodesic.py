@@ -9,9 +9,9 @@ d Cholesky factorisations of M x M per iteration).
 
 New points: the kernel is defined on the model's points only (a point off the mesh has no
 geodesic distance), so ``transform(Z)`` adds the displacement interpolated from the model
-points' (:func:`~.shape_prior.shape_interpolate`: inverse-distance weights over the 8 nearest,
+points' (:func:`~aniso_cpd_jax.kernels.shape_interpolate`: inverse-distance weights over the 8 nearest,
 exact at the model points), and ``inverse_transform`` inverts that
-(:func:`~.shape_prior.interpolate_inverse`).
+(:func:`~aniso_cpd_jax.kernels.interpolate_inverse`).
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from ..geodesic import distance_kernel, graph_distances, graph_operator, heat_kernel, mesh_operator
+from ..kernels import interpolate_inverse, shape_interpolate
 from .nonrigid import EXACT_TOL, FACTORED_MIN_M, Nonrigid, NonrigidParams, _exact_rank
-from .shape_prior import interpolate_inverse, shape_interpolate
 
 __all__ = ["GeodesicNonrigid", "GeodesicFitted"]
 
@@ -74,9 +74,6 @@ class GeodesicNonrigid(Nonrigid):
             return {"G": G, "F": F, "F_ok": tail <= EXACT_TOL}
         Q, lam = out
         return {"Q": Q, "lam": lam}
-
-    def embed(self, params, aux, index, M: int):
-        raise NotImplementedError("the geodesic kernel does not support downsample")
 
     def export(self, params, aux, Y, hyper):
         return GeodesicFitted(Y=Y, U=self._GW(aux, params.W))

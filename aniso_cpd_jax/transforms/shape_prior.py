@@ -42,19 +42,15 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 from jaxtyping import Array, Float
 
+from ..kernels import interpolate_inverse, shape_interpolate
 from ..landmarks import fold_landmarks
 from .base import TransformModel, TransformSpec
 from .rigid import Rigid, RigidParams, _precision, rotation_candidates
 
 __all__ = ["ShapeModelTransform", "ShapePrior", "ShapePriorParams", "ShapePriorFitted",
-           "ShapePriorData", "shape_interpolate", "interpolate_inverse"]
-
-#: model points whose displacements a new point's displacement interpolates (transform(Z))
-NEIGHBOURS = 8
-
+           "ShapePriorData"]
 
 class ShapePriorData(NamedTuple):
     """The model's arrays, traced data of the compiled program: ``modes`` (K, M, d) orthonormal
@@ -77,69 +73,6 @@ class ShapePriorFitted(NamedTuple):
     Y: jax.Array  # (M, d) the mean shape's points (normalised frame)
     U: jax.Array  # (M, d) their displacement Phi b (normalised frame)
     prec: jax.Array  # (K,) the prior precisions 1 / lambda (for the Mahalanobis distance)
-
-
-def shape_interpolate(Yc, U, Z, k: int = NEIGHBOURS, block: int = 256):
-    """The displacement at points Z (n, d) interpolated from the model points' displacements U:
-    inverse-distance weights 1 / |z - y_m|^4 over the k nearest model points, so a point equal
-    to a model point gets that point's displacement (to rounding) and others a smooth local
-    average.  Streamed over blocks of Z (memory O(block M))."""
-    k = int(min(k, Yc.shape[0]))
-    n, d = Z.shape
-    nb = -(-n // block)
-    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
-    scale2 = jnp.mean(jnp.sum((Yc - jnp.mean(Yc, 0)) ** 2, 1)) + jnp.finfo(Z.dtype).tiny
-    tiny = (jnp.finfo(Z.dtype).eps ** 2) * scale2
-
-    def one(Zb):
-        D2 = jnp.sum((Zb[:, None, :] - Yc[None, :, :]) ** 2, -1)
-        negd, idx = lax.top_k(-D2, k)
-        wgt = 1.0 / (jnp.maximum(-negd, 0.0) + tiny) ** 2
-        wgt = wgt / jnp.sum(wgt, axis=1, keepdims=True)
-        return jnp.einsum("bk,bkd->bd", wgt, U[idx])
-
-    out = lax.map(one, Zp.reshape(nb, block, d))
-    return out.reshape(nb * block, d)[:n]
-
-
-def interpolate_inverse(Yc, U, Z, iters: int = 20, block: int = 256):
-    """Y with Y + u(Y) = Z for the interpolated displacement u of :func:`shape_interpolate`.
-
-    Each point starts at the model point whose moved position y_m + U_m is nearest to z,
-    shifted by the remaining offset (exact for z a moved model point), then takes steps
-    y <- y + h (z - y - u(y)), h halved (down to 1/16) wherever a step would not lower the
-    residual.  Returns (Y, residual |Y + u(Y) - Z|)."""
-    n, d = Z.shape
-    nb = -(-n // block)
-    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
-    Tm = Yc + U
-
-    def nearest(Zb):
-        D2 = jnp.sum((Zb[:, None, :] - Tm[None, :, :]) ** 2, -1)
-        m = jnp.argmin(D2, axis=1)
-        return Yc[m] + (Zb - Tm[m])
-
-    Y0 = lax.map(nearest, Zp.reshape(nb, block, d)).reshape(nb * block, d)[:n]
-
-    def res(Yi):
-        return Z - Yi - shape_interpolate(Yc, U, Yi)
-
-    def body(_, carry):
-        Yi, r = carry
-        rn = jnp.linalg.norm(r, axis=1)
-        best, best_r = Yi, r
-        done = jnp.zeros((n,), bool)
-        for h in (1.0, 0.5, 0.25, 0.125, 0.0625):
-            Yt = Yi + h * r
-            rt = res(Yt)
-            better = (~done) & (jnp.linalg.norm(rt, axis=1) < rn)
-            best = jnp.where(better[:, None], Yt, best)
-            best_r = jnp.where(better[:, None], rt, best_r)
-            done = done | better
-        return best, best_r
-
-    Yi, r = lax.fori_loop(0, iters, body, (Y0, res(Y0)))
-    return Yi, jnp.linalg.norm(r, axis=1)
 
 
 @dataclass(frozen=True)
@@ -188,7 +121,7 @@ class ShapePrior(TransformModel):
     def init(self, Y, aux):
         m = self._rigid.init(Y, aux["motion"])
         return ShapePriorParams(R=m.R, s=m.s, t=m.t,
-                                b=jnp.zeros((self.n_modes,), Y.dtype) + 0.0 * m.s)
+                                b=jnp.zeros((self.n_modes,), Y.dtype))
 
     def init_candidates(self, params0, X, Y, x_weights, y_weights):
         return rotation_candidates(params0, X, Y, x_weights, y_weights)
@@ -250,14 +183,15 @@ class ShapePrior(TransformModel):
 
     def apply_new(self, fitted, Z):
         """New points: the similarity of Z plus the displacement interpolated from the model
-        points' (:func:`shape_interpolate`; exact at the model points themselves)."""
+        points' (:func:`~aniso_cpd_jax.kernels.shape_interpolate`; exact at the model points themselves)."""
         m = fitted.motion
         Zd = Z + shape_interpolate(fitted.Y, fitted.U, Z)
         return m.s * (Zd @ m.R.T) + m.t
 
     def inverse_new(self, fitted, Z, iters: int = 20):
-        """Y with T(Y) = Z: undo the similarity, then :func:`interpolate_inverse` (from the
-        nearest moved model point, damped steps); returns the residual |T(Y) - Z|."""
+        """Y with T(Y) = Z: undo the similarity, then
+        :func:`~aniso_cpd_jax.kernels.interpolate_inverse` (from the nearest moved model point,
+        damped steps); returns the residual |T(Y) - Z|."""
         m = fitted.motion
         Zh = ((Z - m.t) @ m.R) / m.s
         Yi, _ = interpolate_inverse(fitted.Y, fitted.U, Zh, iters)
