@@ -39,7 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 # (register with a progress callback: the chunked programs), "grad" (jit(value_and_grad) of a
 # loss of the moved points w.r.t. Y), "vmap" / "vmap_grad" (8 pairs through jax.vmap(register),
 # max_iter=60, forward or jit(value_and_grad)), "batch" (register_batch of 8 pairs), "jit"
-# (register inside the caller's own jax.jit, which is where --xla-option applies to a forward run)
+# (register inside the caller's own jax.jit, which is where --xla-option applies to a forward run),
+# "estep" (the dense E-step alone, jitted), "minimal" (minimal_cpd below, jitted)
 CONFIGS = {
     "defaults": (1000, {}, "forward"),
     "defaults_jit": (1000, {}, "jit"),
@@ -60,8 +61,14 @@ CONFIGS = {
     "vmap_grad": (400, {"max_iter": 60}, "vmap_grad"),
     "batch": (400, {"max_iter": 60}, "batch"),
     "large_5000_rank100": (5000, {"low_rank": 100}, "forward"),
+    # floors: the dense E-step alone (one call), and a minimal isotropic non-rigid CPD (dense
+    # posterior, exact M x M solve, one start, no options) in a while loop of at most 150
+    # iterations -- what the simplest program doing one EM iteration, or the whole job, costs
+    "estep_alone": (1000, {}, "estep"),
+    "minimal_cpd": (1000, {}, "minimal"),
 }
-QUICK = ("defaults", "cold", "isotropic", "rigid", "affine", "rigid+nonrigid", "low_rank", "local",
+QUICK = ("defaults", "estep_alone", "minimal_cpd", "cold", "isotropic", "rigid", "affine",
+         "rigid+nonrigid", "low_rank", "local",
          "callback", "grad", "vmap", "vmap_grad")
 
 
@@ -72,6 +79,44 @@ def machine() -> str:
     return (f"{cpu_name()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
             f"python {platform.python_version()}, jax {jax.__version__}, "
             f"{jax.devices()[0].platform}")
+
+
+def minimal_cpd(X, Y, *, beta, lam, max_iter, tol):
+    """A minimal isotropic non-rigid CPD (Myronenko and Song's algorithm, no outlier term, no
+    normalisation): the dense M x N posterior and the exact solve of (G + lam s2 diag(1/P1)) W
+    = PX/P1 - Y in each iteration, in one ``lax.while_loop`` stopping at ``tol`` (relative change
+    of the objective) -- the compile-time floor the library's programs are compared with."""
+    import jax
+    import jax.numpy as jnp
+
+    M, d = Y.shape
+    G = jnp.exp(-jnp.sum((Y[:, None] - Y[None]) ** 2, -1) / (2 * beta**2))
+    s2_0 = jnp.sum((X[None] - Y[:, None]) ** 2) / (d * M * X.shape[0])
+
+    def body(c):
+        W, s2, E, _, it = c
+        T = Y + G @ W
+        d2 = jnp.sum((X[None] - T[:, None]) ** 2, -1)
+        K = jnp.exp(-d2 / (2 * s2))
+        den = jnp.sum(K, 0) + 1e-300
+        P = K / den
+        P1, Np = jnp.sum(P, 1), jnp.sum(P)
+        PX = P @ X
+        A = G + lam * s2 * jnp.diag(1.0 / jnp.maximum(P1, 1e-12))
+        W = jnp.linalg.solve(A, PX / jnp.maximum(P1, 1e-12)[:, None] - Y)
+        T = Y + G @ W
+        s2n = (jnp.sum(jnp.sum(P, 0)[:, None] * X * X) - 2 * jnp.sum(PX * T)
+               + jnp.sum(P1[:, None] * T * T)) / (Np * d)
+        En = -jnp.sum(jnp.log(den)) + 0.5 * d * Np * jnp.log(s2)
+        return W, jnp.maximum(s2n, 1e-12), En, E, it + 1
+
+    def cond(c):
+        _, _, E, E0, it = c
+        return (it < max_iter) & ((it < 2) | (jnp.abs(E - E0) > tol * jnp.abs(E)))
+
+    init = (jnp.zeros_like(Y), s2_0, jnp.asarray(jnp.inf, Y.dtype), jnp.asarray(0.0, Y.dtype), 0)
+    W, s2, *_ = jax.lax.while_loop(cond, body, init)
+    return Y + G @ W
 
 
 def child(name: str, float32: bool, cache: str | None, xla_options: dict | None = None) -> dict:
@@ -121,7 +166,22 @@ def child(name: str, float32: bool, cache: str | None, xla_options: dict | None 
             kw["landmarks"], kw["landmark_alpha"] = (idx, idx), 1e-4
 
     jit = functools.partial(jax.jit, compiler_options=xla_options or None)
-    if mode == "jit":
+    if mode == "estep":
+        import importlib
+
+        es = importlib.import_module("aniso_cpd_jax.estep")
+        L = jnp.linalg.cholesky(jnp.asarray(np.cov(X.T)) * 0.1)
+        args = (jnp.asarray(X), jnp.asarray(Y), L, jnp.asarray(0.0), jnp.ones(n), jnp.ones(n))
+        f = jit(es.estep)
+
+        def call():
+            return jax.block_until_ready(f(*args).PX)
+    elif mode == "minimal":
+        f = jit(functools.partial(minimal_cpd, beta=2.0, lam=2.0, max_iter=150, tol=1e-5))
+
+        def call():
+            return jax.block_until_ready(f(jnp.asarray(X), jnp.asarray(Y)))
+    elif mode == "jit":
         f = jit(lambda X, Y: acpd.register(X, Y, **kw).moved)
 
         def call():
@@ -164,6 +224,8 @@ def child(name: str, float32: bool, cache: str | None, xla_options: dict | None 
             def call():
                 return jax.block_until_ready(f(Ys) if mode == "vmap_grad" else f(Xs, Ys))
 
+    if mode in ("estep", "minimal"):  # count only the timed call's programs, not the set-up's
+        ev.update(trace=0.0, lower=0.0, xla=0.0, programs=0, cache_hits=0)
     t0 = time.perf_counter()
     call()
     first = time.perf_counter() - t0

@@ -1,6 +1,8 @@
 """Test configuration: float64 on (the library itself never flips it), shared data helpers."""
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 # pytest-xdist runs one worker process per core (pyproject's addopts): on a GPU each JAX process
@@ -21,6 +23,26 @@ jax.config.update("jax_enable_x64", True)
 # that way.
 if os.environ.get("ACPD_TEST_XLA_OPT", "0").strip() in ("", "0"):
     jax.config.update("jax_disable_most_optimizations", True)
+
+# A persistent compilation cache shared by the processes of one run (pytest-xdist's workers
+# inherit the folder from the controlling process): a program that several test files compile
+# (the same options at the same sizes) is compiled once, and loaded by the others -- the
+# in-memory caches are dropped after each file (below).  ACPD_TEST_CACHE=off: no cache; any
+# other value: that folder, kept.  Cached programs are XLA's own output, so results are the same.
+_CACHE_ENV = os.environ.get("ACPD_TEST_CACHE", "")
+if _CACHE_ENV.strip().lower() not in ("off", "0", "none"):
+    if not _CACHE_ENV and "ACPD_TEST_CACHE_RUN" not in os.environ:
+        os.environ["ACPD_TEST_CACHE_RUN"] = tempfile.mkdtemp(prefix="acpd-test-cache-")
+        os.environ["ACPD_TEST_CACHE_OWNER"] = str(os.getpid())
+    jax.config.update("jax_compilation_cache_dir", _CACHE_ENV or os.environ["ACPD_TEST_CACHE_RUN"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.05)
+
+
+def pytest_unconfigure(config):
+    """The run's temporary cache folder goes when the process that made it ends."""
+    if os.environ.get("ACPD_TEST_CACHE_OWNER") == str(os.getpid()):
+        shutil.rmtree(os.environ.get("ACPD_TEST_CACHE_RUN", ""), ignore_errors=True)
+
 
 SHARED = Path(os.environ.get("ACPD_SHARED_DATA",
                             Path(__file__).resolve().parents[1].parent / "shared" / "data"))

@@ -135,7 +135,9 @@ def reference():
         n_y=ref.n_y, item0=np.asarray(ref[0].moved))
 
 
-@pytest.mark.parametrize("n_dev", [1, pytest.param(2, marks=pytest.mark.slow)])
+# slow (two fresh JAX processes, 20-30 s); the quick set keeps the two-process rejection test
+@pytest.mark.slow
+@pytest.mark.parametrize("n_dev", [1, 2])
 def test_two_processes_equal_single_process(tmp_path, reference, n_dev):
     """2 processes of 1 CPU device each (every process maps over its 3 rows), or of 2 (each
     share of 4 rows sharded over the process's 2 devices): equal to the single-process batch."""

@@ -83,7 +83,7 @@ def _fd_errors(case, **opts):
 CASES = [
     # (id, options, quick, modes)
     ("nonrigid", dict(transform="nonrigid", max_iter=400), True, ("implicit", "unrolled")),
-    ("rigid", dict(transform="rigid", max_iter=400), True, ("implicit", "unrolled")),
+    ("rigid", dict(transform="rigid", max_iter=400), False, ("implicit", "unrolled")),
     ("rigid-scale-free", dict(transform="rigid", scale=False, max_iter=400), False,
      ("implicit", "unrolled")),
     ("affine", dict(transform="affine", max_iter=400), False, ("implicit", "unrolled")),

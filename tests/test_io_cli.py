@@ -189,7 +189,7 @@ def test_cli_x_cov_file(tmp_path, capsys, monkeypatch):
     for cov in ("C.npy", "C.txt"):
         out = tmp_path / f"moved_{cov}.txt"
         assert cli.main(["register", str(X), str(Y), "-o", str(out), "--x-cov",
-                         str(tmp_path / cov), "--max-iter", "20", "-q"]) == 0
+                         str(tmp_path / cov), "--max-iter", "20", "--pad", "none", "-q"]) == 0
         np.testing.assert_allclose(load_points(out), ref, atol=1e-8)
     np.savetxt(tmp_path / "short.txt", np.ones(10))
     assert cli.main(["register", str(X), str(Y), "-o", str(tmp_path / "m.txt"), "--x-cov",

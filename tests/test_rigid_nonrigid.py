@@ -96,6 +96,7 @@ def test_similarity_step_is_stationary_given_the_w_it_saw(noise):
     assert np.isclose(float(p.s), 1.1)
 
 
+@pytest.mark.slow
 def test_large_rotation_parameters_transform_inverse():
     X, Y, truth, R = _case()
     plain = acpd.register(X, Y)

@@ -109,6 +109,7 @@ def test_inverse_transform_gradient_and_validation():
         res.inverse_transform(Z[:, :2])
 
 
+@pytest.mark.slow
 def test_nystrom_extension_is_the_factor_s_own_field(tmp_path):
     """A matrix-free rank-K kernel (M > 512) maps new points through its pivoted Cholesky
     factor's pivots: v(z) = G(z, Yp) A equals the Nystrom formula G(z, P) G(P, P)^-1 G(P, Y) V
