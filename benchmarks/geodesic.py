@@ -13,13 +13,24 @@ and the kernel's one-off set-up, from warm runs of 10 and 210 iterations (the fa
 
     python benchmarks/geodesic.py                       # 10 seeds, beta 2 and 1, rank 100
     python benchmarks/geodesic.py --seeds 20 --betas 2 1 0.7 --rank 0   # 0: the exact kernel
+    python benchmarks/geodesic.py --bcpd /path/to/bcpd  # also BCPD, Gaussian and geodesic (-G)
+
+With ``--bcpd`` the same cases also go to BCPD (Hirose; its geodesic kernel is GBCPD's ``-G
+geodesic,tau,k,r`` on its own k-nearest-neighbour graph of the model, k = ``--neighbors``, r
+= ``--bcpd-radius``, tau = ``--bcpd-tau``), with lambda 2, the same beta and rank, at most 150
+iterations and tolerance 1e-5 (``-l2 -b<beta> -K<rank> -n150 -c1e-5``), one process per run; BCPD's model is
+Bayesian (its own similarity transform and priors), so only the errors against the truth are
+compared.  Its rows report the whole process's time per iteration, not a warm call's.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -34,6 +45,24 @@ def rms(A, B):
     return float(np.sqrt(np.mean(np.sum((np.asarray(A) - np.asarray(B)) ** 2, axis=1))))
 
 
+def run_bcpd(binary, X, Y, beta, extra=()):
+    """BCPD on (X fixed, Y moving): (moved Y, iterations, whole-process seconds)."""
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        np.savetxt(d / "X.txt", X, delimiter="\t")
+        np.savetxt(d / "Y.txt", Y, delimiter="\t")
+        cmd = [binary, "-x", str(d / "X.txt"), "-y", str(d / "Y.txt"), "-l2", f"-b{beta:g}",
+               "-n150", "-c1e-5", *extra, "-syt", "-q", "-o", str(d) + "/"]
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        dt = time.perf_counter() - t0
+        if p.returncode != 0:
+            raise RuntimeError(f"bcpd failed ({p.returncode}): {(p.stdout + p.stderr)[-500:]}")
+        info = dict(ln.split("\t")[:2] for ln in (d / "info.txt").read_text().splitlines()
+                    if "\t" in ln)
+        return np.loadtxt(d / "y.txt"), int(info["loops"]), dt
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
@@ -46,6 +75,13 @@ def main(argv=None):
     ap.add_argument("--success", type=float, default=0.05,
                     help="a run succeeds when the bent finger's RMSE is below this (finger "
                          "width 0.16, noise 0.01)")
+    ap.add_argument("--bcpd", default=None, help="a BCPD binary: also run BCPD's Gaussian and "
+                    "geodesic kernels on the same cases")
+    ap.add_argument("--bcpd-tau", type=float, default=1.0,
+                    help="BCPD -G's tau: its kernel is tau geodesic + (1 - tau) Gaussian (1: "
+                         "geodesic only)")
+    ap.add_argument("--bcpd-radius", type=float, default=1.0,
+                    help="BCPD -G's neighbour radius (its normalised units; 1.0: k decides)")
     a = ap.parse_args(argv)
     rank = None if a.rank == 0 else a.rank
     kernels = {"gaussian": "gaussian",
@@ -69,6 +105,18 @@ def main(argv=None):
                 m = np.asarray(r.moved)
                 ef, ea = rms(m[f], c.truth[f]), rms(m, c.truth)
                 res.setdefault((name, beta), []).append((ef, ea))
+                print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
+                      f"{dt:>6.2f}")
+                sys.stdout.flush()
+            K = () if rank is None else (f"-K{rank}",)
+            peers = {} if not a.bcpd else {
+                "bcpd": K, "bcpd-geo": K + ("-G", f"geodesic,{a.bcpd_tau:g},{a.neighbors},"
+                                                  f"{a.bcpd_radius:g}")}
+            for name, extra in peers.items():
+                m, iters, dt = run_bcpd(a.bcpd, c.X, c.Y, beta, extra)
+                ef, ea = rms(m[f], c.truth[f]), rms(m, c.truth)
+                res.setdefault((name, beta), []).append((ef, ea))
+                per_it.setdefault((name, beta), []).append(dt / max(iters, 1))
                 print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
                       f"{dt:>6.2f}")
                 sys.stdout.flush()
@@ -108,6 +156,14 @@ def main(argv=None):
                   f"against gaussian: finger median {np.median(v[:, 0]) / np.median(g[:, 0]):.3f}, "
                   f"whole registration {t / t_gau:.2f}x, EM iteration "
                   f"{it / cost[('gaussian', beta)][0]:.2f}x, kernel set-up {setup:.2f} s")
+        for name in ("bcpd", "bcpd-geo") if a.bcpd else ():
+            v = np.asarray(res[(name, beta)])
+            t = np.median(per_it[(name, beta)])
+            print(f"beta {beta:>4.2f} {name:>9}: success {int(np.sum(v[:, 0] < a.success)):>2}/"
+                  f"{len(v)}, median finger {np.median(v[:, 0]):.4f}, all {np.median(v[:, 1]):.4f}; "
+                  f"against our gaussian: finger median "
+                  f"{np.median(v[:, 0]) / np.median(g[:, 0]):.3f}; whole process "
+                  f"{t * 1e3:.1f} ms per iteration (ours, warm: {t_gau * 1e3:.1f} ms)")
     return 0
 
 
