@@ -17,10 +17,12 @@ and the kernel's one-off set-up, from warm runs of 10 and 210 iterations (the fa
 
 With ``--bcpd`` the same cases also go to BCPD (Hirose; its geodesic kernel is GBCPD's ``-G
 geodesic,tau,k,r`` on its own k-nearest-neighbour graph of the model, k = ``--neighbors``, r
-= ``--bcpd-radius``, tau = ``--bcpd-tau``), with lambda 2, the same beta and rank, at most 150
-iterations and tolerance 1e-5 (``-l2 -b<beta> -K<rank> -n150 -c1e-5``), one process per run; BCPD's model is
-Bayesian (its own similarity transform and priors), so only the errors against the truth are
-compared.  Its rows report the whole process's time per iteration, not a warm call's.
+= ``--bcpd-radius``, tau = ``--bcpd-tau``), with lambda 2, the same beta (a width in this
+library's frame: BCPD's number is ``sqrt(d)`` times larger for the same width, see
+``--bcpd-beta-frame``) and rank, at most 150 iterations and tolerance 1e-5 (``-l2 -b<beta>
+-K<rank> -n150 -c1e-5``), one process per run; BCPD's model is Bayesian (its own similarity
+transform and priors), so only the errors against the truth are compared.  Its rows report
+the whole process's time per iteration, not a warm call's.
 """
 
 from __future__ import annotations
@@ -80,6 +82,11 @@ def main(argv=None):
     ap.add_argument("--bcpd-tau", type=float, default=1.0,
                     help="BCPD -G's tau: its kernel is tau geodesic + (1 - tau) Gaussian (1: "
                          "geodesic only)")
+    ap.add_argument("--bcpd-beta-frame", choices=("ours", "nominal"), default="ours",
+                    help="'ours' (default): pass BCPD beta * sqrt(d), the same width in our "
+                         "frame (BCPD scales each set by its per-coordinate RMS spread, this "
+                         "library by its RMS distance from the mean, sqrt(d) times that); "
+                         "'nominal': the same number")
     ap.add_argument("--bcpd-radius", type=float, default=1.0,
                     help="BCPD -G's neighbour radius (its normalised units; 1.0: k decides)")
     a = ap.parse_args(argv)
@@ -113,7 +120,8 @@ def main(argv=None):
                 "bcpd": K, "bcpd-geo": K + ("-G", f"geodesic,{a.bcpd_tau:g},{a.neighbors},"
                                                   f"{a.bcpd_radius:g}")}
             for name, extra in peers.items():
-                m, iters, dt = run_bcpd(a.bcpd, c.X, c.Y, beta, extra)
+                bb = beta * (np.sqrt(c.Y.shape[1]) if a.bcpd_beta_frame == "ours" else 1.0)
+                m, iters, dt = run_bcpd(a.bcpd, c.X, c.Y, bb, extra)
                 ef, ea = rms(m[f], c.truth[f]), rms(m, c.truth)
                 res.setdefault((name, beta), []).append((ef, ea))
                 per_it.setdefault((name, beta), []).append(dt / max(iters, 1))
