@@ -280,15 +280,22 @@ def factor_eig(F: Float[Array, "M r"], K: int) -> tuple[Float[Array, "M K"], Flo
 NEIGHBOURS = 8
 
 
+def _over_blocks(fn, Z, block: int):
+    """``fn`` over blocks of ``block`` rows of Z (``lax.map``; the last block padded with zero
+    rows, cut off again): memory O(block M) for a function of a block against all M points."""
+    n, d = Z.shape
+    nb = -(-n // block)
+    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
+    out = lax.map(fn, Zp.reshape(nb, block, d))
+    return out.reshape(nb * block, -1)[:n]
+
+
 def shape_interpolate(Yc, U, Z, k: int = NEIGHBOURS, block: int = 256):
     """The displacement at points Z (n, d) interpolated from the model points' displacements U:
     inverse-distance weights 1 / |z - y_m|^4 over the k nearest model points, so a point equal
     to a model point gets that point's displacement (to rounding) and others a smooth local
     average.  Streamed over blocks of Z (memory O(block M))."""
     k = int(min(k, Yc.shape[0]))
-    n, d = Z.shape
-    nb = -(-n // block)
-    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
     scale2 = jnp.mean(jnp.sum((Yc - jnp.mean(Yc, 0)) ** 2, 1)) + jnp.finfo(Z.dtype).tiny
     tiny = (jnp.finfo(Z.dtype).eps ** 2) * scale2
 
@@ -299,8 +306,11 @@ def shape_interpolate(Yc, U, Z, k: int = NEIGHBOURS, block: int = 256):
         wgt = wgt / jnp.sum(wgt, axis=1, keepdims=True)
         return jnp.einsum("bk,bkd->bd", wgt, U[idx])
 
-    out = lax.map(one, Zp.reshape(nb, block, d))
-    return out.reshape(nb * block, d)[:n]
+    return _over_blocks(one, Z, block)
+
+
+#: the damped steps of :func:`interpolate_inverse`, tried in this order
+STEPS = (1.0, 0.5, 0.25, 0.125, 0.0625)
 
 
 def interpolate_inverse(Yc, U, Z, iters: int = 20, block: int = 256):
@@ -309,10 +319,10 @@ def interpolate_inverse(Yc, U, Z, iters: int = 20, block: int = 256):
     Each point starts at the model point whose moved position y_m + U_m is nearest to z,
     shifted by the remaining offset (exact for z a moved model point), then takes steps
     y <- y + h (z - y - u(y)), h halved (down to 1/16) wherever a step would not lower the
-    residual.  Returns (Y, residual |Y + u(Y) - Z|)."""
-    n, d = Z.shape
-    nb = -(-n // block)
-    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
+    residual.  A point whose residual is at rounding level (8 eps times the sets' scale) takes
+    no more steps, and a step size is evaluated only while some point still looks for one, so
+    converged points cost nothing (each evaluation is a pass over all model points).  Returns
+    (Y, residual |Y + u(Y) - Z|)."""
     Tm = Yc + U
 
     def nearest(Zb):
@@ -320,23 +330,31 @@ def interpolate_inverse(Yc, U, Z, iters: int = 20, block: int = 256):
         m = jnp.argmin(D2, axis=1)
         return Yc[m] + (Zb - Tm[m])
 
-    Y0 = lax.map(nearest, Zp.reshape(nb, block, d)).reshape(nb * block, d)[:n]
+    Y0 = _over_blocks(nearest, Z, block)
+    eps = jnp.finfo(Z.dtype).eps
+    floor = 8.0 * eps * (jnp.sqrt(jnp.mean(jnp.sum((Yc - jnp.mean(Yc, 0)) ** 2, 1)))
+                         + jnp.max(jnp.abs(Z)))
+    steps = jnp.asarray(STEPS, Z.dtype)
 
     def res(Yi):
-        return Z - Yi - shape_interpolate(Yc, U, Yi)
+        return Z - Yi - shape_interpolate(Yc, U, Yi, block=block)
 
     def body(_, carry):
         Yi, r = carry
         rn = jnp.linalg.norm(r, axis=1)
-        best, best_r = Yi, r
-        done = jnp.zeros((n,), bool)
-        for h in (1.0, 0.5, 0.25, 0.125, 0.0625):
-            Yt = Yi + h * r
-            rt = res(Yt)
-            better = (~done) & (jnp.linalg.norm(rt, axis=1) < rn)
-            best = jnp.where(better[:, None], Yt, best)
-            best_r = jnp.where(better[:, None], rt, best_r)
-            done = done | better
+
+        def level(j, c):
+            def step(c):
+                best, best_r, done = c
+                Yt = Yi + steps[j] * r
+                rt = res(Yt)
+                better = (~done) & (jnp.linalg.norm(rt, axis=1) < rn)
+                return (jnp.where(better[:, None], Yt, best),
+                        jnp.where(better[:, None], rt, best_r), done | better)
+
+            return lax.cond(jnp.all(c[2]), lambda c: c, step, c)
+
+        best, best_r, _ = lax.fori_loop(0, len(STEPS), level, (Yi, r, rn <= floor))
         return best, best_r
 
     Yi, r = lax.fori_loop(0, iters, body, (Y0, res(Y0)))
