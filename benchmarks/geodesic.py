@@ -100,34 +100,32 @@ def main(argv=None):
     for seed in range(0 if a.cost_only else a.seeds):
         c = datasets.articulated_case(seed)
         f = c.part == c.bent
+
+        def record(name, beta, m, iters, dt, timed):
+            """One run's errors against the truth, its time per iteration (when ``timed``)."""
+            if timed:
+                per_it.setdefault((name, beta), []).append(dt / max(iters, 1))
+            ef, ea = rms(m[f], c.truth[f]), rms(m, c.truth)
+            res.setdefault((name, beta), []).append((ef, ea))
+            print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
+                  f"{dt:>6.2f}", flush=True)
+
         for beta in a.betas:
             for name, kern in kernels.items():
                 t0 = time.perf_counter()
                 r = acpd.register(c.X, c.Y, beta=beta, low_rank=rank, kernel=kern)
                 r.moved.block_until_ready()
                 dt = time.perf_counter() - t0
-                iters = int(np.sum(np.asarray(r.start_iters)))
-                if seed > 0:  # warm (seed 0 compiled)
-                    per_it.setdefault((name, beta), []).append(dt / max(iters, 1))
-                m = np.asarray(r.moved)
-                ef, ea = rms(m[f], c.truth[f]), rms(m, c.truth)
-                res.setdefault((name, beta), []).append((ef, ea))
-                print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
-                      f"{dt:>6.2f}")
-                sys.stdout.flush()
+                # warm from seed 1 (seed 0 compiled)
+                record(name, beta, np.asarray(r.moved), int(np.sum(np.asarray(r.start_iters))),
+                       dt, seed > 0)
             K = () if rank is None else (f"-K{rank}",)
             peers = {} if not a.bcpd else {
                 "bcpd": K, "bcpd-geo": K + ("-G", f"geodesic,{a.bcpd_tau:g},{a.neighbors},"
                                                   f"{a.bcpd_radius:g}")}
             for name, extra in peers.items():
                 bb = beta * (np.sqrt(c.Y.shape[1]) if a.bcpd_beta_frame == "ours" else 1.0)
-                m, iters, dt = run_bcpd(a.bcpd, c.X, c.Y, bb, extra)
-                ef, ea = rms(m[f], c.truth[f]), rms(m, c.truth)
-                res.setdefault((name, beta), []).append((ef, ea))
-                per_it.setdefault((name, beta), []).append(dt / max(iters, 1))
-                print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
-                      f"{dt:>6.2f}")
-                sys.stdout.flush()
+                record(name, beta, *run_bcpd(a.bcpd, c.X, c.Y, bb, extra), True)
     # the EM iteration's own cost and the kernel's one-off cost, from warm runs of two
     # lengths (one start, tol=0: every iteration runs; the faster of two runs of each)
     c = datasets.articulated_case(0)
