@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import em
-from .diff import as_grad_mode, run_em_diff, solve_problem
+from .diff import as_grad_mode, solve_problem
 from .em import StartPlan
 from .estep_local import resolve_estep, resolve_nystrom
 from .geodesic import GeodesicKernel
@@ -36,6 +36,7 @@ from .options import (
     as_downsample,
     as_estep,
     as_starts,
+    resolve_coarse,
 )
 from .result import Frame, RegistrationResult, unpad_result
 from .transforms import TRANSFORM_MODELS, TransformModel, TransformSpec, make_transform, transform_class
@@ -230,6 +231,9 @@ class Config:
     downsample: Downsample | None
     estep: EStep
     callback: Any = None
+    # the downsample is a coarse start (Starts.coarse): its refine stage is the run's one
+    # full-resolution start, with the isotropic warm-up when the coarse choice was its fallback
+    coarse: bool = False
 
     @property
     def refine(self) -> int:
@@ -306,16 +310,20 @@ def _problem(su, config: Config):
                            estep_rank=cf.estep.nystrom)
 
 
-def _conclude(su, out, sinfo, config: Config):
-    """Everything after the EM loop: refine's full-resolution stage, the fitted transform and
-    the result in X's frame."""
+def _conclude(su, out, sinfo, config: Config, fine=None):
+    """Everything after the EM loop: refine's full-resolution stage (or ``fine``, its
+    (EMOutput, StartsInfo) when already run), the fitted transform and the result in X's
+    frame."""
     frame, tmodel, hyper = su["frame"], su["tmodel"], su["hyper"]
     y_index, x_index, Yn_all = su["y_index"], su["x_index"], su["Yn_all"]
     Yn = su["Yn"]
     coarse = None
     if config.refine and (x_index is not None or y_index is not None):
-        out, coarse, Yn = _refine_stage(out, su["full"], y_index, su["lm_full"], su["Cn_full"],
-                                        hyper, tmodel, config)
+        coarse, Yn = out, su["full"][1]
+        out, finfo = _refine_stage(out, su, config, sinfo.fallback) if fine is None else fine
+        if config.coarse:  # the result's fallback is the full-resolution stage's
+            sinfo = sinfo._replace(fallback=finfo.fallback,
+                                   fallback_objective=finfo.fallback_objective)
         y_index_fit = None
     else:
         y_index_fit = y_index
@@ -405,8 +413,45 @@ def _phase(callback, text: str):
         ph(text)
 
 
+def _advance_reporting(prob, s, max_iter: int, callback, x_scale):
+    """Run a loop state to its end in chunks, calling ``callback`` after each."""
+    chunk, last = 1, None
+    while True:
+        t0 = time.perf_counter()
+        s = _chunk_advance(prob, s, jnp.asarray(int(s.it) + chunk, jnp.int32), max_iter)
+        it, done = int(s.it), bool(s.done)
+        dt = time.perf_counter() - t0
+        if it > 0 and it != last:
+            E = float(np.asarray(s.history)[it - 1])
+            std = np.sqrt(np.maximum(np.linalg.eigvalsh(np.asarray(s.Sigma)), 0.0)) * x_scale
+            callback(it - 1, E, std)
+            last = it
+        if done:
+            return s
+        per_it = dt / max(chunk, 1)
+        chunk = int(max(1, min(max_iter, CHUNK_SECONDS / max(per_it, 1e-6))))
+
+
+@eqx.filter_jit
+def _chunk_refine_prepare(su, prob, states, config: Config):
+    """The choice among the starts and the full-resolution stage's problem and loop state."""
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    best, sinfo = em.choose_output(prob, em.loop_output(prob, stacked), config.plan.select)
+    out = em.chosen_output(prob, best)
+    fprob, plan, theta0 = _refine_problem(out, su, config, sinfo.fallback)
+    fstate = em.init_state(fprob, theta0, config.refine, plan.warm_limits[0], final=True)
+    return out, sinfo, fprob, fstate
+
+
+@eqx.filter_jit
+def _chunk_refine_conclude(su, out, sinfo, fprob, fstate, config: Config):
+    stacked = jax.tree_util.tree_map(lambda a: a[None], fstate)
+    fbest, finfo = em.choose_output(fprob, em.loop_output(fprob, stacked), config.plan.select)
+    return _conclude(su, out, sinfo, config, fine=(em.chosen_output(fprob, fbest), finfo))
+
+
 def _register_chunked(args, config: Config, callback):
-    """:func:`register` with a host-side progress callback, run as three cacheable programs."""
+    """:func:`register` with a host-side progress callback, run as cacheable programs."""
     max_iter = config.max_iter
     names = config.plan.names
     _phase(callback, "compiling")
@@ -417,53 +462,65 @@ def _register_chunked(args, config: Config, callback):
     jax.block_until_ready(_chunk_advance(prob, states[0], jnp.zeros((), jnp.int32), max_iter))
     for k, s in enumerate(states):
         _phase(callback, f"start {k + 1}/{len(states)} '{names[k]}'")
-        chunk, last = 1, None
-        while True:
-            t0 = time.perf_counter()
-            s = _chunk_advance(prob, s, jnp.asarray(int(s.it) + chunk, jnp.int32), max_iter)
-            it, done = int(s.it), bool(s.done)
-            dt = time.perf_counter() - t0
-            if it > 0 and it != last:
-                E = float(np.asarray(s.history)[it - 1])
-                std = np.sqrt(np.maximum(np.linalg.eigvalsh(np.asarray(s.Sigma)), 0.0)) * x_scale
-                callback(it - 1, E, std)
-                last = it
-            if done:
-                break
-            per_it = dt / max(chunk, 1)
-            chunk = int(max(1, min(max_iter, CHUNK_SECONDS / max(per_it, 1e-6))))
-        states[k] = s
+        states[k] = _advance_reporting(prob, s, max_iter, callback, x_scale)
+    if config.refine and (su["x_index"] is not None or su["y_index"] is not None):
+        # the full-resolution stage, reported the same way
+        _phase(callback, "compiling the full-resolution stage")
+        out, sinfo, fprob, fs = _chunk_refine_prepare(su, prob, tuple(states), config)
+        jax.block_until_ready(_chunk_advance(fprob, fs, jnp.zeros((), jnp.int32), config.refine))
+        _phase(callback, "all points")
+        fs = _advance_reporting(fprob, fs, config.refine, callback, x_scale)
+        _phase(callback, "finishing")
+        return _chunk_refine_conclude(su, out, sinfo, fprob, fs, config)
     _phase(callback, "finishing")
     return _chunk_conclude(su, prob, tuple(states), config)
 
 
-def _refine_stage(out, full, y_index, lm, Cn, hyper, tmodel, config: Config):
-    """``register(downsample=K, refine=n)``'s second stage: at most n EM iterations on the full
-    sets, from the kept points' fit carried to every model point (``TransformModel.embed``:
+def _refine_problem(out, su, config: Config, fallback):
+    """The full-resolution stage of ``register(downsample=Downsample(K, refine=n))`` and of a
+    coarse start: the problem on all points, its start plan and its initial state.
+
+    The state is the kept points' fit carried to every model point (``TransformModel.embed``:
     the same field for the exact kernel, so the first full-resolution E-step sees the coarse
     result's moved points; with ``low_rank`` the full set's rank-K kernel reproduces it to its
-    truncation error), with Sigma from the coarse fit and ``noise``'s model from the first
-    iteration.
-    Returns (the full problem's EMOutput, the coarse EMOutput, the full model set)."""
-    Xn, Yn, x_weights, y_weights = full
+    truncation error) and Sigma from the coarse fit.  ``refine`` runs ``noise``'s model from the
+    first iteration.  A coarse start (``config.coarse``) runs one start whose isotropic warm-up
+    (the starts' cap) is skipped unless ``fallback`` (traced: the coarse choice was its
+    isotropic fallback), so that both fixed points are candidates again at full resolution.
+    Returns (EMProblem, StartPlan, theta0)."""
+    Xn, Yn, x_weights, y_weights = su["full"]
+    y_index, tmodel, cf = su["y_index"], su["tmodel"], config
     M = Yn.shape[0]
     params0 = out.params if y_index is None else tmodel.embed(out.params, out.aux, y_index, M)
-    h = dict(hyper)
+    h = dict(su["hyper"])
     h.pop("lm", None)
     h.pop("x_cov", None)
-    if lm is not None:
-        h["lm"] = lm
-    if Cn is not None:
-        h["x_cov"] = Cn
-    cf = config
-    fine, _ = run_em_diff(Xn, Yn, x_weights, y_weights, tmodel, NOISE_MODELS[cf.noise], h,
-                          max_iter=cf.refine, order=cf.order, block=cf.estep.block,
-                          grad_mode=cf.grad_mode,
-                          plan=StartPlan(strategy=cf.plan.strategy, select=cf.plan.select),
-                          callback=cf.callback, estep_mode=cf.estep.kind,
-                          estep_bound=cf.estep.bound, estep_rank=cf.estep.nystrom,
-                          theta0=(params0, out.Sigma))
-    return fine, out, Yn
+    if su["lm_full"] is not None:
+        h["lm"] = su["lm_full"]
+    if su["Cn_full"] is not None:
+        h["x_cov"] = su["Cn_full"]
+    plan = StartPlan(strategy=cf.plan.strategy, select=cf.plan.select)
+    cap = None
+    if cf.coarse and cf.plan.warm_iters > 0:
+        L = cf.plan.warm_iters
+        plan = plan._replace(names=("isotropic",), warm_limits=(L,))
+        cap = jnp.where(fallback, L, 0)
+    # the stage starts from a fit, where Sigma is already too small for the Nystrom pass
+    # (which only pays while Sigma is large): off unless asked for
+    rank = 0 if cf.estep.nystrom is None else cf.estep.nystrom
+    prob = em.make_problem(Xn, Yn, x_weights, y_weights, tmodel, NOISE_MODELS[cf.noise], h,
+                           order=cf.order, block=cf.estep.block, callback=cf.callback,
+                           estep_mode=cf.estep.kind, estep_bound=cf.estep.bound,
+                           warm_iters=plan.warm_iters, estep_rank=rank, warm_cap=cap)
+    return prob, plan, (params0, out.Sigma)
+
+
+def _refine_stage(out, su, config: Config, fallback):
+    """The full-resolution stage (:func:`_refine_problem`) run to ``refine`` iterations at
+    most, with the registration's differentiation rule.  Returns (EMOutput, StartsInfo)."""
+    prob, plan, theta0 = _refine_problem(out, su, config, fallback)
+    return solve_problem(prob, max_iter=config.refine, grad_mode=config.grad_mode, plan=plan,
+                         theta0=theta0)
 
 
 def _float_dtype(*arrays):
@@ -707,6 +764,14 @@ def register(
                              f"than downsample={K} points can keep")
         conf = jnp.ones(lms[0].shape, dt) if lms[2] is None else jnp.asarray(lms[2], dt)
         lms = (lms[0], lms[1], conf)
+    why_not = ("with a geodesic kernel" if geodesic is not None else
+               "with a shape-model transform" if tdata is not None else None)
+    K_coarse = resolve_coarse(starts, plan, Y.shape[0], X.shape[0], downsample=downsample,
+                              n_landmarks=None if lms is None else n_landmark_points(lms[0]),
+                              why_not=why_not)
+    if K_coarse is not None:  # the starts on K points, then one start on all of them
+        downsample = Downsample(K_coarse, refine=int(max_iter))
+        K, M_fit = K_coarse, min(Y.shape[0], K_coarse)
     if low_rank is not None and low_rank > M_fit:
         raise ValueError(f"low_rank: must be <= the number of (kept) model points {M_fit}, "
                          f"got {low_rank}")
@@ -741,7 +806,7 @@ def register(
                     normalize=bool(normalize),
                     low_rank=None if low_rank is None else int(low_rank), order=order,
                     grad_mode=as_grad_mode(grad_mode), scale=scale, plan=plan,
-                    downsample=downsample, estep=estep)
+                    downsample=downsample, estep=estep, coarse=K_coarse is not None)
     if callback is not None and not any(isinstance(a, jax.core.Tracer)
                                         for a in jax.tree_util.tree_leaves(args)):
         res = _register_chunked(args, config, callback)

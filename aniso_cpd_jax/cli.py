@@ -130,7 +130,11 @@ PHASE_TEXT = {
     "compiling": "XLA builds the programs for these sizes and options; later runs of the "
                  "same or nearby sizes load them from the cache",
     "finishing": "choosing among the starts, mapping every point through the fit",
+    "compiling the full-resolution stage": "the programs for all points; cached like the others",
 }
+#: the phases that iterate (a bar on a terminal): the starts and the full-resolution stage
+#: (of --refine, and of the coarse start that large sets get by default)
+ALL_POINTS = "all points"
 START_TEXT = {"cold": "the noise model from the first iteration",
               "isotropic": "CPD's isotropic noise until that phase converges, then the model's"}
 
@@ -150,8 +154,9 @@ class Progress:
     ``register`` calls it between compiled chunks of iterations (so the programs stay in the
     persistent compilation cache) and tells it the phases through :meth:`phase`: "compiling"
     (building or loading the programs), "start k/S 'name'" (EM from one of the robust starts;
-    the lower objective wins) and "finishing" (choosing among the starts, the full-resolution
-    stage of --refine, mapping the points)."""
+    the lower objective wins), with ``--refine`` or a coarse start "compiling the
+    full-resolution stage" and "all points" (EM on every point from the chosen fit), and
+    "finishing" (choosing among the starts, mapping the points)."""
 
     def __init__(self, total: int, quiet: bool, stream=None):
         stream = sys.stderr if stream is None else stream  # the current one (may be redirected)
@@ -175,6 +180,8 @@ class Progress:
             if m:
                 told = _start_text(m.group(1))
                 what = f" ({self.it} iterations{'; ' + told if told else ''})"
+            elif self.name == ALL_POINTS:
+                what = f" ({self.it} iterations on every point, from the chosen fit)"
             print(f"  {self.name}: {dt:.1f} s{what}", file=self.stream, flush=True)
 
     def phase(self, name: str):
@@ -185,7 +192,7 @@ class Progress:
                   f"lower objective is kept", file=self.stream, flush=True)
         self.name, self.t0, self.it = name, time.perf_counter(), 0
         self.t_line = self.t0
-        if self.quiet or not name.startswith("start") or not self.tty:
+        if self.quiet or not (name.startswith("start") or name == ALL_POINTS) or not self.tty:
             return
         try:
             from tqdm import tqdm

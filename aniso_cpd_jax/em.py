@@ -198,6 +198,9 @@ class EMProblem(NamedTuple):
     # the warm-up: its longest phase (0: none) and its noise model (see the module doc)
     warm_iters: int = 0
     warm_noise: Any = None
+    # a traced cap on every start's warm-up (int32 scalar; None: none): the full-resolution
+    # stage of a coarse start skips the warm-up unless the coarse choice was its fallback
+    warm_cap: Any = None
 
     def theta0(self):
         params0 = self.tmodel.init(self.Y, self.aux)
@@ -294,12 +297,14 @@ class EMProblem(NamedTuple):
 def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *,
                  order: str = "cpd", block: int | None = None, callback=None,
                  estep_mode: str = "dense", estep_bound=None, warm_iters: int = 0,
-                 warm_noise: NoiseModel | None = None, estep_rank=None) -> EMProblem:
+                 warm_noise: NoiseModel | None = None, estep_rank=None,
+                 warm_cap=None) -> EMProblem:
     """The problem of one registration.  ``estep_bound``: the local E-step's accepted error
     (None: its default); ``estep_rank``: the Nystrom E-step's landmarks (``EStep.nystrom``;
     None: see ``estep_local.resolve_nystrom``).  ``warm_iters`` > 0: a warm-up phase of
     at most that many iterations (each start may cap it lower) under ``warm_noise`` (default
-    isotropic)."""
+    isotropic); ``warm_cap`` (traced int, with ``warm_iters`` > 0): a cap on every start's
+    warm-up, 0 skips it."""
     aux = tmodel.prepare(Y, y_weights, hyper)
     mode = resolve_estep(estep_mode, Y.shape[0], X.shape[0], X.shape[1])
     s2 = initial_sigma2(X, Y, x_weights, y_weights)
@@ -312,7 +317,9 @@ def make_problem(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, 
                      estep_bound=LOCAL_BOUND if estep_bound is None else float(estep_bound),
                      warm_iters=int(warm_iters),
                      warm_noise=(Isotropic() if warm_noise is None else warm_noise)
-                     if warm_iters > 0 else None)
+                     if warm_iters > 0 else None,
+                     warm_cap=None if warm_cap is None or warm_iters == 0 else
+                     jnp.asarray(warm_cap, jnp.int32))
 
 
 def run_em(X, Y, x_weights, y_weights, tmodel, nmodel: NoiseModel, hyper, *, max_iter: int,
@@ -344,6 +351,8 @@ def init_state(prob: EMProblem, theta0, max_iter: int, warm_limit=None, *,
     if has_warm:
         limit = prob.warm_iters if warm_limit is None else warm_limit
         limit = jnp.zeros((), jnp.int32) + jnp.asarray(limit, jnp.int32)
+        if prob.warm_cap is not None:
+            limit = jnp.minimum(limit, prob.warm_cap)
     fin = None
     if final:  # shapes only (no E-step enters the program here)
         fin = jax.tree_util.tree_map(lambda a: _placeholder(a, zero),

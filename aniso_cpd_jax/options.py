@@ -30,7 +30,8 @@ import equinox as eqx
 import numpy as np
 
 __all__ = ["Starts", "Downsample", "EStep", "Landmarks", "START_NAMES", "STRATEGIES",
-           "SELECTIONS", "INITS", "ESTEP_KINDS", "as_starts", "as_downsample", "as_estep"]
+           "SELECTIONS", "INITS", "ESTEP_KINDS", "COARSE_SIZE", "COARSE_FROM", "resolve_coarse",
+           "as_starts", "as_downsample", "as_estep"]
 
 #: "cold": the noise model from the first iteration; "isotropic": CPD's isotropic update until
 #: that phase converges (or ``warm_iters`` run), then the noise model
@@ -39,6 +40,10 @@ STRATEGIES = ("auto", "map", "vmap")
 SELECTIONS = ("bic", "objective")
 INITS = ("identity", "pca")
 ESTEP_KINDS = ("auto", "dense", "local")
+#: ``Starts(coarse="auto")``: the points kept of each set for the starts, and the size from
+#: which both sets must have at least that many points
+COARSE_SIZE = 5000
+COARSE_FROM = 10000
 
 
 def _is_int(v) -> bool:
@@ -80,6 +85,16 @@ class Starts(eqx.Module):
       init: ``"identity"`` (default) or ``"pca"``: also start from each rotation that takes
         Y's principal axes onto X's (models with a rotation), for rotations beyond EM's basin
         of convergence.
+      coarse: where the starts run on large sets.  An integer K: every start runs on K points
+        drawn from each set larger than K, and only the chosen fit continues on all points,
+        until ``tol`` or ``max_iter`` (one start: from the chosen fit's field and Σ; when the
+        choice was the isotropic fallback, with CPD's isotropic update until it converges,
+        then the noise model, the two fixed points chosen between as at full resolution).
+        The result is a full-resolution fixed point.  ``"auto"`` (default): ``COARSE_SIZE``
+        (5000) when several starts run and both sets have at least ``COARSE_FROM`` (10 000)
+        points, else None.  None: the starts run on all points.  Not used with
+        ``downsample`` (which already runs the starts on K points), a geodesic kernel or a
+        shape-model transform.
     """
 
     names: Any = eqx.field(default=None, converter=_names)
@@ -87,6 +102,7 @@ class Starts(eqx.Module):
     strategy: str = "auto"
     select: str = "bic"
     init: str = "identity"
+    coarse: int | str | None = "auto"
 
     def __check_init__(self):
         if self.names is not None:
@@ -109,6 +125,9 @@ class Starts(eqx.Module):
         _choice("strategy", self.strategy, STRATEGIES)
         _choice("select", self.select, SELECTIONS)
         _choice("init", self.init, INITS)
+        c = self.coarse
+        if not (c is None or (isinstance(c, str) and c == "auto") or (_is_int(c) and c >= 2)):
+            raise ValueError(f"coarse: must be 'auto', None or an integer >= 2, got {c!r}")
 
 
 class Downsample(eqx.Module):
@@ -242,6 +261,36 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
         strategy = "map" if jax.default_backend() == "cpu" else "vmap"
     return StartPlan(names=names, warm_limits=limits, inits=inits, strategy=strategy,
                      select=starts.select)
+
+
+def resolve_coarse(starts: Starts, plan, M: int, N: int, *, downsample=None,
+                   n_landmarks=None, why_not: str | None = None) -> int | None:
+    """The K of ``starts.coarse`` for sets of M model and N observed points, or None (the
+    starts run on all points).  ``why_not``: the reason a coarse start cannot run here (a
+    geodesic kernel, a shape-model transform), refused for an explicit K and skipped for
+    "auto"; ``n_landmarks``: distinct model points with landmarks (all are kept)."""
+    c = starts.coarse
+    if c is None:
+        return None
+    if c == "auto":
+        if downsample is not None or why_not is not None or len(plan.names) < 2:
+            return None
+        K = COARSE_SIZE
+        if min(M, N) < COARSE_FROM or (n_landmarks is not None and n_landmarks > K):
+            return None
+        return K
+    if downsample is not None:
+        raise ValueError("coarse: not with downsample, whose starts already run on the kept "
+                         "points (use Downsample(K, refine=n) for full-resolution iterations "
+                         "after them)")
+    if why_not is not None:
+        raise ValueError(f"coarse: not supported {why_not}")
+    if max(M, N) <= c:
+        return None
+    if n_landmarks is not None and n_landmarks > c:
+        raise ValueError(f"landmarks: {n_landmarks} distinct model points have landmarks, "
+                         f"more than coarse={c} points can keep")
+    return int(c)
 
 
 def as_starts(v) -> Starts:

@@ -153,6 +153,8 @@ def worker_ours(a):
     d = np.load(a.data)
     X, Y = d["X"], d["Y"]
     kw = dict(noise=a.noise, beta=BETA, lam=LAM, max_iter=MAX_ITER, tol=TOL, low_rank=100)
+    if a.coarse != "auto":  # the default: Starts(coarse="auto")
+        kw["starts"] = acpd.Starts(coarse=None if a.coarse == "none" else int(a.coarse))
     if a.downsample:
         kw["downsample"] = acpd.Downsample(a.downsample, refine=a.refine)
     elif a.refine:
@@ -339,8 +341,12 @@ def main():
                          "took less than this")
     ap.add_argument("--methods", default="",
                     help="comma-separated subset of the method keys: ours-{aniso,iso}-{k100,ds,ref}, "
+                         "ours-aniso-full, "
                          "bcpd-A, bcpd++, rustcpd, rcpd, biocpd (default: all)")
     ap.add_argument("--out", default=None, help="markdown file to write (default: print only)")
+    ap.add_argument("--ds", type=int, default=None,
+                    help=f"points kept by the downsampled modes, ours and BCPD++ (default {DS}; "
+                         "1000 with --quick)")
     # worker mode
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--data", default=None, help=argparse.SUPPRESS)
@@ -348,6 +354,7 @@ def main():
     ap.add_argument("--json", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--noise", default="anisotropic", help=argparse.SUPPRESS)
     ap.add_argument("--downsample", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--coarse", default="auto", help=argparse.SUPPRESS)
     ap.add_argument("--refine", type=int, default=REFINE,
                     help="full-resolution iterations of the 'downsample + refine' rows (0: none)")
     ap.add_argument("--refine-max", type=int, default=100000,
@@ -370,7 +377,7 @@ def main():
 
     sizes = [3000, 10000] if a.quick else [int(s) for s in a.sizes.split(",") if s]
     full_max = min(a.full_max, 3000) if a.quick else a.full_max
-    ds = 1000 if a.quick else DS
+    ds = a.ds if a.ds else (1000 if a.quick else DS)
     bcpd = find_bcpd(a.bcpd)
     only = {m for m in a.methods.split(",") if m}
     notes = []
@@ -426,6 +433,10 @@ def main():
                 if n <= full_max:
                     jobs.append((f"ours-{tag}-k100", f"ours, {tag}, `low_rank=100`", "ours",
                                  dict(noise=noise, downsample=0)))
+                    if noise == "anisotropic":  # the starts at full resolution too
+                        jobs.append((f"ours-{tag}-full",
+                                     f"ours, {tag}, `low_rank=100, Starts(coarse=None)`",
+                                     "ours", dict(noise=noise, downsample=0, coarse="none")))
                 jobs.append((f"ours-{tag}-ds", f"ours, {tag}, `downsample={ds}, low_rank=100`",
                              "ours", dict(noise=noise, downsample=ds)))
                 if a.refine and n <= a.refine_max:
@@ -457,7 +468,8 @@ def main():
                                 "--json", str(js), "--warm-below", str(a.warm_below)]
                     if kind == "ours":
                         cmd += ["--noise", extra["noise"], "--downsample", str(extra["downsample"]),
-                                "--refine", str(extra.get("refine", 0))]
+                                "--refine", str(extra.get("refine", 0)),
+                                "--coarse", extra.get("coarse", "auto")]
                     rc, wall, rss, tail = run_child(cmd, a.timeout)
                     if rc == 0:
                         info = json.loads(js.read_text())
