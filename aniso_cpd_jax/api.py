@@ -766,7 +766,8 @@ def register(
         lms = (lms[0], lms[1], conf)
     why_not = ("with a geodesic kernel" if geodesic is not None else
                "with a shape-model transform" if tdata is not None else None)
-    K_coarse = resolve_coarse(starts, plan, Y.shape[0], X.shape[0], downsample=downsample,
+    K_coarse = resolve_coarse(starts, Y.shape[0], X.shape[0], len(plan.names),
+                              downsample=downsample,
                               n_landmarks=None if lms is None else n_landmark_points(lms[0]),
                               why_not=why_not)
     if K_coarse is not None:  # the starts on K points, then one start on all of them

@@ -92,7 +92,9 @@ class Starts(eqx.Module):
         then the noise model, the two fixed points chosen between as at full resolution).
         The result is a full-resolution fixed point.  ``"auto"`` (default): ``COARSE_SIZE``
         (5000) when several starts run and both sets have at least ``COARSE_FROM`` (10 000)
-        points, else None.  None: the starts run on all points.  Not used with
+        points, else None (one start gains little: the coarse iterations come on top of the
+        full-resolution ones instead of replacing a start).
+        None: the starts run on all points.  Not used with
         ``downsample`` (which already runs the starts on K points), a geodesic kernel or a
         shape-model transform.
     """
@@ -263,17 +265,17 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
                      select=starts.select)
 
 
-def resolve_coarse(starts: Starts, plan, M: int, N: int, *, downsample=None,
+def resolve_coarse(starts: Starts, M: int, N: int, n_starts: int, *, downsample=None,
                    n_landmarks=None, why_not: str | None = None) -> int | None:
-    """The K of ``starts.coarse`` for sets of M model and N observed points, or None (the
-    starts run on all points).  ``why_not``: the reason a coarse start cannot run here (a
+    """The K of ``starts.coarse`` for sets of M model and N observed points and ``n_starts``
+    starts, or None (the starts run on all points).  ``why_not``: the reason a coarse start cannot run here (a
     geodesic kernel, a shape-model transform), refused for an explicit K and skipped for
     "auto"; ``n_landmarks``: distinct model points with landmarks (all are kept)."""
     c = starts.coarse
     if c is None:
         return None
     if c == "auto":
-        if downsample is not None or why_not is not None or len(plan.names) < 2:
+        if downsample is not None or why_not is not None or n_starts < 2:
             return None
         K = COARSE_SIZE
         if min(M, N) < COARSE_FROM or (n_landmarks is not None and n_landmarks > K):

@@ -340,8 +340,8 @@ def main():
                     help="repeat the call (warm timing; ours, rcpd, biocpd) when its first call "
                          "took less than this")
     ap.add_argument("--methods", default="",
-                    help="comma-separated subset of the method keys: ours-{aniso,iso}-{k100,ds,ref}, "
-                         "ours-aniso-full, "
+                    help="comma-separated subset of the method keys: "
+                         "ours-{aniso,iso}-{k100,full,ds,ref}, "
                          "bcpd-A, bcpd++, rustcpd, rcpd, biocpd (default: all)")
     ap.add_argument("--out", default=None, help="markdown file to write (default: print only)")
     ap.add_argument("--ds", type=int, default=None,
@@ -433,7 +433,7 @@ def main():
                 if n <= full_max:
                     jobs.append((f"ours-{tag}-k100", f"ours, {tag}, `low_rank=100`", "ours",
                                  dict(noise=noise, downsample=0)))
-                    if noise == "anisotropic":  # the starts at full resolution too
+                    if n >= 10000:  # the default's coarse start, and every start on all points
                         jobs.append((f"ours-{tag}-full",
                                      f"ours, {tag}, `low_rank=100, Starts(coarse=None)`",
                                      "ours", dict(noise=noise, downsample=0, coarse="none")))

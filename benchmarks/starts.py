@@ -4,6 +4,7 @@
     python benchmarks/starts.py cost --n 3000 --iters 15 --repeats 5
     python benchmarks/starts.py schedules                   # face50 (needs ../shared/data)
     python benchmarks/starts.py rigid-affine
+    python benchmarks/starts.py coarse                      # CPD's bunny scan (needs ../shared/data)
 
 Subcommands (``python benchmarks/starts.py SUB --help`` prints each one's full description):
 
@@ -12,7 +13,9 @@ Subcommands (``python benchmarks/starts.py SUB --help`` prints each one's full d
 * ``schedules``: start schedules beyond the default -- is a third start (a short isotropic
   warm-up) worth it?  (CPD's face50, non-rigid);
 * ``rigid-affine``: which starts rigid and affine registration should use (the measurements
-  behind ``default_starts``).
+  behind ``default_starts``);
+* ``coarse``: the starts on 5000 points, then one start on all points (the default from 10 000
+  points) against every start at full resolution, on held-out data (CPD's bunny scan).
 
 Each prints the same figures, in the same format, as the separate script it replaces
 (``bench_starts.py``, ``starts_schedules.py`` and ``starts_rigid_affine.py``).  All run in
@@ -41,6 +44,7 @@ from aniso_cpd_jax import datasets, diff, em  # noqa: E402
 from aniso_cpd_jax.api import Config, _register_impl  # noqa: E402
 
 FACE50 = Path(__file__).resolve().parents[2] / "shared" / "data" / "cpd" / "face50"
+BUNNY = FACE50.parent / "bun_zipper.txt"
 CAP = 75  # max_iter // 2 for the default max_iter = 150
 
 # the methods compared by ``rigid-affine``
@@ -239,6 +243,81 @@ def rigid_affine(a):
     affine()
 
 
+# -------------------------------------------------------------------------------------- coarse
+
+def coarse(a):
+    """The coarse start (the default from 10 000 points) against every start at full resolution.
+
+        python benchmarks/starts.py coarse                      # n = 12 000 of the 35 947 points
+        python benchmarks/starts.py coarse --sizes 12000,16000
+
+    Held-out data: CPD's Stanford bunny scan (``bun_zipper.txt``, 35 947 points; not used to
+    choose anything), unit RMS radius, deformed by a smooth random field (amplitude 0.06).  For
+    each size n, Y is n points drawn from the scan and X is the deformed surface at the same
+    points ("same": every model point has its partner) or at n other points ("independent", as
+    two scans of one surface), plus noise: rotated anisotropic (std 0.005, 0.005, 0.03) or
+    isotropic (0.02).  Each case runs ``register(X, Y, low_rank=100)`` with the default
+    ``Starts(coarse="auto")`` (the starts on 5000 points of each set, then one start on all)
+    and with ``Starts(coarse=None)`` (every start on all points), and the same with
+    ``noise="isotropic"`` (CPD, one start, which "auto" leaves at full resolution) with
+    ``Starts(coarse=5000)`` and ``Starts(coarse=None)``; default tol and max_iter, float64.
+    Errors: RMSE of every moved model point to its true position, and the mean distance to
+    the deformed scan (all 35 947 points).  Seconds are one call each; the first case of each
+    configuration includes its compilation.
+    """
+    from scipy.spatial import cKDTree
+
+    if not BUNNY.exists():
+        print(f"skipped: {BUNNY} not found (the shared data folder)")
+        return
+    P = np.loadtxt(BUNNY)[:, :3]
+    P = P - P.mean(0)
+    P = P / np.sqrt(np.mean(np.sum(P**2, 1)))
+    F = datasets.smooth_deformation(P, amplitude=0.06, seed=1)
+    tree = cKDTree(F)
+    R = datasets.random_rotation(3, np.random.default_rng(0))
+    full = dict(starts=acpd.Starts(coarse=None))
+    iso = dict(noise="isotropic")  # one start: "auto" leaves it at full resolution
+    configs = {"default": ({}, full),
+               "noise=isotropic": (dict(iso, starts=acpd.Starts(coarse=5000)), dict(full, **iso))}
+    print(f"{'n':>6} {'sampling':12} {'noise':6} {'configuration':28} {'s':>7} {'iters':>16} "
+          f"{'fallback':>8} {'RMSE':>8} {'surface':>8}")
+    ratios = []
+    for n in [int(s) for s in a.sizes.split(",")]:
+        for sampling in ("same", "independent"):
+            for noise in ("aniso", "iso"):
+                perm = np.random.default_rng(n).permutation(len(P))
+                iy = perm[:n]
+                ix = iy if sampling == "same" else perm[n:2 * n]
+                stds = (0.005, 0.005, 0.03) if noise == "aniso" else (0.02, 0.02, 0.02)
+                X = F[ix] + datasets.anisotropic_noise(n, stds, R, seed=2)
+                Y = P[iy]
+                for cname, pair in configs.items():
+                    row = []
+                    labels = (cname if cname == "default" else f"{cname}, coarse=5000",
+                              f"{cname}, coarse=None")
+                    for label, kw in zip(labels, pair):
+                        t = time.perf_counter()
+                        r = acpd.register(X, Y, low_rank=100, **kw)
+                        jax.block_until_ready(r.moved)
+                        dt = time.perf_counter() - t
+                        M = np.asarray(r.moved)
+                        e, sd = rmse(M, F[iy]), float(np.mean(tree.query(M)[0]))
+                        its = "+".join(str(int(i)) for i in np.asarray(r.start_iters))
+                        its = its if r.coarse_n_iter is None else f"{its} then {int(r.n_iter)}"
+                        print(f"{n:6d} {sampling:12} {noise:6} {label:28} {dt:7.1f} {its:>16} "
+                              f"{str(bool(r.isotropic_fallback)):>8} {e:8.5f} {sd:8.5f}",
+                              flush=True)
+                        row.append((dt, e, sd))
+                    (t1, e1, s1), (t0, e0, s0) = row
+                    ratios.append((cname, t1 / t0, e1 / e0, s1 / s0))
+    for cname in configs:
+        rs = np.asarray([r[1:] for r in ratios if r[0] == cname])
+        print(f"{cname}: coarse start / coarse=None: time {rs[:, 0].min():.2f}-{rs[:, 0].max():.2f}x, "
+              f"RMSE {rs[:, 1].min():.3f}-{rs[:, 1].max():.3f}x, "
+              f"surface {rs[:, 2].min():.3f}-{rs[:, 2].max():.3f}x over {len(rs)} cases")
+
+
 # ---------------------------------------------------------------------------------------- main
 
 def _summary(fn):
@@ -263,6 +342,8 @@ def main(argv=None):
     p.add_argument("--low-rank", type=int, default=None)
     add("schedules", schedules)
     add("rigid-affine", rigid_affine)
+    p = add("coarse", coarse)
+    p.add_argument("--sizes", default="12000", help="comma-separated n (at most 17 973)")
     a = ap.parse_args(argv)
     a.func(a)
 

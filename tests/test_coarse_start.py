@@ -10,11 +10,7 @@ from helpers import central_difference, rmse
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
-from aniso_cpd_jax.em import StartPlan
 from aniso_cpd_jax.options import COARSE_FROM, COARSE_SIZE, resolve_coarse
-
-TWO = StartPlan(names=("cold", "isotropic"), warm_limits=(0, 75), inits=(0, 0))
-ONE = StartPlan()
 
 
 @pytest.fixture(scope="module")
@@ -38,26 +34,26 @@ def test_coarse_option_checks_and_resolution():
     auto = acpd.Starts()
     assert auto.coarse == "auto"
     big, small = COARSE_FROM, COARSE_FROM - 1
-    assert resolve_coarse(auto, TWO, big, big) == COARSE_SIZE
-    assert resolve_coarse(auto, TWO, 3 * big, big) == COARSE_SIZE
+    assert resolve_coarse(auto, big, big, 2) == COARSE_SIZE
+    assert resolve_coarse(auto, 3 * big, big, 2) == COARSE_SIZE
     # "auto" needs several starts, both sets large, no downsample and a model that allows it
-    assert resolve_coarse(auto, TWO, big, small) is None
-    assert resolve_coarse(auto, TWO, small, big) is None
-    assert resolve_coarse(auto, ONE, big, big) is None
-    assert resolve_coarse(auto, TWO, big, big, downsample=acpd.Downsample(2000)) is None
-    assert resolve_coarse(auto, TWO, big, big, why_not="with a geodesic kernel") is None
-    assert resolve_coarse(auto, TWO, big, big, n_landmarks=COARSE_SIZE + 1) is None
-    assert resolve_coarse(acpd.Starts(coarse=None), TWO, big, big) is None
+    assert resolve_coarse(auto, big, big, 1) is None
+    assert resolve_coarse(auto, big, small, 2) is None
+    assert resolve_coarse(auto, small, big, 2) is None
+    assert resolve_coarse(auto, big, big, 2, downsample=acpd.Downsample(2000)) is None
+    assert resolve_coarse(auto, big, big, 2, why_not="with a geodesic kernel") is None
+    assert resolve_coarse(auto, big, big, 2, n_landmarks=COARSE_SIZE + 1) is None
+    assert resolve_coarse(acpd.Starts(coarse=None), big, big, 2) is None
     # an explicit K runs whenever a set is larger than K, and says why it cannot
     k = acpd.Starts(coarse=300)
-    assert resolve_coarse(k, ONE, 400, 200) == 300
-    assert resolve_coarse(k, TWO, 300, 300) is None
+    assert resolve_coarse(k, 400, 200, 1) == 300
+    assert resolve_coarse(k, 300, 300, 2) is None
     with pytest.raises(ValueError, match="coarse: not with downsample"):
-        resolve_coarse(k, TWO, 400, 400, downsample=acpd.Downsample(200))
+        resolve_coarse(k, 400, 400, 2, downsample=acpd.Downsample(200))
     with pytest.raises(ValueError, match="coarse: not supported with a geodesic kernel"):
-        resolve_coarse(k, TWO, 400, 400, why_not="with a geodesic kernel")
+        resolve_coarse(k, 400, 400, 2, why_not="with a geodesic kernel")
     with pytest.raises(ValueError, match="landmarks: 301 distinct"):
-        resolve_coarse(k, TWO, 400, 400, n_landmarks=301)
+        resolve_coarse(k, 400, 400, 2, n_landmarks=301)
 
 
 def test_coarse_start_continues_the_chosen_fit_on_all_points(case):
@@ -83,6 +79,7 @@ def test_coarse_start_continues_the_chosen_fit_on_all_points(case):
     assert rmse(r.moved, case.X_clean) < rmse(ds.moved, case.X_clean)
 
 
+@pytest.mark.slow
 def test_coarse_fallback_lands_on_full_resolution_cpd(iso_case):
     """When the coarse choice is the isotropic fallback, the full-resolution stage runs CPD's
     isotropic update until it converges and chooses between that fixed point and the
@@ -130,6 +127,7 @@ def test_coarse_start_under_jit_vmap_and_grad(case):
     np.testing.assert_allclose(g, fd, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_coarse_start_progress_between_chunks(case):
     """register(callback=...) reports the full-resolution stage as its own phase and returns the
     one program's numbers."""
