@@ -342,7 +342,9 @@ def _register_files(args) -> int:
                 low_rank=low_rank,
                 downsample=None if downsample is None else
                 Downsample(size=downsample, seed=args.seed, refine=refine),
-                starts=Starts(names=starts, init=args.init), estep=EStep(kind=args.estep),
+                starts=Starts(names=starts, init=args.init,
+                              coarse=None if args.coarse == "none" else args.coarse),
+                estep=EStep(kind=args.estep),
                 pad_to=None if args.pad == "none" else "bucket")
     if args.landmarks:
         opts["landmarks"] = Landmarks(*_read_landmarks(args.landmarks), alpha=args.landmark_alpha)
@@ -390,15 +392,24 @@ def _register_files(args) -> int:
                                     f"along the fixed set's principal axes; colour: each moved "
                                     f"point's distance to its match")
     std, _ = res.noise_axes
+    # a coarse start (the starts on K points of each set, from 10 000 points; not --downsample)
+    coarse = res.coarse_n_iter is not None and downsample is None
+    kept = downsample
+    if coarse:
+        kept = int(np.shape(res.y_index if res.y_index is not None else res.x_index)[0])
     stage = "" if res.coarse_n_iter is None else \
-        f"{int(res.coarse_n_iter)} iterations on {downsample} points, then "
+        f"{int(res.coarse_n_iter)} iterations on {kept} points of each set, then "
     fb = "" if not bool(res.isotropic_fallback) else \
-        " (isotropic fallback)" if res.coarse_n_iter is None else \
+        " (isotropic fallback)" if res.coarse_n_iter is None or coarse else \
         f" (isotropic fallback on the {downsample} points)"
-    say(f"{stage}{int(res.n_iter)} iterations in {dt:.1f} s, start '{res.start_name}'"
-        f"{fb}; objective "
+    say(f"{stage}{int(res.n_iter)} iterations{' on all points' if stage else ''} in {dt:.1f} s, "
+        f"start '{res.start_name}'{fb}; objective "
         f"{float(res.objective):.8g}; noise std {np.array2string(np.asarray(std), precision=5)}")
-    if not bool(res.converged) and res.coarse_n_iter is not None:
+    if not bool(res.converged) and coarse:
+        print(f"aniso-cpd: warning: the full-resolution stage did not converge in "
+              f"{args.max_iter} iterations (status {int(res.status)}); raise --max-iter or "
+              f"loosen --tol", file=sys.stderr)
+    elif not bool(res.converged) and res.coarse_n_iter is not None:
         print(f"aniso-cpd: note: the full-resolution stage ran all {args.refine} iterations "
               f"of --refine without meeting --tol", file=sys.stderr)
     elif not bool(res.converged):
@@ -553,6 +564,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "register the sets as they are (same result to rounding)")
     r.add_argument("--starts", default=None, help="comma-separated starts, e.g. 'cold' or "
                    "'cold,isotropic' (default: the library's choice for the model)")
+    r.add_argument("--coarse", default="auto", type=_size_arg(("auto", "none"), 2, "a number of points"),
+                   help="where the starts run: on K points of each set, then the chosen fit on "
+                   "all points ('auto', the default: 5000 when there are two starts and both "
+                   "sets have at least 10 000 points), a number of points, or 'none' (every "
+                   "start on all points)")
     r.add_argument("--no-normalize", action="store_true", help="do not centre and scale the sets")
     r.add_argument("-s", "--save-result", metavar="FIT.npz", default=None,
                    help="save the fitted registration (apply it later with 'transform')")

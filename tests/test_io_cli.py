@@ -220,6 +220,30 @@ def test_cli_surface_cov(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
+def test_cli_coarse_start(tmp_path, capsys, monkeypatch):
+    """--coarse K runs register(starts=Starts(coarse=K)): the starts on K points of each set,
+    then the chosen fit on all points, with its own progress phase and summary; 'none' and
+    bad values."""
+    monkeypatch.setenv("ACPD_CACHE_DIR", "off")
+    c = datasets.synthetic_case(120, seed=4)
+    X, Y, out = _case_files(tmp_path, c)
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--coarse", "90",
+                     "--max-iter", "10", "--pad", "none"]) == 0
+    err = capsys.readouterr().err
+    assert "iterations on 90 points of each set, then" in err and "on all points in" in err
+    assert "all points:" in err and "compiling the full-resolution stage" in err
+    ref = acpd.register(c.X, c.Y, starts=acpd.Starts(coarse=90), max_iter=10)
+    np.testing.assert_allclose(load_points(out), np.asarray(ref.moved), atol=1e-8)
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--coarse", "none",
+                     "--max-iter", "10", "--pad", "none", "-q"]) == 0
+    full = acpd.register(c.X, c.Y, starts=acpd.Starts(coarse=None), max_iter=10)
+    np.testing.assert_allclose(load_points(out), np.asarray(full.moved), atol=1e-8)
+    with pytest.raises(SystemExit):
+        cli.main(["register", str(X), str(Y), "-o", str(out), "--coarse", "1"])
+    assert "--coarse" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_cli_refine_and_estep(tmp_path, capsys, monkeypatch):
     """--downsample K --refine N --estep E run register(downsample=Downsample(K, refine=N),
     estep=E); with nothing downsampled --refine only prints a note."""
@@ -229,7 +253,7 @@ def test_cli_refine_and_estep(tmp_path, capsys, monkeypatch):
     assert cli.main(["register", str(X), str(Y), "-o", str(out), "--downsample", "90",
                      "--refine", "6", "--estep", "dense", "--max-iter", "10"]) == 0
     err = capsys.readouterr().err
-    assert "iterations on 90 points, then" in err
+    assert "iterations on 90 points of each set, then" in err
     ref = acpd.register(c.X, c.Y, downsample=acpd.Downsample(90, refine=6), estep="dense",
                         max_iter=10)
     np.testing.assert_allclose(load_points(out), np.asarray(ref.moved), atol=1e-8)
