@@ -786,12 +786,9 @@ def register(
     y_weights = _check_weights("y_weights", y_weights, Y.shape[0], dt)
     N_real, M_real = X.shape[0], Y.shape[0]
     if pad_to is not None:
-        # the E-step's kind from the real sizes (padding must not flip "auto")
-        kind = resolve_estep(estep.kind, M_real, N_real, X.shape[1])
-        estep = replace(estep, kind=kind,
-                        nystrom=resolve_nystrom(estep.nystrom, kind, M_real, N_real))
         Np_ = _padded_size("pad_to", pad_to, N_real, K)
         Mp_ = _padded_size("pad_to", pad_to, M_real, K)
+        estep = _estep_unflipped(estep, (M_real, N_real), (Mp_, Np_), X.shape[1])
         X, x_weights = pad_set(X, x_weights, Np_)
         Y, y_weights = pad_set(Y, y_weights, Mp_)
         if x_cov is not None and Np_ > N_real:
@@ -898,6 +895,20 @@ def bucket_size(n: int) -> int:
         if b >= n:
             return int(b)
         k += 1
+
+
+def _estep_unflipped(estep: EStep, real, padded, d: int) -> EStep:
+    """``estep`` for sets padded from ``real`` (M, N) to ``padded`` sizes: padding must not flip
+    ``"auto"``'s choices (the kind, the Nystrom pass), which follow the real sizes.  Where the
+    padded sizes choose the same, "auto" stays, so that each stage of a downsampled or coarse
+    run still decides for its own sizes; where they differ, the real sizes' choice is fixed."""
+    kind = resolve_estep(estep.kind, *real, d)
+    if kind != resolve_estep(estep.kind, *padded, d):
+        estep = replace(estep, kind=kind)
+    rank = resolve_nystrom(estep.nystrom, kind, *real)
+    if rank != resolve_nystrom(estep.nystrom, resolve_estep(estep.kind, *padded, d), *padded):
+        estep = replace(estep, nystrom=rank)
+    return estep
 
 
 def _padded_size(name, pad_to, n, downsample):

@@ -151,3 +151,36 @@ def test_coarse_start_progress_between_chunks(case):
                       "compiling the full-resolution stage", "all points", "finishing"]
     fine = [it for k, it in calls if k == 5]
     assert fine and fine == sorted(set(fine)) and fine[-1] == int(r0.n_iter) - 1
+
+
+def test_padding_keeps_auto_per_stage_unless_it_flips():
+    """pad_to: "auto" stays undecided (each stage of a coarse or downsampled run chooses for its
+    own sizes) unless the padded sizes would choose otherwise than the real ones."""
+    from aniso_cpd_jax.api import _estep_unflipped
+    from aniso_cpd_jax.estep_local import resolve_estep, resolve_nystrom
+
+    auto = acpd.EStep()
+    assert _estep_unflipped(auto, (12000, 12000), (12288, 12288), 3) == auto
+    assert _estep_unflipped(auto, (20000, 20000), (20480, 20480), 3) == auto
+    real, padded = (7900, 7900), (8192, 8192)
+    assert resolve_estep("auto", *real, 3) != resolve_estep("auto", *padded, 3)  # a flip
+    assert _estep_unflipped(auto, real, padded, 3).kind == resolve_estep("auto", *real, 3)
+    real, padded = (15900, 15900), (16384, 16384)
+    assert resolve_nystrom(None, "local", *real) != resolve_nystrom(None, "local", *padded)
+    e = _estep_unflipped(auto, real, padded, 3)
+    assert e.kind == "auto" and e.nystrom == resolve_nystrom(None, "local", *real)
+    fixed = acpd.EStep(kind="dense")
+    assert _estep_unflipped(fixed, real, padded, 3) == fixed
+
+
+def test_coarse_start_padded_equals_unpadded(case):
+    """pad_to with a coarse start (as the command line runs it): the same result to rounding."""
+    X, Y = case.X, case.Y[:380]
+    kw = dict(max_iter=25, low_rank=30, starts=acpd.Starts(coarse=300))
+    r0 = acpd.register(X, Y, **kw)
+    r1 = acpd.register(X, Y, pad_to="bucket", **kw)
+    assert r1.moved.shape == (380, 3) and r0.coarse_n_iter is not None
+    assert int(r1.coarse_n_iter) == int(r0.coarse_n_iter) and int(r1.n_iter) == int(r0.n_iter)
+    for f in ("moved", "cov"):
+        np.testing.assert_allclose(np.asarray(getattr(r1, f)), np.asarray(getattr(r0, f)),
+                                   atol=1e-10, err_msg=f)
