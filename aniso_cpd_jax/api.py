@@ -605,6 +605,10 @@ def register(
         run there), and ``("cold", "isotropic")`` for rigid+nonrigid with any noise model (its
         ``"isotropic"`` start also holds the deformation at zero during the warm-up: rigid CPD
         first, then the joint model).  ``("cold",)`` is the single-start run of earlier versions.
+        A :class:`~aniso_cpd_jax.Starts` object also says where the starts run: from 10 000
+        points in each set and with two starts, on 5000 points drawn from each set, after
+        which only the chosen fit continues on all points (``Starts(coarse=...)``; None runs
+        every start on all points).
       iso_iters: cap on the isotropic start's warm-up phase (static); None: ``max_iter // 2``.
         ``iso_iters=0`` with ``starts=None`` runs the cold start alone.
       starts_strategy: how several starts run inside the compiled program: ``"map"`` (one after
@@ -770,6 +774,9 @@ def register(
                               downsample=downsample,
                               n_landmarks=None if lms is None else n_landmark_points(lms[0]),
                               why_not=why_not)
+    if K_coarse is not None and starts.coarse == "auto" and low_rank is not None \
+            and low_rank > K_coarse:
+        K_coarse = None  # a rank that K points cannot carry: the starts stay on all points
     if K_coarse is not None:  # the starts on K points, then one start on all of them
         downsample = Downsample(K_coarse, refine=int(max_iter))
         K, M_fit = K_coarse, min(Y.shape[0], K_coarse)

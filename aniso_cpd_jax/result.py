@@ -68,15 +68,19 @@ class RegistrationResult(eqx.Module):
         ``"isotropic"`` start's warm-up, chosen by ``select="bic"`` because the anisotropic fits
         did not improve the objective by more than the price of their extra parameters;
         ``cov`` is then sigma^2 I (with ``refine`` > 0 it describes the kept points' stage,
-        and ``cov`` is the full-resolution stage's fit of ``noise``'s model).
+        and ``cov`` is the full-resolution stage's fit of ``noise``'s model; after a coarse
+        start, ``Starts(coarse=K)``, it describes the full-resolution stage, which re-runs the
+        isotropic phase when the coarse choice was the fallback).
       fallback_objective: E of that isotropic fit (inf when no warm-up converged).
       y_index, x_index: with ``downsample``, the indices of the kept model / observed points
         (None otherwise).  ``P1``, ``PX`` and ``params`` then refer to the kept model points,
         ``Pt1`` to the kept observed points; ``moved`` is every model point mapped by the field.
         With ``refine`` > 0 they refer to all points (the full-resolution stage's).
-      coarse_n_iter, coarse_objective: with ``downsample`` and ``refine`` > 0, the EM
-        iterations and the final objective of the kept points' stage (None otherwise);
-        ``n_iter``, ``objective`` and ``history`` are then the full-resolution stage's.
+      coarse_n_iter, coarse_objective: with ``downsample`` and ``refine`` > 0, or after a
+        coarse start (``Starts(coarse=K)``, the default for two starts from 10 000 points),
+        the EM iterations and the final objective of the kept points' stage (None otherwise);
+        ``n_iter``, ``objective`` and ``history`` are then the full-resolution stage's, and
+        ``start``, ``start_objectives`` and ``start_iters`` the kept points' starts.
       starts: the start names that ran (static), e.g. ``("cold", "isotropic")``.
       noise: the noise model's name (static), e.g. ``"anisotropic"``.
       P1: (M,) posterior mass of each model point at the returned parameters.
