@@ -61,6 +61,10 @@ CONFIGS = {
     "vmap_grad": (400, {"max_iter": 60}, "vmap_grad"),
     "batch": (400, {"max_iter": 60}, "batch"),
     "large_5000_rank100": (5000, {"low_rank": 100}, "forward"),
+    # from 10 000 points the default runs the starts on 5000 points of each set, then one start
+    # on all points (two stages of programs); "_full": every start on all points
+    "large_12000_coarse": (12000, {"low_rank": 100}, "forward"),
+    "large_12000_full": (12000, {"low_rank": 100, "starts": "coarse_none"}, "forward"),
     # floors: the dense E-step alone (one call), and a minimal isotropic non-rigid CPD (dense
     # posterior, exact M x M solve, one start, no options) in a while loop of at most 150
     # iterations -- what the simplest program doing one EM iteration, or the whole job, costs
@@ -156,6 +160,11 @@ def child(name: str, float32: bool, cache: str | None, xla_options: dict | None 
     kw = dict(kw)
     case = datasets.synthetic_case(n, stds=(0.01, 0.01, 0.05), seed=0)
     X, Y = np.asarray(case.X), np.asarray(case.Y)
+    if kw.get("starts") == "coarse_none":  # (a version from before the coarse start: its default)
+        if "coarse" in getattr(acpd.Starts, "__dataclass_fields__", {}):
+            kw["starts"] = acpd.Starts(coarse=None)
+        else:
+            del kw["starts"]
     if kw.get("x_cov") == "iso":
         kw["x_cov"] = np.full(n, 1e-4)
     if kw.get("landmarks") == "some":
