@@ -38,6 +38,11 @@ UNROLLED_BOUND = 1e-5
 #: the scale-free rigid fit, compiled with XLA's full optimisation (as .ci/run's slow tests are):
 #: measured 1.08e-4 (w) and 9.4e-6 (implicit against unrolled); 6e-6 / 2e-7 with it mostly off
 LOOSE = {"rigid-landmarks": (1e-3, 1e-5), "rigid-scale-free": (3e-4, 3e-5)}
+#: the finite-difference step in w (Richardson at h and 2h; default 1e-3).  With per-point
+#: covariances the loss has a kink within 2e-3 of w = 0.05 on a 2-core AMD EPYC host with XLA's
+#: full optimisation: central differences at h = 1e-5 ... 3e-4 agree with the derivative to
+#: 2e-8 relative, while the 2h = 2e-3 point is 1e-3 off and Richardson lands 3.1e-4 away
+W_STEP = {"nonrigid-x_cov": 1e-4}
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +59,7 @@ def case():
     return X, Y, V, C, dirs
 
 
-def _fd_errors(case, **opts):
+def _fd_errors(case, w_step=1e-3, **opts):
     X, Y, V, C, (dX, dY) = case
 
     def loss(X, Y, w):
@@ -74,7 +79,7 @@ def _fd_errors(case, **opts):
     pairs = {
         "X": (float(jnp.vdot(gX, dX)), richardson(lambda h: f(X + h * dX, Y, w), H)),
         "Y": (float(jnp.vdot(gY, dY)), richardson(lambda h: f(X, Y + h * dY, w), H)),
-        "w": (float(gw), richardson(lambda h: f(X, Y, w + h), 1e-3)),
+        "w": (float(gw), richardson(lambda h: f(X, Y, w + h), w_step)),
     }
     return {k: abs(a - b) / max(abs(b), 1e-8) for k, (a, b) in pairs.items()}, pairs, \
         (gX, gY, gw)
@@ -106,14 +111,14 @@ def _params():
     for cid, opts, quick, modes in CASES:
         for mode in modes:
             marks = () if (quick and mode == modes[0]) else (pytest.mark.slow,)
-            out.append(pytest.param(mode, opts, LOOSE.get(cid, (BOUND,))[0], id=f"{mode}-{cid}",
-                                    marks=marks))
+            out.append(pytest.param(mode, opts, LOOSE.get(cid, (BOUND,))[0],
+                                    W_STEP.get(cid, 1e-3), id=f"{mode}-{cid}", marks=marks))
     return out
 
 
-@pytest.mark.parametrize("mode,opts,bound", _params())
-def test_gradient_matches_finite_differences(case, mode, opts, bound):
-    errs, pairs, _ = _fd_errors(case, grad_mode=mode, **opts)
+@pytest.mark.parametrize("mode,opts,bound,w_step", _params())
+def test_gradient_matches_finite_differences(case, mode, opts, bound, w_step):
+    errs, pairs, _ = _fd_errors(case, grad_mode=mode, w_step=w_step, **opts)
     assert max(errs.values()) < bound, (errs, pairs)
     assert all(abs(a) > 1e-6 for a, _ in pairs.values()), pairs  # the check is not vacuous
 
