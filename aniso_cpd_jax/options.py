@@ -93,10 +93,9 @@ class Starts(eqx.Module):
         The result is a full-resolution fixed point.  ``"auto"`` (default): ``COARSE_SIZE``
         (5000) when several starts run and both sets have at least ``COARSE_FROM`` (10 000)
         points, else None (one start gains little: the coarse iterations come on top of the
-        full-resolution ones instead of replacing a start).
-        None: the starts run on all points.  Not used with
-        ``downsample`` (which already runs the starts on K points), a geodesic kernel or a
-        shape-model transform.
+        full-resolution ones instead of replacing a start).  None: the starts run on all
+        points.  Not used with ``downsample`` (which already runs the starts on K points), a
+        geodesic kernel or a shape-model transform.
     """
 
     names: Any = eqx.field(default=None, converter=_names)
@@ -268,9 +267,10 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
 def resolve_coarse(starts: Starts, M: int, N: int, n_starts: int, *, downsample=None,
                    n_landmarks=None, why_not: str | None = None) -> int | None:
     """The K of ``starts.coarse`` for sets of M model and N observed points and ``n_starts``
-    starts, or None (the starts run on all points).  ``why_not``: the reason a coarse start cannot run here (a
-    geodesic kernel, a shape-model transform), refused for an explicit K and skipped for
-    "auto"; ``n_landmarks``: distinct model points with landmarks (all are kept)."""
+    starts, or None (the starts run on all points).  ``why_not``: the reason a coarse start
+    cannot run here (a geodesic kernel, a shape-model transform), refused for an explicit K
+    and skipped for "auto"; ``n_landmarks``: distinct model points with landmarks (all are
+    kept)."""
     c = starts.coarse
     if c is None:
         return None
