@@ -318,7 +318,7 @@ def _conclude(su, out, sinfo, config: Config, fine=None):
     y_index, x_index, Yn_all = su["y_index"], su["x_index"], su["Yn_all"]
     Yn = su["Yn"]
     coarse = None
-    if config.refine and (x_index is not None or y_index is not None):
+    if _refines(su, config):
         coarse, Yn = out, su["full"][1]
         out, finfo = _refine_stage(out, su, config, sinfo.fallback) if fine is None else fine
         if config.coarse:  # the result's fallback is the full-resolution stage's
@@ -397,9 +397,19 @@ def _chunk_advance(prob, state, stop_at, max_iter):
 
 @eqx.filter_jit
 def _chunk_conclude(su, prob, states, config: Config):
+    return _conclude(su, *_choose_states(prob, states, config.plan.select), config)
+
+
+def _choose_states(prob, states, select: str):
+    """(EMOutput, StartsInfo) of the chosen one among finished loop states (one per start)."""
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
-    best, sinfo = em.choose_output(prob, em.loop_output(prob, stacked), config.plan.select)
-    return _conclude(su, em.chosen_output(prob, best), sinfo, config)
+    best, sinfo = em.choose_output(prob, em.loop_output(prob, stacked), select)
+    return em.chosen_output(prob, best), sinfo
+
+
+def _refines(su, config: Config) -> bool:
+    """A full-resolution stage follows the kept points' fit (refine, coarse start)."""
+    return bool(config.refine) and (su["x_index"] is not None or su["y_index"] is not None)
 
 
 #: the chunks of ``register(callback=...)`` aim at this many seconds each (the first chunk of
@@ -435,9 +445,7 @@ def _advance_reporting(prob, s, max_iter: int, callback, x_scale):
 @eqx.filter_jit
 def _chunk_refine_prepare(su, prob, states, config: Config):
     """The choice among the starts and the full-resolution stage's problem and loop state."""
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
-    best, sinfo = em.choose_output(prob, em.loop_output(prob, stacked), config.plan.select)
-    out = em.chosen_output(prob, best)
+    out, sinfo = _choose_states(prob, states, config.plan.select)
     fprob, plan, theta0 = _refine_problem(out, su, config, sinfo.fallback)
     fstate = em.init_state(fprob, theta0, config.refine, plan.warm_limits[0], final=True)
     return out, sinfo, fprob, fstate
@@ -445,9 +453,8 @@ def _chunk_refine_prepare(su, prob, states, config: Config):
 
 @eqx.filter_jit
 def _chunk_refine_conclude(su, out, sinfo, fprob, fstate, config: Config):
-    stacked = jax.tree_util.tree_map(lambda a: a[None], fstate)
-    fbest, finfo = em.choose_output(fprob, em.loop_output(fprob, stacked), config.plan.select)
-    return _conclude(su, out, sinfo, config, fine=(em.chosen_output(fprob, fbest), finfo))
+    fine = _choose_states(fprob, (fstate,), config.plan.select)
+    return _conclude(su, out, sinfo, config, fine=fine)
 
 
 def _register_chunked(args, config: Config, callback):
@@ -463,8 +470,7 @@ def _register_chunked(args, config: Config, callback):
     for k, s in enumerate(states):
         _phase(callback, f"start {k + 1}/{len(states)} '{names[k]}'")
         states[k] = _advance_reporting(prob, s, max_iter, callback, x_scale)
-    if config.refine and (su["x_index"] is not None or su["y_index"] is not None):
-        # the full-resolution stage, reported the same way
+    if _refines(su, config):  # the full-resolution stage, reported the same way
         _phase(callback, "compiling the full-resolution stage")
         out, sinfo, fprob, fs = _chunk_refine_prepare(su, prob, tuple(states), config)
         jax.block_until_ready(_chunk_advance(fprob, fs, jnp.zeros((), jnp.int32), config.refine))
@@ -773,10 +779,7 @@ def register(
     K_coarse = resolve_coarse(starts, Y.shape[0], X.shape[0], len(plan.names),
                               downsample=downsample,
                               n_landmarks=None if lms is None else n_landmark_points(lms[0]),
-                              why_not=why_not)
-    if K_coarse is not None and starts.coarse == "auto" and low_rank is not None \
-            and low_rank > K_coarse:
-        K_coarse = None  # a rank that K points cannot carry: the starts stay on all points
+                              low_rank=low_rank, why_not=why_not)
     if K_coarse is not None:  # the starts on K points, then one start on all of them
         downsample = Downsample(K_coarse, refine=int(max_iter))
         K, M_fit = K_coarse, min(Y.shape[0], K_coarse)
@@ -912,8 +915,9 @@ def _estep_unflipped(estep: EStep, real, padded, d: int) -> EStep:
     kind = resolve_estep(estep.kind, *real, d)
     if kind != resolve_estep(estep.kind, *padded, d):
         estep = replace(estep, kind=kind)
+    # the kind in force is now ``kind`` at either size
     rank = resolve_nystrom(estep.nystrom, kind, *real)
-    if rank != resolve_nystrom(estep.nystrom, resolve_estep(estep.kind, *padded, d), *padded):
+    if rank != resolve_nystrom(estep.nystrom, kind, *padded):
         estep = replace(estep, nystrom=rank)
     return estep
 

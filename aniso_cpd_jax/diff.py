@@ -483,14 +483,13 @@ def solve_problem(prob: EMProblem, *, max_iter: int, grad_mode="implicit", theta
 def run_em_diff(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, *, max_iter: int,
                 order: str = "cpd", block: int | None = None, grad_mode="implicit",
                 plan: StartPlan = ONE_START, callback=None, estep_mode: str = "dense",
-                estep_bound=None, theta0=None, estep_rank=None,
-                warm_cap=None) -> tuple[EMOutput, StartsInfo]:
+                estep_bound=None, theta0=None, estep_rank=None) -> tuple[EMOutput, StartsInfo]:
     """:func:`aniso_cpd_jax.em.run_em` with starts and a differentiation rule (``grad_mode``);
-    ``estep_mode``, ``warm_cap``: see :func:`aniso_cpd_jax.em.make_problem`; ``theta0``:
-    (params, Sigma) to start from (None: the models' own initial state)."""
+    ``estep_mode``: see :func:`aniso_cpd_jax.em.make_problem`; ``theta0``: (params, Sigma) to
+    start from (None: the models' own initial state)."""
     prob = make_problem(X, Y, x_weights, y_weights, tmodel, nmodel, hyper, order=order,
                         block=block, callback=callback, estep_mode=estep_mode,
                         estep_bound=estep_bound, warm_iters=plan.warm_iters,
-                        estep_rank=estep_rank, warm_cap=warm_cap)
+                        estep_rank=estep_rank)
     return solve_problem(prob, max_iter=max_iter, grad_mode=grad_mode, plan=plan,
                          theta0=theta0)

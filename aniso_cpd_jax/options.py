@@ -265,12 +265,13 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
 
 
 def resolve_coarse(starts: Starts, M: int, N: int, n_starts: int, *, downsample=None,
-                   n_landmarks=None, why_not: str | None = None) -> int | None:
+                   n_landmarks=None, low_rank=None, why_not: str | None = None) -> int | None:
     """The K of ``starts.coarse`` for sets of M model and N observed points and ``n_starts``
     starts, or None (the starts run on all points).  ``why_not``: the reason a coarse start
     cannot run here (a geodesic kernel, a shape-model transform), refused for an explicit K
     and skipped for "auto"; ``n_landmarks``: distinct model points with landmarks (all are
-    kept)."""
+    kept); ``low_rank``: the kernel's rank, which "auto" does not ask K points to carry (an
+    explicit K larger than it is refused by ``register``'s rank check)."""
     c = starts.coarse
     if c is None:
         return None
@@ -278,7 +279,8 @@ def resolve_coarse(starts: Starts, M: int, N: int, n_starts: int, *, downsample=
         if downsample is not None or why_not is not None or n_starts < 2:
             return None
         K = COARSE_SIZE
-        if min(M, N) < COARSE_FROM or (n_landmarks is not None and n_landmarks > K):
+        if min(M, N) < COARSE_FROM or (n_landmarks is not None and n_landmarks > K) \
+                or (low_rank is not None and low_rank > K):
             return None
         return K
     if downsample is not None:

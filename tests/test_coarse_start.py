@@ -43,6 +43,8 @@ def test_coarse_option_checks_and_resolution():
     assert resolve_coarse(auto, big, big, 2, downsample=acpd.Downsample(2000)) is None
     assert resolve_coarse(auto, big, big, 2, why_not="with a geodesic kernel") is None
     assert resolve_coarse(auto, big, big, 2, n_landmarks=COARSE_SIZE + 1) is None
+    assert resolve_coarse(auto, big, big, 2, low_rank=COARSE_SIZE + 1) is None
+    assert resolve_coarse(auto, big, big, 2, low_rank=100) == COARSE_SIZE
     assert resolve_coarse(acpd.Starts(coarse=None), big, big, 2) is None
     # an explicit K runs whenever a set is larger than K, and says why it cannot
     k = acpd.Starts(coarse=300)
