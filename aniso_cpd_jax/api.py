@@ -699,7 +699,7 @@ def register(
         streamed (:mod:`aniso_cpd_jax.estep`).  ``"local"``: only the pairs in neighbouring
         cells of a grid of side 8 in Sigma-whitened units (:mod:`aniso_cpd_jax.estep_local`);
         an iteration falls back to the dense E-step inside the compiled loop while Sigma is
-        large (a cell column holds more points than the largest static capacity) or when the
+        large (some point has more candidates than 1/5 of the smaller set) or when the
         bound on the neglected mass exceeds 1e-7 nats per observed point, so every recorded
         objective is within 1e-7 N of the exact one and EM stays monotone to within that.
         ``"auto"`` (default): "local" when both sets have >= 8000 points and d <= 3, else

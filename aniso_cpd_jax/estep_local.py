@@ -14,9 +14,12 @@ the kernel exp(-d2_mn / 2) of a pair at whitened distance d_mn >= r is at most e
    sum) while the grid has <= 16 (M + N) cells, else from binary searches.  Indices, counts
    and the grid are computed under ``stop_gradient``.
 2. **Pass 1 (columns).**  For every observed point its ranges of sorted model points are
-   compacted into K chunks of CHUNK = 8 consecutive slots (a range of n points takes
-   ceil(n / 8) chunks; K static, see below); slots past a range's end are masked.  The
-   coordinates are gathered one feature at a time.  This gives s_n = sum over the candidates of
+   compacted into chunks of CHUNK = 8 consecutive slots (a range of n points takes
+   ceil(n / 8) chunks); slots past a range's end are masked.  The observed points (sorted by
+   cell, so neighbours need similar numbers of chunks) go in blocks of 1024; a block runs
+   ceil(its most chunks / STEP) steps of STEP = 16 chunks each, so the work follows the local
+   density rather than the densest point of the whole set.  The coordinates are gathered one
+   feature at a time.  This gives s_n = sum over the candidates of
    exp(-d2_mn / 2) (differences taken directly, no GEMM form: exact for far-from-centre
    points), hence den_n = s_n + exp(log c), Pt1, the log-likelihood and c_n = w_n / den_n.
 3. **Pass 2 (rows).**  The same for every model point over its ranges of sorted observed points:
@@ -38,14 +41,19 @@ valid model points not among the candidates.  With delta_n = omit_n exp(-g_n^2/2
   E_local(theta_k+1) <= E_local(theta_k) + B_k+1.  The recorded history is monotone to within
   the bound of each iteration.
 
-**When the dense E-step runs instead** (inside ``jit``, ``lax.switch`` / ``lax.cond``, decided for a
-whole batch under ``vmap``): when some point of either pass needs more chunks than the largest
-capacity level (overflow; always the case while Sigma is large and every pair is within
-reach), or when B > ``bound`` * (number of observed points), default 1e-7 nats per point (a
-point with no candidate at all and w = 0 has delta_n = inf).  So every iteration's objective
-is within 1e-7 N of the exact one, far below the stopping test's resolution tol |E|.  The
-capacities K are a few static levels (:func:`local_levels`), the smallest that holds every
-point is used; its branch of a ``lax.switch`` runs.
+**When the dense E-step runs instead** (inside ``jit``, ``lax.cond``, decided for a whole batch
+under ``vmap``): when some point of either pass needs more chunks than the capacity
+(:func:`local_capacity`: 1/5 of the smaller set's size in slots; always the case while Sigma is
+large and every pair is within reach), or when B > ``bound`` * (number of observed points),
+default 1e-7 nats per point (a point with no candidate at all and w = 0 has delta_n = inf).
+So every iteration's objective is within 1e-7 N of the exact one, far below the stopping
+test's resolution tol |E|.
+
+**One compiled body.**  A block's chunk loop is a ``lax.scan`` over the capacity's steps whose
+body is a ``lax.cond``: the steps a block does not need cost a predicate each.  Until
+2026-12 the passes had up to six static capacities (the smallest holding the densest point was
+used, through a ``lax.switch``), and each was compiled: at 20 000 points the E-step alone took
+about 4 s of XLA time more than it does now (measured in the architecture page).
 
 Gradients: the gathered computation is differentiable in X, T and L (hence Sigma); only the
 integer indices are constant.  jit, vmap, float32 and float64 work.
@@ -63,8 +71,8 @@ from jax import lax
 from .estep import EStats, estep, whitened_frame
 from .linalg import batch_all
 
-__all__ = ["LocalInfo", "estep_local", "local_levels", "resolve_estep", "resolve_nystrom", "ESTEPS", "RADIUS",
-           "BOUND", "AUTO_MIN_POINTS"]
+__all__ = ["LocalInfo", "estep_local", "local_capacity", "resolve_estep", "resolve_nystrom",
+           "ESTEPS", "RADIUS", "BOUND", "AUTO_MIN_POINTS", "CHUNK", "STEP"]
 
 #: the E-step choices of ``register(estep=...)``
 ESTEPS = ("dense", "local", "auto")
@@ -79,6 +87,9 @@ RADIUS = 8.0
 BOUND = 1e-7
 #: slots per chunk of a candidate list (the innermost, vectorised axis)
 CHUNK = 8
+#: chunks per step of a block's chunk loop: a block of queries runs ceil(its most chunks /
+#: STEP) steps
+STEP = 16
 _SENTINEL = 2**31 - 1  # cell id of invalid points: sorts after every real cell
 #: diagnostics: None, or a host function f(info: LocalInfo of NumPy values) called (through
 #: ``jax.debug.callback``) by every local E-step traced while it is set (benchmarks count the
@@ -91,9 +102,8 @@ class LocalInfo(NamedTuple):
 
     local: jax.Array  # bool: the local statistics were used (False: the dense fallback)
     bound: jax.Array  # bound B on nll_local - nll_exact (0 when dense); inf if not computed
-    level: jax.Array  # int: capacity level used (-1: none fits, dense)
     max_count: jax.Array  # int: the most chunks any point of either pass needs
-    capacity: jax.Array  # int: chunks per point of the level used, 0 when dense
+    capacity: jax.Array  # int: the most chunks a point may need (beyond it: dense)
 
 
 @jax.custom_batching.custom_vmap
@@ -203,20 +213,26 @@ def _n_chunks(cnt, c0):
     return nch, jnp.sum(nch, axis=1)
 
 
-def _slots(start, cnt, K, c0):
-    """Compact the R ranges of each query into K chunks of c0 slots: chunk k belongs to the
-    range r with choff_r <= k < choff_r+1 (choff: exclusive prefix sums of the chunk counts),
-    its slots are start_r + (k - choff_r) c0 + lane, valid while < start_r + cnt_r.  Chunks
-    past the query's total start beyond its last range's end, so all their slots are invalid.
-    Returns the slot indices (B, K, c0) and their validity."""
+def _slot_plan(start, cnt, c0):
+    """What :func:`_slots_at` needs of a block of queries' R ranges: the exclusive prefix sums
+    of their chunk counts (choff, (B, R)), the slot of chunk 0 of each range (shift) and the
+    ranges' ends.  Computed once per block, before its chunk loop."""
     nch, _ = _n_chunks(cnt, c0)
     choff = jnp.cumsum(nch, axis=1) - nch  # (B, R)
-    shift = start - choff * c0
-    end = start + cnt
-    k = jnp.arange(K, dtype=jnp.int32)[None, :]
+    return choff, start - choff * c0, start + cnt
+
+
+def _slots_at(plan, k0, K, c0):
+    """The slots of chunks k0 .. k0 + K - 1 of each query of a block: chunk k belongs to the
+    range r with choff_r <= k < choff_r+1, its slots are start_r + (k - choff_r) c0 + lane,
+    valid while < start_r + cnt_r.  Chunks past the query's total start beyond its last range's
+    end, so all their slots are invalid.  Returns the slot indices (B, K, c0) and their
+    validity."""
+    choff, shift, end = plan
+    k = k0 + jnp.arange(K, dtype=jnp.int32)[None, :]
     base = shift[:, :1] + k * c0
     stop = jnp.broadcast_to(end[:, :1], base.shape)
-    for r in range(1, start.shape[1]):  # R - 1 compare-selects per chunk, no gather
+    for r in range(1, choff.shape[1]):  # R - 1 compare-selects per chunk, no gather
         m = k >= choff[:, r:r + 1]
         base = jnp.where(m, shift[:, r:r + 1] + k * c0, base)
         stop = jnp.where(m, end[:, r:r + 1], stop)
@@ -231,29 +247,6 @@ def _gather(cols, idx):
     return [jnp.take(col, idx, mode="clip") for col in cols]
 
 
-def _blocked(fn, n, per, *arrays):
-    """fn over the leading axis of the arrays in blocks of ``per`` rows (``lax.map`` of a
-    checkpointed body); pads to a multiple of ``per`` with copies of row 0 (results dropped)."""
-    nb = -(-n // per)
-    if nb == 1:
-        return fn(*arrays)
-    pad = nb * per - n
-
-    def padr(a):
-        if pad == 0:
-            return a.reshape((nb, per) + a.shape[1:])
-        a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
-        return a.reshape((nb, per) + a.shape[1:])
-
-    out = lax.map(lambda xs: jax.checkpoint(fn)(*xs), tuple(padr(a) for a in arrays))
-    return jax.tree_util.tree_map(lambda o: o.reshape((nb * per,) + o.shape[2:])[:n], out)
-
-
-def _choose_per(K, c0, n):
-    """Queries per block: keep a block's candidate tile near 2^17 entries."""
-    return int(max(1, min(n, (1 << 17) // max(K * c0, 1))))
-
-
 def _sqdist(cands, q):
     """sum_a (cand_a - q_a)^2 over the gathered (B, K, c0) coordinates and the (B, d) queries."""
     d2 = 0.0
@@ -263,36 +256,100 @@ def _sqdist(cands, q):
     return d2
 
 
-def _pass_cols(Xws, startX, cntX, Tcols, K, c0):
+def _block_rows(n: int) -> int:
+    """Queries per block: a step's candidate tile (queries x STEP x CHUNK slots) near 2^17
+    entries."""
+    return int(max(1, min(n, (1 << 17) // (STEP * CHUNK))))
+
+
+def _block_steps(tot, per: int):
+    """Chunk steps each block of ``per`` consecutive (sorted) queries runs: ceil(the block's
+    most chunks / STEP), (nb,) int32.  Under ``vmap`` the elementwise max over the batch, so
+    every item runs the same steps and the conditional in the chunk loop stays a real one."""
+    n = tot.shape[0]
+    nb = -(-n // per)
+    t = jnp.concatenate([tot, jnp.zeros((nb * per - n,), tot.dtype)]).reshape(nb, per)
+    return _batch_max((jnp.max(t, axis=1) + (STEP - 1)) // STEP)
+
+
+def _chunk_loop(work, init, steps, max_steps: int):
+    """acc = work(acc, k0) for k0 = 0, STEP, 2 STEP, ... while below ``steps`` * STEP.
+
+    A ``lax.scan`` of ``max_steps`` (static) steps whose body is a ``lax.cond``: the steps a
+    block does not need cost one predicate each.  One compiled body serves every density of
+    points (a ``while_loop`` with the traced count would too, but it cannot be differentiated
+    in reverse mode).  ``work`` is checkpointed, so reverse mode stores one accumulator per
+    step, not the step's candidate tile."""
+    wk = jax.checkpoint(work)
+
+    def body(acc, s):
+        return lax.cond(s < steps, lambda a: wk(a, s * STEP), lambda a: a, acc), None
+
+    acc, _ = lax.scan(body, init, jnp.arange(max_steps, dtype=jnp.int32))
+    return acc
+
+
+def _blocked(fn, n, per, steps, *arrays):
+    """fn(*block_rows, block_steps) over the leading axis of the arrays in blocks of ``per``
+    rows (``lax.map`` of a checkpointed body); pads to a multiple of ``per`` with copies of
+    row 0 (results dropped)."""
+    nb = -(-n // per)
+    if nb == 1:
+        return fn(*arrays, steps[0])
+    pad = nb * per - n
+
+    def padr(a):
+        if pad == 0:
+            return a.reshape((nb, per) + a.shape[1:])
+        a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
+        return a.reshape((nb, per) + a.shape[1:])
+
+    out = lax.map(lambda xs: jax.checkpoint(fn)(*xs),
+                  tuple(padr(a) for a in arrays) + (steps,))
+    return jax.tree_util.tree_map(lambda o: o.reshape((nb * per,) + o.shape[2:])[:n], out)
+
+
+def _pass_cols(Xws, startX, cntX, totX, Tcols, max_steps, c0):
     """s_n for the (sorted) observed points: sum of exp(-d2/2) over their candidates."""
+    per = _block_rows(Xws.shape[0])
 
-    def body(xw, st, ct):
-        idx, ok = _slots(st, ct, K, c0)
-        cand = _gather(Tcols, idx)  # d x (B, K, c0)
-        e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, xw)), 0.0)
-        return jnp.sum(e, axis=(1, 2))
+    def body(xw, st, ct, steps):
+        plan = _slot_plan(st, ct, c0)
 
-    per = _choose_per(K, c0, Xws.shape[0])
-    return _blocked(body, Xws.shape[0], per, Xws, startX, cntX)
+        def work(acc, k0):
+            idx, ok = _slots_at(plan, k0, STEP, c0)
+            cand = _gather(Tcols, idx)  # d x (B, STEP, c0)
+            e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, xw)), 0.0)
+            return acc + jnp.sum(e, axis=(1, 2))
+
+        return _chunk_loop(work, jnp.zeros(xw.shape[:1], xw.dtype), steps, max_steps)
+
+    return _blocked(body, Xws.shape[0], per, _block_steps(totX, per), Xws, startX, cntX)
 
 
-def _pass_rows(Tws, startT, cntT, Xcols, Wrows, K, c0):
+def _pass_rows(Tws, startT, cntT, totT, Xcols, Wrows, max_steps, c0):
     """P1_m and sum_n p_mn x~_n for the (sorted) model points.  Xcols: the observed points'
     whitened coordinates as feature rows (d, n + pad); Wrows: rows [c_n, c_n x~_n]
     (n + pad, d + 1).  The distances use the column gathers; the sums are one contraction
     with the gathered rows (XLA does not fuse d + 1 separate reductions)."""
+    per = _block_rows(Tws.shape[0])
+    F = Wrows.shape[1]
 
-    def body(tw, st, ct):
-        idx, ok = _slots(st, ct, K, c0)
-        cand = _gather(Xcols, idx)  # d x (B, K, c0)
-        e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, tw)), 0.0)
-        W = jnp.take(Wrows, idx, axis=0, mode="clip")  # (B, K, c0, d + 1)
-        B = e.shape[0]
-        S = jnp.einsum("bk,bkf->bf", e.reshape(B, -1), W.reshape(B, -1, W.shape[-1]))
+    def body(tw, st, ct, steps):
+        plan = _slot_plan(st, ct, c0)
+
+        def work(acc, k0):
+            idx, ok = _slots_at(plan, k0, STEP, c0)
+            cand = _gather(Xcols, idx)  # d x (B, STEP, c0)
+            e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, tw)), 0.0)
+            W = jnp.take(Wrows, idx, axis=0, mode="clip")  # (B, STEP, c0, d + 1)
+            B = e.shape[0]
+            return acc + jnp.einsum("bk,bkf->bf", e.reshape(B, -1), W.reshape(B, -1, F))
+
+        S = _chunk_loop(work, jnp.zeros((tw.shape[0], F), tw.dtype), steps, max_steps)
         return S[:, 0], S[:, 1:]
 
-    per = _choose_per(K, c0, Tws.shape[0])
-    return _blocked(body, Tws.shape[0], per, Tws, startT, cntT)
+    return _blocked(body, Tws.shape[0], per, _block_steps(totT, per), Tws, startT, cntT)
 
 
 # --------------------------------------------------------------------------------------------
@@ -321,37 +378,34 @@ def resolve_nystrom(rank, kind: str, M: int, N: int) -> int:
     return int(rank)
 
 
-def local_levels(M: int, N: int, d: int, levels=None):
-    """Static capacity levels: chunks (of CHUNK slots) per point, ascending.  Default: the
-    largest gives every point CHUNK * K = 1/5 of the smaller set's size in candidate slots
-    (near 1/4 the local E-step is no faster than the dense one), then halving, at most 6
-    levels (each is compiled) and down to 8 chunks (below
-    that the index and sort work, not the slots, dominate)."""
-    if levels is not None:
-        return tuple(sorted({int(c) for c in levels}))
-    top = max(8, min(M, N) // (5 * CHUNK))
-    out = [top]
-    while out[-1] // 2 >= 8 and len(out) < 6:
-        out.append(out[-1] // 2)
-    return tuple(sorted(set(out)))
+def local_capacity(M: int, N: int, capacity: int | None = None) -> int:
+    """The most chunks (of CHUNK slots) a point may need before the dense pass runs instead
+    (static): every point then has CHUNK * capacity = 1/5 of the smaller set's size in
+    candidate slots (near 1/4 the local E-step is no faster than the dense one), at least one
+    step's worth.  An integer ``capacity`` is taken as given."""
+    if capacity is not None:
+        return max(1, int(capacity))
+    return max(STEP, min(M, N) // (5 * CHUNK))
 
 
 def estep_local(
     X, T, L, w, x_weights, y_weights, block: int | None = None, *,
-    radius: float = RADIUS, bound: float = BOUND, levels=None, fallback=None,
+    radius: float = RADIUS, bound: float = BOUND, capacity: int | None = None, fallback=None,
 ) -> tuple[EStats, LocalInfo]:
     """E-step statistics from the pairs in neighbouring grid cells, or the dense ones.
 
     Same arguments and statistics as :func:`aniso_cpd_jax.estep.estep` (``block`` is the dense
     fallback's); ``radius`` (static) the cell side in whitened units, ``bound`` the accepted
-    bound on the objective's error per observed point, ``levels`` the static capacities,
+    bound on the objective's error per observed point, ``capacity`` the most chunks a point may
+    need (static, :func:`local_capacity`),
     ``fallback`` a function of no arguments giving the statistics where the local ones are not
     accepted (default: the dense pass).  Returns (EStats, LocalInfo).
     """
     N, d = X.shape
     M = T.shape[0]
     dtype = X.dtype
-    caps = local_levels(M, N, d, levels)
+    cap_chunks = local_capacity(M, N, capacity)
+    max_steps = -(-cap_chunks // STEP)
     sg = lax.stop_gradient
 
     fr = whitened_frame(X, T, L, w, x_weights, y_weights)
@@ -373,10 +427,10 @@ def estep_local(
     startX, cntX = _ranges(cX[pX], xv[pX], sidT, strides, n_cells, cap)
     startT, cntT = _ranges(cT[pT], tv[pT], sidX, strides, n_cells, cap)
     c0 = CHUNK
-    cmax = jnp.maximum(jnp.max(_n_chunks(cntX, c0)[1]), jnp.max(_n_chunks(cntT, c0)[1]))
-    fits = jnp.asarray(caps, jnp.int32) >= cmax
-    level = jnp.where(jnp.any(fits), jnp.argmax(fits), len(caps)).astype(jnp.int32)
-    level = _batch_max(sg(level))
+    totX = _n_chunks(cntX, c0)[1]
+    totT = _n_chunks(cntT, c0)[1]
+    cmax = jnp.maximum(jnp.max(totX), jnp.max(totT))
+    fits = _batch_max(sg(cmax)) <= cap_chunks
 
     Xws, xws = Xw[pX], x_weights[pX]
     Tws = Tw[pT]
@@ -388,35 +442,33 @@ def estep_local(
     invT = jnp.zeros((M,), jnp.int32).at[pT].set(jnp.arange(M, dtype=jnp.int32))
     xvs = xv[pX]
 
-    def local(K):
-        def run():
-            Tcols = jnp.concatenate([Tws, jnp.zeros((c0, d), dtype)], axis=0).T
-            s = _pass_cols(Xws, startX, cntX, Tcols, K, c0)
-            den = s + jnp.exp(logc)
-            okden = den > 0
-            dens = jnp.where(okden, den, 1.0)
-            c = jnp.where(xvs & okden, xws / dens, 0.0)
-            delta = jnp.where(omit > 0, omit * jnp.exp(-0.5 * gapXs * gapXs), 0.0) / dens
-            delta = jnp.where(okden | ~xvs, delta, jnp.inf)
-            Bn = jnp.sum(jnp.where(xvs, xws * jnp.log1p(delta), 0.0))
-            ll = jnp.sum(jnp.where(xvs, xws * jnp.log(dens), 0.0))
-            Xcols = jnp.concatenate([Xws, jnp.zeros((c0, d), dtype)], axis=0).T
-            Wrows = jnp.concatenate([jnp.concatenate([c[:, None], c[:, None] * Xws], axis=1),
-                                     jnp.zeros((c0, d + 1), dtype)], axis=0)
-            P1s, PXws = _pass_rows(Tws, startT, cntT, Xcols, Wrows, K, c0)
-            P1 = P1s[invT]
-            # x = L x~ + center: PX_m = L sum_n p_mn x~_n + center P1_m
-            PX = PXws[invT] @ jnp.tril(L).T + P1[:, None] * center[None, :]
-            Pt1 = (s * c)[invX]
-            return (P1, Pt1, PX, ll), sg(Bn)
-        return run
+    def local():
+        Tcols = jnp.concatenate([Tws, jnp.zeros((c0, d), dtype)], axis=0).T
+        s = _pass_cols(Xws, startX, cntX, totX, Tcols, max_steps, c0)
+        den = s + jnp.exp(logc)
+        okden = den > 0
+        dens = jnp.where(okden, den, 1.0)
+        c = jnp.where(xvs & okden, xws / dens, 0.0)
+        delta = jnp.where(omit > 0, omit * jnp.exp(-0.5 * gapXs * gapXs), 0.0) / dens
+        delta = jnp.where(okden | ~xvs, delta, jnp.inf)
+        Bn = jnp.sum(jnp.where(xvs, xws * jnp.log1p(delta), 0.0))
+        ll = jnp.sum(jnp.where(xvs, xws * jnp.log(dens), 0.0))
+        Xcols = jnp.concatenate([Xws, jnp.zeros((c0, d), dtype)], axis=0).T
+        Wrows = jnp.concatenate([jnp.concatenate([c[:, None], c[:, None] * Xws], axis=1),
+                                 jnp.zeros((c0, d + 1), dtype)], axis=0)
+        P1s, PXws = _pass_rows(Tws, startT, cntT, totT, Xcols, Wrows, max_steps, c0)
+        P1 = P1s[invT]
+        # x = L x~ + center: PX_m = L sum_n p_mn x~_n + center P1_m
+        PX = PXws[invT] @ jnp.tril(L).T + P1[:, None] * center[None, :]
+        Pt1 = (s * c)[invX]
+        return (P1, Pt1, PX, ll), sg(Bn)
 
     def none():
         z = jnp.zeros((), dtype)
         return ((jnp.zeros((M,), dtype), jnp.zeros((N,), dtype), jnp.zeros((M, d), dtype), z),
                 z + jnp.inf)
 
-    (P1, Pt1, PX, ll), Bn = lax.switch(level, [local(K) for K in caps] + [none])
+    (P1, Pt1, PX, ll), Bn = lax.cond(fits, local, none)
     const = jnp.log1p(-w) - jnp.log(Meff) - 0.5 * d * math.log(2.0 * math.pi) - 0.5 * logdetS
     st_local = EStats(P1=P1, Pt1=Pt1, PX=PX, Np=jnp.sum(P1), nll=-(Neff * const + ll))
     ok = Bn <= bound * sg(Neff)
@@ -426,9 +478,8 @@ def estep_local(
         return estep(X, T, L, w, x_weights, y_weights, block)
 
     st = lax.cond(use, lambda: st_local, dense if fallback is None else fallback)
-    capv = jnp.asarray(caps + (0,), jnp.int32)[level]
-    info = LocalInfo(local=use, bound=jnp.where(use, Bn, 0.0), level=jnp.where(use, level, -1),
-                     max_count=cmax, capacity=jnp.where(use, capv, 0))
+    info = LocalInfo(local=use, bound=jnp.where(use, Bn, 0.0), max_count=cmax,
+                     capacity=jnp.asarray(cap_chunks, jnp.int32))
     if PROBE is not None:
         probe = PROBE
         jax.debug.callback(lambda *a: probe(LocalInfo(*a)), *sg(tuple(info)))

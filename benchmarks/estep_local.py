@@ -12,9 +12,9 @@ Data: ``aniso_cpd_jax.datasets.synthetic_case(n, stds=(0.005, 0.005, 0.03), seed
    warm-up call): the model at the truth (T = the noise-free deformed points) with
    Sigma = the true noise covariance + s^2 I for s in {0, 0.01, 0.02, 0.04} -- the converged state
    and three states on the way there (the registration passes through them in its last
-   ~25 iterations; before that Sigma is so large that every pair is within reach).  Columns: the
-   capacity level the local E-step chose (chunks of 8 slots per point) and the most chunks any
-   point needs, whether it ran locally, its bound B on nll_local - nll_exact, and the actual
+   ~25 iterations; before that Sigma is so large that every pair is within reach).  Columns:
+   the most chunks (of 8 slots) any point needs and the capacity beyond which the dense pass
+   runs, whether it ran locally, its bound B on nll_local - nll_exact, and the actual
    differences to the dense statistics.  M = N = 100 000 runs the local E-step only (a dense
    E-step there takes ~30 s).
 2. **End to end**, each mode in its own process: ``register(X, Y, low_rank=100, max_iter=50)``
@@ -102,7 +102,7 @@ def worker_estep(n: int, reps: int, dense: bool):
             jax.block_until_ready(fl(*args))
             tl.append(time.perf_counter() - t)
         row = dict(n=n, s=s, local_s=min(tl), dense_s=min(td) if dense else None,
-                   local=bool(info.local), level=int(info.capacity), need=int(info.max_count),
+                   local=bool(info.local), cap=int(info.capacity), need=int(info.max_count),
                    bound=float(info.bound))
         if dense:
             row.update(dnll=float(sl.nll - sd.nll), dP1=float(jnp.max(jnp.abs(sl.P1 - sd.P1))),
@@ -250,7 +250,7 @@ def main():
     emit()
     emit("## Per E-step (model at the truth, Sigma = true noise covariance + s² I)")
     emit()
-    emit("| M = N | s | dense s | local s | dense / local | ran local | level (chunks) | "
+    emit("| M = N | s | dense s | local s | dense / local | ran local | capacity (chunks) | "
          "chunks needed | bound B | nll_local − nll_dense | max abs ΔP1 | max abs ΔPX |")
     emit("|---|---|---|---|---|---|---|---|---|---|---|---|")
     rss = {}
@@ -263,7 +263,7 @@ def main():
             ratio = None if w["dense_s"] is None else w["dense_s"] / w["local_s"]
             emit(f"| {n} | {w['s']} | {fmt(w['dense_s'], '{:.4f}')} | {w['local_s']:.4f} | "
                  f"{fmt(ratio, '{:.1f}')} | {'yes' if w['local'] else 'no (dense)'} | "
-                 f"{w['level'] or '—'} | {w['need']} | {fmt(w['bound'], '{:.2g}')} | "
+                 f"{w['cap']} | {w['need']} | {fmt(w['bound'], '{:.2g}')} | "
                  f"{fmt(w.get('dnll'), '{:.2g}')} | {fmt(w.get('dP1'), '{:.2g}')} | "
                  f"{fmt(w.get('dPX'), '{:.2g}')} |")
     emit()

@@ -9,8 +9,10 @@
 Data (``aniso_cpd_jax.datasets.synthetic_case``, the same as ``bench_transform.py``): the 3-D
 "blob" surface with M points, its smooth deformation (the noise-free truth) and an observation
 with rotated anisotropic noise (std 0.005, 0.005, 0.03 of the RMS radius), one-to-one and
-shuffled; float64.  Every method fits the same non-rigid model settings, beta = lambda = 2,
-at most 50 iterations, tolerance 1e-5 (this library's default and ``-c1e-5`` for BCPD).
+shuffled; float64 (the ``-f32`` rows of ours run in float32, JAX's default dtype: what a
+process computes in that does not enable ``jax_enable_x64``).  Every method fits the same
+non-rigid model settings, beta = lambda = 2, at most 50 iterations, tolerance 1e-5 (this
+library's default and ``-c1e-5`` for BCPD).
 
 Methods (each in its own subprocess, so the peak RSS is the method's own: the child's VmHWM from
 /proc, see ``vm_hwm``):
@@ -147,11 +149,12 @@ def worker_ours(a):
     import jax
     import numpy as np
 
-    jax.config.update("jax_enable_x64", True)
+    if a.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
     import aniso_cpd_jax as acpd
 
     d = np.load(a.data)
-    X, Y = d["X"], d["Y"]
+    X, Y = d["X"].astype(a.dtype), d["Y"].astype(a.dtype)
     kw = dict(noise=a.noise, beta=BETA, lam=LAM, max_iter=MAX_ITER, tol=TOL, low_rank=100)
     if a.coarse != "auto":  # the default: Starts(coarse="auto")
         kw["starts"] = acpd.Starts(coarse=None if a.coarse == "none" else int(a.coarse))
@@ -341,7 +344,7 @@ def main():
                          "took less than this")
     ap.add_argument("--methods", default="",
                     help="comma-separated subset of the method keys: "
-                         "ours-{aniso,iso}-{k100,full,ds,ref}, "
+                         "ours-{aniso,iso}-{k100,k100-f32,full,ds,ref}, "
                          "bcpd-A, bcpd++, rustcpd, rcpd, biocpd (default: all)")
     ap.add_argument("--out", default=None, help="markdown file to write (default: print only)")
     ap.add_argument("--ds", type=int, default=None,
@@ -355,6 +358,7 @@ def main():
     ap.add_argument("--noise", default="anisotropic", help=argparse.SUPPRESS)
     ap.add_argument("--downsample", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--coarse", default="auto", help=argparse.SUPPRESS)
+    ap.add_argument("--dtype", default="float64", help=argparse.SUPPRESS)
     ap.add_argument("--refine", type=int, default=REFINE,
                     help="full-resolution iterations of the 'downsample + refine' rows (0: none)")
     ap.add_argument("--refine-max", type=int, default=100000,
@@ -433,6 +437,9 @@ def main():
                 if n <= full_max:
                     jobs.append((f"ours-{tag}-k100", f"ours, {tag}, `low_rank=100`", "ours",
                                  dict(noise=noise, downsample=0)))
+                    # JAX's default dtype (no jax_enable_x64): what a fresh process computes in
+                    jobs.append((f"ours-{tag}-k100-f32", f"ours, {tag}, `low_rank=100`, float32",
+                                 "ours", dict(noise=noise, downsample=0, dtype="float32")))
                     if n >= 10000:  # the default's coarse start, and every start on all points
                         jobs.append((f"ours-{tag}-full",
                                      f"ours, {tag}, `low_rank=100, Starts(coarse=None)`",
@@ -469,7 +476,8 @@ def main():
                     if kind == "ours":
                         cmd += ["--noise", extra["noise"], "--downsample", str(extra["downsample"]),
                                 "--refine", str(extra.get("refine", 0)),
-                                "--coarse", extra.get("coarse", "auto")]
+                                "--coarse", extra.get("coarse", "auto"),
+                                "--dtype", extra.get("dtype", "float64")]
                     rc, wall, rss, tail = run_child(cmd, a.timeout)
                     if rc == 0:
                         info = json.loads(js.read_text())

@@ -1,6 +1,8 @@
 """The local E-step (aniso_cpd_jax.estep_local): equal to the dense one within its reported
 bound, dense fallback on overflow / a large bound, jit / vmap / grad, float32, register."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +12,7 @@ import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets, estep_local
 from aniso_cpd_jax.estep import estep, whiten
 from aniso_cpd_jax.estep_local import estep_local as local_estep
-from aniso_cpd_jax.estep_local import local_levels, resolve_estep
+from aniso_cpd_jax.estep_local import local_capacity, resolve_estep
 
 
 def _problem(M=500, N=450, d=3, seed=0, scale=0.02, n_out=0, pad_x=0, pad_y=0):
@@ -93,8 +95,8 @@ def test_large_sigma_overflows_to_dense():
     X, T, L, xw, yw = _problem(**PAD)
     # a large Sigma puts most pairs within reach: the columns overflow the largest capacity
     st, info = _local(X, T, L * 10, 0.1, xw, yw)
-    assert not bool(info.local) and int(info.level) == -1
-    assert int(info.max_count) > max(local_levels(T.shape[0], X.shape[0], 3))
+    assert not bool(info.local)
+    assert int(info.max_count) > local_capacity(T.shape[0], X.shape[0]) == int(info.capacity)
     assert float(info.bound) == 0.0
     _assert_same(st, _dense(X, T, L * 10, 0.1, xw, yw))
 
@@ -102,7 +104,7 @@ def test_large_sigma_overflows_to_dense():
 @pytest.mark.slow
 def test_capacity_overflow_falls_back_to_dense():
     X, T, L, xw, yw = _problem()
-    st, info = jax.jit(lambda *a: local_estep(*a, levels=(1,)))(X, T, L, 0.1, xw, yw)
+    st, info = jax.jit(lambda *a: local_estep(*a, capacity=1))(X, T, L, 0.1, xw, yw)
     assert not bool(info.local) and int(info.max_count) > 1
     _assert_same(st, _dense(X, T, L, 0.1, xw, yw))
 
@@ -117,6 +119,29 @@ def test_isolated_point_without_outlier_term_falls_back():
     st, info = _local(X, T, L, 0.1, xw, yw)
     assert bool(info.local)
     _check_within_bound(st, _dense(X, T, L, 0.1, xw, yw), info.bound, X, L, xw)
+
+
+def test_uneven_density_runs_several_steps_per_block():
+    """A dense clump beside a sparse cloud: the clump's blocks of queries run several chunk
+    steps, the sparse ones one.  The statistics and their gradient equal the dense pass's
+    within the bound, in both passes and across blocks."""
+    rng = np.random.default_rng(7)
+    M, N = 1400, 1300
+    T = rng.uniform(-1, 1, (M, 3))
+    T[:500] = rng.normal(0.0, 0.02, (500, 3))  # the clump
+    X = T[rng.choice(M, N, replace=False)] + rng.normal(0.0, 0.004, (N, 3))
+    L = jnp.linalg.cholesky(jnp.diag(jnp.asarray([1.0, 2.0, 1.5])) * 0.005 ** 2)
+    X, T = jnp.asarray(X), jnp.asarray(T)
+    xw, yw = jnp.ones(N), jnp.ones(M)
+    loc = functools.partial(local_estep, capacity=6 * estep_local.STEP)  # the default: 32
+    st, info = jax.jit(loc)(X, T, L, 0.1, xw, yw)
+    assert bool(info.local)
+    assert int(info.max_count) > 2 * estep_local.STEP  # the clump's points need 3+ steps
+    sd = estep(X, T, L, 0.1, xw, yw)
+    _check_within_bound(st, sd, info.bound, X, L, xw)
+    gl = jax.jit(jax.grad(lambda t: _scalar(loc(X, t, L, 0.1, xw, yw)[0], X, t)))(T)
+    gd = jax.grad(lambda t: _scalar(estep(X, t, L, 0.1, xw, yw), X, t))(T)
+    np.testing.assert_allclose(gl, gd, rtol=1e-7, atol=1e-7 * float(jnp.max(jnp.abs(gd))))
 
 
 def _scalar(st, X, T):
@@ -195,11 +220,11 @@ def test_float32():
     np.testing.assert_allclose(st.nll, sd.nll, rtol=2e-5)
 
 
-def test_levels_and_modes():
-    assert local_levels(20000, 20000, 3) == (15, 31, 62, 125, 250, 500)
-    assert local_levels(100000, 100000, 3) == (78, 156, 312, 625, 1250, 2500)
-    assert local_levels(300, 300, 3) == (8,)
-    assert local_levels(10, 10, 3, levels=(8, 4, 8)) == (4, 8)
+def test_capacity_and_modes():
+    assert local_capacity(20000, 20000) == 500
+    assert local_capacity(100000, 80000) == 2000
+    assert local_capacity(300, 300) == 16  # at least one step
+    assert local_capacity(10, 10, capacity=3) == 3
     assert resolve_estep("auto", 10000, 9000, 3) == "local"
     assert resolve_estep("auto", 5000, 20000, 3) == "dense"
     assert resolve_estep("auto", 10000, 10000, 4) == "dense"
