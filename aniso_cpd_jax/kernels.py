@@ -104,8 +104,11 @@ def low_rank_eig(G: Float[Array, "M M"], K: int) -> tuple[Float[Array, "M K"], F
 
 
 def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float[Array, "L p"],
-                  block: int = 512, block_b: int = 1024) -> Float[Array, "K p"]:
+                  block: int = 512, block_b: int = 1024, exp=jnp.exp) -> Float[Array, "K p"]:
     """G(A, B) @ V streamed in tiles of ``block`` rows of A by ``block_b`` rows of B.
+
+    ``exp`` evaluates the tiles' exponentials (the Nystrom E-step passes ``estep.poly_exp`` in
+    float64 on CPU, as the dense E-step does).
 
     Never forms the K x L kernel: memory O((K + L)(d + p) + block * block_b), whatever K and L
     are (a ``lax.map`` over A's blocks of a ``lax.scan`` over B's, each tile rematerialised in
@@ -153,7 +156,7 @@ def kernel_matmul(A: Float[Array, "K d"], B: Float[Array, "L d"], beta, V: Float
             g = jnp.minimum(Aa @ Bb.T - half_a2[:, None], 0.0)
         else:  # float32: explicit differences (Bb holds the raw points then)
             g = -0.5 * ib * sqdist(Ab, Bb)
-        return acc + jnp.exp(g) @ Vb
+        return acc + exp(g) @ Vb
 
     tile = jax.checkpoint(tile)
 

@@ -10,9 +10,11 @@ one (``--rank`` landmarks): whether the approximation was accepted, the landmark
 (whitened units), the sampled error the check measured, the true largest relative errors of
 P1 and PX and of the objective against the dense pass, and both times (warm, best of 3).
 
-``register``: ``register`` with the default options (``EStep()``: local E-step with the
-Nystrom pass at these sizes) against ``EStep(nystrom=0)``, each in its own fresh process, 50
-iterations at most: first call, warm call, iterations, RMSE to the noise-free truth, the final
+``register``: ``register`` with the default options but every start on all points
+(``starts=Starts(coarse=None)``: the default coarse start runs the large-Sigma phase on 5000
+points, below the Nystrom pass's sizes), i.e. ``EStep()`` (local E-step with the Nystrom pass
+at these sizes) against ``EStep(nystrom=0)``, each in its own fresh process, 50 iterations at
+most: first call, warm call, iterations, RMSE to the noise-free truth, the final
 objective, and how many E-steps used the approximation (counted in a separate traced run).
 Float64.  Machines and load differ: compare within one run.
 """
@@ -86,16 +88,17 @@ def child(n, nystrom, count):
 
     c, X, Y = _case(n)
     est = acpd.EStep() if nystrom == "default" else acpd.EStep(nystrom=int(nystrom))
+    kw = dict(estep=est, max_iter=50, starts=acpd.Starts(coarse=None))
     out = {}
     if count:
         seen = []
         en.PROBE = lambda info: seen.append(bool(info.used))
-        r = acpd.register(X, Y, estep=est, max_iter=50)
+        r = acpd.register(X, Y, **kw)
         jax.block_until_ready(r.moved)
         return {"used": int(sum(seen)), "passes": len(seen)}
     for k in ("first", "warm"):
         t = time.perf_counter()
-        r = acpd.register(X, Y, estep=est, max_iter=50)
+        r = acpd.register(X, Y, **kw)
         jax.block_until_ready(r.moved)
         out[k] = time.perf_counter() - t
     out["rmse"] = float(np.sqrt(np.mean(np.sum((np.asarray(r.moved) - c.X_clean) ** 2, 1))))
