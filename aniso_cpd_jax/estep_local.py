@@ -52,8 +52,8 @@ test's resolution tol |E|.
 **One compiled body.**  A block's chunk loop is a ``lax.scan`` over the capacity's steps whose
 body is a ``lax.cond``: the steps a block does not need cost a predicate each.  Until
 2026-12 the passes had up to six static capacities (the smallest holding the densest point was
-used, through a ``lax.switch``), and each was compiled: at 20 000 points the E-step alone took
-about 4 s of XLA time more than it does now (measured in the architecture page).
+used, through a ``lax.switch``), and each was compiled: the default registration at 12 000
+points spent 4.8 s more in XLA with them (12.5 against 7.7 s; the architecture page).
 
 Gradients: the gathered computation is differentiable in X, T and L (hence Sigma); only the
 integer indices are constant.  jit, vmap, float32 and float64 work.
