@@ -121,6 +121,7 @@ def test_isolated_point_without_outlier_term_falls_back():
     _check_within_bound(st, _dense(X, T, L, 0.1, xw, yw), info.bound, X, L, xw)
 
 
+@pytest.mark.slow
 def test_uneven_density_runs_several_steps_per_block():
     """A dense clump beside a sparse cloud: the clump's blocks of queries run several chunk
     steps, the sparse ones one.  The statistics and their gradient equal the dense pass's
