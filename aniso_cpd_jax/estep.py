@@ -141,6 +141,13 @@ def _poly_exp_jvp(primals, tangents):
     return y, y * t
 
 
+def tile_exp(dtype):
+    """The exp of the E-steps' kernel tiles: ``poly_exp`` in float64 on CPU (XLA's float64 exp
+    divides there), ``jnp.exp`` otherwise."""
+    cpu = jax.default_backend() == "cpu"
+    return poly_exp if (jnp.dtype(dtype) == jnp.float64 and cpu) else jnp.exp
+
+
 def column_posteriors(g, lc, half_q, xb_w, exp=jnp.exp):
     """The log-sum-exp over the model points of one block's tile, shared by every E-step.
 
@@ -181,9 +188,7 @@ def _block_stats(A, logc, Xb, Xwb, xb_w, exp=None):
     """
     B, d = Xwb.shape
     if exp is None:
-        # on CPU XLA's float64 exp divides; other backends keep jnp.exp
-        cpu = jax.default_backend() == "cpu"
-        exp = poly_exp if (Xwb.dtype == jnp.float64 and cpu) else jnp.exp
+        exp = tile_exp(Xwb.dtype)
     half_x2 = 0.5 * jnp.sum(Xwb * Xwb, axis=1)
     Xa = jnp.concatenate([Xwb, jnp.ones_like(Xwb[:, :1])], axis=1)  # (B, d+1)
     g = A @ Xa.T  # (M, B)

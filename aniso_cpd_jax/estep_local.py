@@ -50,10 +50,9 @@ So every iteration's objective is within 1e-7 N of the exact one, far below the 
 test's resolution tol |E|.
 
 **One compiled body.**  A block's chunk loop is a ``lax.scan`` over the capacity's steps whose
-body is a ``lax.cond``: the steps a block does not need cost a predicate each.  Until
-2026-12 the passes had up to six static capacities (the smallest holding the densest point was
-used, through a ``lax.switch``), and each was compiled: the default registration at 12 000
-points spent 4.8 s more in XLA with them (12.5 against 7.7 s; the architecture page).
+body is a ``lax.cond``: the steps a block does not need cost a predicate each, so one compiled
+body serves every density (one static capacity per density level would each be compiled;
+figures on the benchmarks page).
 
 Gradients: the gathered computation is differentiable in X, T and L (hence Sigma); only the
 integer indices are constant.  jit, vmap, float32 and float64 work.
@@ -309,47 +308,34 @@ def _blocked(fn, n, per, steps, *arrays):
     return jax.tree_util.tree_map(lambda o: o.reshape((nb * per,) + o.shape[2:])[:n], out)
 
 
-def _pass_cols(Xws, startX, cntX, totX, Tcols, max_steps, c0):
-    """s_n for the (sorted) observed points: sum of exp(-d2/2) over their candidates."""
-    per = _block_rows(Xws.shape[0])
+def _local_pass(Qs, start, cnt, tot, cols, max_steps, c0, Wrows=None):
+    """One gathered pass over the (sorted) queries Qs and their candidates in the other set.
 
-    def body(xw, st, ct, steps):
+    ``cols``: the other set's whitened coordinates as feature rows (d, n + pad).  Without
+    ``Wrows``: sum_j exp(-d2_qj / 2) per query (pass 1, the observed points' s_n).  With
+    ``Wrows`` (n + pad, F) = [c_n, c_n x~_n] (pass 2, the model points): the kernel-weighted
+    sums of those rows, as one contraction with the gathered rows (XLA does not fuse F
+    separate reductions); returned as (P1, sum_n p_mn x~_n)."""
+    per = _block_rows(Qs.shape[0])
+    F = 1 if Wrows is None else Wrows.shape[1]
+
+    def body(q, st, ct, steps):
         plan = _slot_plan(st, ct, c0)
 
         def work(acc, k0):
             idx, ok = _slots_at(plan, k0, STEP, c0)
-            cand = _gather(Tcols, idx)  # d x (B, STEP, c0)
-            e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, xw)), 0.0)
-            return acc + jnp.sum(e, axis=(1, 2))
-
-        return _chunk_loop(work, jnp.zeros(xw.shape[:1], xw.dtype), steps, max_steps)
-
-    return _blocked(body, Xws.shape[0], per, _block_steps(totX, per), Xws, startX, cntX)
-
-
-def _pass_rows(Tws, startT, cntT, totT, Xcols, Wrows, max_steps, c0):
-    """P1_m and sum_n p_mn x~_n for the (sorted) model points.  Xcols: the observed points'
-    whitened coordinates as feature rows (d, n + pad); Wrows: rows [c_n, c_n x~_n]
-    (n + pad, d + 1).  The distances use the column gathers; the sums are one contraction
-    with the gathered rows (XLA does not fuse d + 1 separate reductions)."""
-    per = _block_rows(Tws.shape[0])
-    F = Wrows.shape[1]
-
-    def body(tw, st, ct, steps):
-        plan = _slot_plan(st, ct, c0)
-
-        def work(acc, k0):
-            idx, ok = _slots_at(plan, k0, STEP, c0)
-            cand = _gather(Xcols, idx)  # d x (B, STEP, c0)
-            e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, tw)), 0.0)
-            W = jnp.take(Wrows, idx, axis=0, mode="clip")  # (B, STEP, c0, d + 1)
+            cand = _gather(cols, idx)  # d x (B, STEP, c0)
+            e = jnp.where(ok, jnp.exp(-0.5 * _sqdist(cand, q)), 0.0)
             B = e.shape[0]
+            if Wrows is None:
+                return acc + jnp.sum(e, axis=(1, 2))[:, None]
+            W = jnp.take(Wrows, idx, axis=0, mode="clip")  # (B, STEP, c0, F)
             return acc + jnp.einsum("bk,bkf->bf", e.reshape(B, -1), W.reshape(B, -1, F))
 
-        S = _chunk_loop(work, jnp.zeros((tw.shape[0], F), tw.dtype), steps, max_steps)
-        return S[:, 0], S[:, 1:]
+        return _chunk_loop(work, jnp.zeros((q.shape[0], F), q.dtype), steps, max_steps)
 
-    return _blocked(body, Tws.shape[0], per, _block_steps(totT, per), Tws, startT, cntT)
+    S = _blocked(body, Qs.shape[0], per, _block_steps(tot, per), Qs, start, cnt)
+    return S[:, 0] if Wrows is None else (S[:, 0], S[:, 1:])
 
 
 # --------------------------------------------------------------------------------------------
@@ -444,7 +430,7 @@ def estep_local(
 
     def local():
         Tcols = jnp.concatenate([Tws, jnp.zeros((c0, d), dtype)], axis=0).T
-        s = _pass_cols(Xws, startX, cntX, totX, Tcols, max_steps, c0)
+        s = _local_pass(Xws, startX, cntX, totX, Tcols, max_steps, c0)
         den = s + jnp.exp(logc)
         okden = den > 0
         dens = jnp.where(okden, den, 1.0)
@@ -456,7 +442,7 @@ def estep_local(
         Xcols = jnp.concatenate([Xws, jnp.zeros((c0, d), dtype)], axis=0).T
         Wrows = jnp.concatenate([jnp.concatenate([c[:, None], c[:, None] * Xws], axis=1),
                                  jnp.zeros((c0, d + 1), dtype)], axis=0)
-        P1s, PXws = _pass_rows(Tws, startT, cntT, totT, Xcols, Wrows, max_steps, c0)
+        P1s, PXws = _local_pass(Tws, startT, cntT, totT, Xcols, max_steps, c0, Wrows)
         P1 = P1s[invT]
         # x = L x~ + center: PX_m = L sum_n p_mn x~_n + center P1_m
         PX = PXws[invT] @ jnp.tril(L).T + P1[:, None] * center[None, :]

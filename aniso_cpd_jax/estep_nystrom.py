@@ -16,8 +16,8 @@ instead of O(M N d):
 
 Each product with the kernel columns K_TZ, K_XZ is streamed in cache-sized tiles
 (``kernels.kernel_matmul``, the dense E-step's polynomial exp in float64 on CPU) and never
-stored: the (M + N) x r columns in memory made the pass memory-bound (2.4-3.6x faster than the
-dense pass at M = N = 20 000, r = 512, against 4.0-7.5x streamed; the large-sets guide).
+stored: formed in memory, the (M + N) x r columns make the pass memory-bound (figures on the
+benchmarks page).
 
 **Landmarks.**  Farthest-point sampling over the union of both whitened sets (under
 ``stop_gradient``), over an evenly strided subset of at most ``FPS_POINTS`` of them: each new
@@ -68,8 +68,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .estep import EStats, estep, poly_exp, whitened_frame
-from .kernels import kernel_matmul as _kernel_matmul
+from .estep import EStats, estep, tile_exp, whitened_frame
+from .kernels import kernel_matmul
 from .linalg import batch_all
 
 __all__ = ["NystromInfo", "estep_nystrom", "landmarks_fps", "COVER_MAX", "PROBES",
@@ -211,26 +211,23 @@ def estep_nystrom(
     try_it = batch_all(cover <= COVER_MAX)
 
     def approx():
-        # every kernel product is streamed in cache-sized tiles (kernels.kernel_matmul), never
-        # materialised: the (M + N) x r kernel columns written out and read back took 230 ms
-        # at M = N = 20 000, r = 512, 2.3x the rest of the pass (memory-bound)
+        # every kernel product is streamed in cache-sized tiles, never materialised (module doc)
         Z = Pall[idx]
         solve = _regularised_solver(sg(_kernel(Z, Z)))
         tvf = tv.astype(dtype)  # padded model points: 0
-        # float64 on CPU: the dense E-step's polynomial exp (XLA's divides there)
-        exp = poly_exp if (dtype == jnp.float64 and jax.default_backend() == "cpu") else jnp.exp
+        exp = tile_exp(dtype)  # the dense E-step's
 
-        def kernel_matmul(A, B, beta, V):
-            return _kernel_matmul(A, B, beta, V, exp=exp)
+        def kmm(A, B, V):  # K(A, B) @ V, streamed
+            return kernel_matmul(A, B, 1.0, V, exp=exp)
 
-        a = solve(kernel_matmul(Z, Tw, 1.0, tvf[:, None]))  # (r, 1): K_ZZ^+ K_ZT 1
-        s = kernel_matmul(Xw, Z, 1.0, a)[:, 0]
+        a = solve(kmm(Z, Tw, tvf[:, None]))  # (r, 1): K_ZZ^+ K_ZT 1
+        s = kmm(Xw, Z, a)[:, 0]
         den = s + jnp.exp(logc)
         okden = jnp.all(jnp.where(xv, (den > 0) & jnp.isfinite(den), True))
         dens = jnp.where(xv & (den > 0), den, 1.0)
         c = jnp.where(xv, x_weights / dens, 0.0)
-        V = kernel_matmul(Z, Xw, 1.0, jnp.concatenate([c[:, None], c[:, None] * X], axis=1))
-        R = kernel_matmul(Tw, Z, 1.0, solve(V)) * tvf[:, None]  # (M, d+1): [P1, PX]
+        V = kmm(Z, Xw, jnp.concatenate([c[:, None], c[:, None] * X], axis=1))
+        R = kmm(Tw, Z, solve(V)) * tvf[:, None]  # (M, d+1): [P1, PX]
         P1, PX = R[:, 0], R[:, 1:]
         Pt1 = s * c
         ll = jnp.sum(jnp.where(xv, x_weights * jnp.log(dens), 0.0))
@@ -240,13 +237,13 @@ def estep_nystrom(
         # the check: exact column sums of sampled observed points, exact P1 of sampled model
         # points (with the approximate c), against the approximation
         jn = _probe_index(N, PROBES)
-        s_ex = kernel_matmul(Xw[jn], Tw, 1.0, tvf[:, None])[:, 0]
+        s_ex = kmm(Xw[jn], Tw, tvf[:, None])[:, 0]
         den_ex = s_ex + jnp.exp(logc)
         e_col = jnp.where(xv[jn] & (den_ex > 0),
                           jnp.abs(jnp.log(jnp.where(den[jn] > 0, den[jn], 1.0) / den_ex)), 0.0)
         e_col = jnp.where(xv[jn] & (den[jn] <= 0), jnp.inf, e_col)
         jm = _probe_index(M, PROBES)
-        p1_ex = kernel_matmul(Tw[jm], Xw, 1.0, c[:, None])[:, 0]
+        p1_ex = kmm(Tw[jm], Xw, c[:, None])[:, 0]
         big = tv[jm] & (p1_ex > 1e-3 * jnp.max(p1_ex))  # rows with posterior mass
         e_row = jnp.where(big, jnp.abs(jnp.log(jnp.maximum(P1[jm], jnp.finfo(dtype).tiny) / jnp.where(
             big, p1_ex, 1.0))), 0.0)
