@@ -63,7 +63,10 @@ the two differ only by caches and load).
 Columns: wall s = seconds of the call.  For this library (and rcpd, biocpd) it is the warm
 (second) call when the first call took less than ``--warm-below`` seconds, otherwise the first
 call (compilation included) -- ``cold s`` is always the first call.  For BCPD it is the wall
-time of the whole process (text input and output included).  s/iter = wall s / the EM iterations run (this
+time of the whole process (text input and output included).  process s = a fresh process's
+time to its first answer: for this library importing JAX and the package, loading the sets
+and the first call (the interpreter's start, about 0.05 s, not included), for BCPD its whole
+process; process ratio = that over BCPD's.  s/iter = wall s / the EM iterations run (this
 library's default runs two starts, "cold" and "isotropic", and the count is their sum; BCPD's
 is its VB loops, on the downsampled sets for BCPD++).  RSS = the method's peak resident set.
 RMSE = the moved model's point RMSE to the noise-free truth (one-to-one).  surface = mean
@@ -146,6 +149,7 @@ def dense_truth(n: int, n_dense: int = 2_000_000):
 # ----------------------------------------------------------------------------------------------
 
 def worker_ours(a):
+    t_start = time.perf_counter()  # a fresh process's first answer: import, load, first call
     import jax
     import numpy as np
 
@@ -170,6 +174,7 @@ def worker_ours(a):
     t = time.perf_counter()
     r = call()
     cold = time.perf_counter() - t
+    first_answer = time.perf_counter() - t_start
     warm = None
     if cold < a.warm_below:
         t = time.perf_counter()
@@ -180,7 +185,8 @@ def worker_ours(a):
     if r.coarse_n_iter is not None:  # refine: the kept points' starts, then all points
         detail.append(int(r.n_iter))
     return dict(cold=cold, warm=warm, iters=int(np.sum(detail)), iters_detail=detail,
-                fallback=bool(r.isotropic_fallback), refined=r.coarse_n_iter is not None)
+                fallback=bool(r.isotropic_fallback), refined=r.coarse_n_iter is not None,
+                process=first_answer)
 
 
 def _twice(call, warm_below):
@@ -482,6 +488,7 @@ def main():
                     if rc == 0:
                         info = json.loads(js.read_text())
                         row.update(cold=info["cold"], wall=info["warm"] or info["cold"],
+                                   process=info.get("process"),
                                    warm=info["warm"] is not None, iters=info["iters"],
                                    iters_detail=info.get("iters_detail"),
                                    fallback=info.get("fallback"), refined=info.get("refined"))
@@ -499,7 +506,8 @@ def main():
                     if rc == 0:
                         info = dict(ln.split("\t")[:2] for ln in
                                     (od / "info.txt").read_text().splitlines() if "\t" in ln)
-                        row.update(cold=wall, wall=wall, warm=False, iters=int(info["loops"]))
+                        row.update(cold=wall, wall=wall, warm=False, iters=int(info["loops"]),
+                                   process=wall)
                         P = np.loadtxt(od / "y.txt")
                 row.update(rss=rss, rc=rc)
                 if rc == 0:
@@ -522,6 +530,8 @@ def main():
         if ref:
             r["ratio"] = r["wall"] / ref["wall"]
             r["ratio_ref"] = ref_key
+            if r.get("process"):  # a fresh process against BCPD's whole process
+                r["process_ratio"] = r["process"] / ref["wall"]
     table = render(rows, notes, sizes)
     print()
     print(table)
@@ -547,17 +557,17 @@ def _n(n):
 
 
 def render(rows, notes, sizes):
-    out = ["| M = N | method | wall s | cold s | iterations | s / iteration | peak RSS GiB | "
-           "RMSE | surface | time ratio to BCPD |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| M = N | method | wall s | cold s | process s | iterations | s / iteration | "
+           "peak RSS GiB | RMSE | surface | time ratio to BCPD | process ratio |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["method"] == "unregistered":
-            out.append(f"| {_n(r['n'])} | unregistered (surface floor {r['floor']:.4f}) | | | | | | "
-                       f"{r['rmse']:.4f} | {r['surface']:.4f} | |")
+            out.append(f"| {_n(r['n'])} | unregistered (surface floor {r['floor']:.4f}) | | | | | "
+                       f"| | {r['rmse']:.4f} | {r['surface']:.4f} | | |")
             continue
         if "wall" not in r:
-            out.append(f"| {_n(r['n'])} | {r['method']} | {r.get('error', 'failed')} | | | | "
-                       f"{r['rss']:.2f} | | | |")
+            out.append(f"| {_n(r['n'])} | {r['method']} | {r.get('error', 'failed')} | | | | | "
+                       f"{r['rss']:.2f} | | | | |")
             continue
         it = r.get("iters")
         if r.get("refined"):  # the kept points' starts, then the full-resolution stage
@@ -571,8 +581,10 @@ def render(rows, notes, sizes):
         ratio = (f"{r['ratio']:.2f}× {'BCPD++' if r['ratio_ref'] == 'bcpd++' else '`-A`'}"
                  if "ratio" in r else "")
         cold = f"{r['cold']:.2f}" if not r["key"].startswith("bcpd") else "—"
-        out.append(f"| {_n(r['n'])} | {r['method']} | {wall} | {cold} | {it} | {si} | "
-                   f"{r['rss']:.2f} | {r['rmse']:.4f} | {r['surface']:.4f} | {ratio} |")
+        proc = f"{r['process']:.2f}" if r.get("process") else "—"
+        pratio = f"{r['process_ratio']:.2f}×" if "process_ratio" in r else ""
+        out.append(f"| {_n(r['n'])} | {r['method']} | {wall} | {cold} | {proc} | {it} | {si} | "
+                   f"{r['rss']:.2f} | {r['rmse']:.4f} | {r['surface']:.4f} | {ratio} | {pratio} |")
     out.append("")
     out += [f"- {s}" for s in notes]
     return "\n".join(out)
