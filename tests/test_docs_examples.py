@@ -16,7 +16,7 @@ that runs but warns (a dtype truncation, a deprecation) fails too.
 
 The quick set runs the README's quick start alone in the default dtype and checks the
 convergence promise (status 0 in at most 1.5x the float64 iterations, RMSE within 1.2x); the
-rest is slow (about two minutes per dtype).
+rest is slow (about four minutes per dtype).
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ for page in job["pages"]:
 """
 
 
-def _run(tmp_path, pages, x64: bool, seed=(), timeout=900, fast_compile=False):
+def _run(tmp_path, pages, x64: bool, seed=(), timeout=900):
     job = {"seed_file": "README.md", "seed": list(seed), "pages": pages}
     jf = tmp_path / "job.json"
     jf.write_text(json.dumps(job))
@@ -106,9 +106,7 @@ def _run(tmp_path, pages, x64: bool, seed=(), timeout=900, fast_compile=False):
     rf.write_text(RUNNER)
     env = dict(os.environ, PYTHONWARNINGS="error")
     env.pop("JAX_ENABLE_X64", None)
-    env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)
-    if fast_compile:
-        env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+    env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)  # compiled as a user's process is
     r = subprocess.run([sys.executable, str(rf), str(jf), "64" if x64 else "32"], cwd=tmp_path,
                        env=env, capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-6000:]
@@ -200,15 +198,15 @@ def _write_cli_files(folder: Path):
 def test_readme_and_guide_blocks_run(tmp_path, x64):
     """Every Python block of the README (in order, one namespace), then of docs/index.md and
     each guide page (each in its own namespace seeded with the README's quick start), in one
-    fresh process per dtype, without an exception or a warning.  The child compiles with XLA's
-    optimisations mostly off, as the quick suite does (what is checked here is that the blocks
-    run as written, not their speed; the quick start's numbers are checked at full optimisation
-    above)."""
+    fresh process per dtype, without an exception or a warning.  The child compiles as a
+    user's process does, with XLA's full optimisation: with it mostly off (as the quick suite
+    compiles) the run is slower, since several blocks run many iterations, batches and
+    gradients, which unoptimised code runs slowly (measured: docs/architecture.md)."""
     _write_cli_files(tmp_path)  # the files the command-line page reads
     pages = [{"file": "README.md", "seeded": False, "blocks": code_blocks(README)}]
     pages += [{"file": _rel(p), "seeded": True, "blocks": code_blocks(p)}
               for p in GUIDE if code_blocks(p)]
-    out = _run(tmp_path, pages, x64, seed=code_blocks(README)[:1], fast_compile=True)
+    out = _run(tmp_path, pages, x64, seed=code_blocks(README)[:1])
     for p in pages:
         assert f"ok {p['file']}" in out
 
