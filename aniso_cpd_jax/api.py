@@ -295,6 +295,7 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
     if tdata is not None:  # a TransformSpec's arrays (register(transform=spec))
         hyper["transform_data"] = tdata
         hyper["y_scale"] = frame.y_scale
+        hyper["x_mean"], hyper["y_mean"] = frame.x_mean, frame.y_mean  # a known pose's frame
     return dict(frame=frame, full=full, Yn_all=Yn_all, Xn=Xn, Yn=Yn, x_weights=x_weights,
                 y_weights=y_weights, lm_full=lm_full, Cn_full=Cn_full, y_index=y_index,
                 x_index=x_index, tmodel=tmodel, nmodel=nmodel, hyper=hyper)
@@ -753,7 +754,10 @@ def register(
     tcls = transform_class(transform)
     scale = _scale_option(transform, scale)
     starts, downsample, estep = as_starts(starts), as_downsample(downsample), as_estep(estep)
-    plan = _plan(starts, tcls, noise, int(max_iter), X.shape[1])
+    # a model built from a TransformSpec answers for itself (its options decide some
+    # capabilities, e.g. a shape model with a known pose has no rotation to search)
+    plan = _plan(starts, transform if isinstance(transform, TransformModel) else tcls, noise,
+                 int(max_iter), X.shape[1])
     _check_scalar("beta", beta, lo=0.0)
     _check_scalar("lam", lam, lo=0.0)
     _check_scalar("w", w, lo=0.0, lo_open=False, hi=1.0)

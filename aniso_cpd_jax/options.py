@@ -231,7 +231,8 @@ class Landmarks(eqx.Module):
 
 def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
     """The resolved :class:`~aniso_cpd_jax.em.StartPlan` of ``starts`` for a transform model
-    class, noise model, iteration budget and dimension."""
+    (its class, or the model itself where its options decide a capability), noise model,
+    iteration budget and dimension."""
     import jax
 
     from .em import StartPlan
@@ -251,8 +252,8 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
     inits = (0,) * len(names)
     if starts.init == "pca":
         if not tcls.rotation_init:
-            raise ValueError(f"init: 'pca' applies to transforms with a rotation, not "
-                             f"{tcls.name!r}")
+            raise ValueError(f"init: 'pca' searches over rotations, which the {tcls.name!r} "
+                             f"transform does not estimate")
         n_cand = 1 + 2 ** (d - 1)  # the identity, then one alignment per choice of signs
         names = tuple(nm if j == 0 else f"{nm}+pca{j}" for j in range(n_cand) for nm in names)
         inits = tuple(j for j in range(n_cand) for _ in limits)

@@ -8,7 +8,9 @@ Pipeline (:func:`build_shape_model`):
    (``"moved"``: T(y_m), smooth and always defined) or its posterior-mean target on the shape
    (``"posterior"``: (PX)_m / P1_m, on the data, noisier);
 2. **alignment** -- generalised Procrustes analysis (:func:`generalized_procrustes`): remove
-   translation, rotation and (optionally) scale, iterating alignment to the running mean;
+   translation, rotation and (optionally) scale, iterating alignment to the running mean; or
+   none (``frame="shared"``), for shapes that share a frame, whose pose variation then stays in
+   the modes;
 3. **PCA** of the aligned, corresponded shapes: mean shape, orthonormal modes and their variances.
 
 :class:`ShapeModel` projects a corresponded shape onto the modes (after aligning it to the
@@ -29,8 +31,8 @@ from .api import register
 from .batch import register_batch
 from .transforms.shape_prior import ShapeModelTransform
 
-__all__ = ["procrustes", "generalized_procrustes", "ShapeModel", "build_shape_model", "pca",
-           "correspondences", "ShapeModelTransform"]
+__all__ = ["procrustes", "generalized_procrustes", "ShapeModel", "build_shape_model",
+           "model_from_correspondences", "pca", "correspondences", "ShapeModelTransform"]
 
 
 def procrustes(A: Float[Array, "M d"], B: Float[Array, "M d"], scale: bool = True):
@@ -140,6 +142,10 @@ class ShapeModel(eqx.Module):
       template: (M, d) the template registered to every shape (its points define the order).
       scores: (S, K) coefficients of the training shapes.
       aligned: (S, M, d) the aligned training shapes.
+      frame: ``"procrustes"``: the training shapes were aligned by generalised Procrustes;
+        ``"shared"``: they were kept in the frame they share (the mean and modes are in that
+        frame, the modes carry the training set's pose variation, :meth:`align` is the
+        identity).
     """
 
     mean: Float[Array, "M d"]
@@ -152,6 +158,7 @@ class ShapeModel(eqx.Module):
     scale: bool = eqx.field(static=True, default=True)
     tangent: bool = eqx.field(static=True, default=True)
     register_options: Any = eqx.field(static=True, default=())
+    frame: str = eqx.field(static=True, default="procrustes")
 
     @property
     def n_modes(self) -> int:
@@ -163,8 +170,13 @@ class ShapeModel(eqx.Module):
         return self.variances / self.total_variance
 
     def align(self, shape: Float[Array, "M d"]):
-        """(aligned shape, (s, R, t)) mapping a corresponded shape onto the mean's frame."""
+        """(aligned shape, (s, R, t)) mapping a corresponded shape onto the mean's frame (the
+        identity for a model built with ``frame="shared"``)."""
         shape = jnp.asarray(shape, self.mean.dtype)
+        if self.frame == "shared":
+            d = shape.shape[1]
+            return shape, (jnp.ones((), shape.dtype), jnp.eye(d, dtype=shape.dtype),
+                           jnp.zeros((d,), shape.dtype))
         s, R, t = procrustes(shape, self.mean, self.scale)
         a = _apply(shape, s, R, t)
         if self.scale and self.tangent:
@@ -223,7 +235,7 @@ def correspondences(res, how: str = "moved"):
 
 def build_shape_model(shapes, template, *, n_modes: int | None = None, correspondence: str = "moved",
                       scale: bool = True, tangent: bool = True, procrustes_iters: int = 20,
-                      transform: str = "nonrigid",
+                      frame: str = "procrustes", transform: str = "nonrigid",
                       noise: str = "anisotropic", **options):
     """Build a :class:`ShapeModel` from raw point sets by registering ``template`` to each.
 
@@ -234,6 +246,11 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
       correspondence: ``"moved"`` (T(y_m), default) or ``"posterior"`` ((PX)_m / P1_m).
       scale: similarity (True) or rigid (False) generalised Procrustes alignment.
       tangent: with ``scale``, project the aligned shapes onto the tangent plane at the mean.
+      frame: ``"procrustes"`` (default): align the corresponded shapes by generalised
+        Procrustes before the PCA.  ``"shared"``: keep them in the frame they share (scans in
+        one scanner's or atlas's coordinates); the training set's pose variation becomes part
+        of the modes, under the prior, and ``scale``, ``tangent`` do not apply.  Fit such a
+        model to a scan in the same frame with ``ShapeModelTransform(model, pose=False)``.
       transform, noise, **options: passed to :func:`aniso_cpd_jax.register_batch`, which
         registers all shapes in one compiled call (beta, lam, w, max_iter, low_rank, ...;
         ``strategy=`` picks vectorised or mapped items, ``shard``/``devices`` the devices).
@@ -242,17 +259,44 @@ def build_shape_model(shapes, template, *, n_modes: int | None = None, correspon
       (model, batch_result): the :class:`ShapeModel` and the :class:`BatchResult` of the
       registrations (check ``batch_result.converged``).
     """
+    _check_frame(frame)
     template = jnp.asarray(template)
     br = register_batch(shapes, template, transform=transform, noise=noise, **options)
     C = jax.vmap(lambda r: correspondences(r, correspondence))(br.result)
-    aligned, _, _ = generalized_procrustes(C, scale=scale, iters=procrustes_iters, tangent=tangent)
-    mean, modes, var, total = pca(aligned, n_modes)
-    scores = jnp.einsum("kmd,smd->sk", modes, aligned - mean)
     reg_opts = dict(options, transform=transform, noise=noise, correspondence=correspondence)
     for k in ("shard", "devices", "strategy"):
         reg_opts.pop(k, None)
-    model = ShapeModel(mean=mean, modes=modes, variances=var, total_variance=total,
-                       template=template, scores=scores, aligned=aligned, scale=scale,
-                       tangent=tangent,
-                       register_options=tuple(sorted(reg_opts.items())))
+    model = model_from_correspondences(C, template, n_modes=n_modes, scale=scale,
+                                       tangent=tangent, procrustes_iters=procrustes_iters,
+                                       frame=frame,
+                                       register_options=tuple(sorted(reg_opts.items())))
     return model, br
+
+
+def _check_frame(frame):
+    if frame not in ("procrustes", "shared"):
+        raise ValueError(f"frame: must be 'procrustes' or 'shared', got {frame!r}")
+
+
+def model_from_correspondences(C: Float[Array, "S M d"], template: Float[Array, "M d"], *,
+                               n_modes: int | None = None, scale: bool = True,
+                               tangent: bool = True, procrustes_iters: int = 20,
+                               frame: str = "procrustes", register_options=()) -> ShapeModel:
+    """A :class:`ShapeModel` from shapes already in correspondence (point m of every shape is
+    the template's point m): the alignment and PCA steps of :func:`build_shape_model`, with
+    its arguments.  For known correspondences, or to build a second model (another ``frame``)
+    from the same registrations (``br.result.moved`` of :func:`build_shape_model`).
+    ``register_options``: the options :meth:`ShapeModel.correspond` registers new scans with."""
+    _check_frame(frame)
+    C = jnp.asarray(C)
+    if frame == "procrustes":
+        aligned, _, _ = generalized_procrustes(C, scale=scale, iters=procrustes_iters,
+                                               tangent=tangent)
+    else:
+        aligned = C
+    mean, modes, var, total = pca(aligned, n_modes)
+    scores = jnp.einsum("kmd,smd->sk", modes, aligned - mean)
+    return ShapeModel(mean=mean, modes=modes, variances=var, total_variance=total,
+                      template=jnp.asarray(template), scores=scores, aligned=aligned,
+                      scale=scale, tangent=tangent, register_options=tuple(register_options),
+                      frame=frame)

@@ -16,10 +16,16 @@ anisotropic noise.  Methods, each scored by the RMSE over *every* vertex of the 
   best k-mode approximation (``k-modes@pose``), both computed from the full noise-free face;
 * ``nonrigid+3lm``, ``prior+3lm``, ``prior-iso+3lm``: the same registrations with three
   landmarks, scan points spread over the visible part with their model points (as a user
-  marks them), variance ``--landmark-alpha``.
+  marks them), variance ``--landmark-alpha``;
+* the pose known: a second model from the same registrations of the 40 faces, in the frame
+  they share (``model_from_correspondences(br.result.moved, template, frame="shared")``, as
+  ``build_shape_model(..., frame="shared")`` builds it: no Procrustes, so the modes carry the
+  faces' own pose variation), ``mean-shared`` its mean (no registration), ``known-pose`` /
+  ``known-pose-iso``: ``ShapeModelTransform(shared, n_modes=k, pose=False)`` with anisotropic
+  / isotropic noise -- only b is fitted, the scan being in the faces' frame.
 
 Prints one row per case, then the medians and the ratios the issue's targets name
-(prior / nonrigid, prior / mean, prior / prior-iso).
+(prior / nonrigid, prior / mean, prior / prior-iso), for the pose estimated and known.
 
     python benchmarks/shape_prior.py                 # 10 faces x 3 views, 40 % visible
     python benchmarks/shape_prior.py --visible 0.3 0.4 0.5 --views 2
@@ -98,16 +104,21 @@ def main(argv=None):
     print(f"shape model from 40 faces: {model.n_modes} modes, first 5 explain "
           f"{float(jnp.sum(model.explained_variance_ratio[:5])):.3f}; built in "
           f"{time.perf_counter() - t0:.1f} s (converged {int(np.sum(br.converged))}/40)")
+    # the same registrations' correspondences, kept in the faces' shared frame
+    shared = sm.model_from_correspondences(br.result.moved, template, frame="shared",
+                                           register_options=model.register_options)
+    known = sm.ShapeModelTransform(shared, n_modes=a.n_modes, pose=False)
     # the mean in the template's frame: the similarity taking it onto the template
     s0, R0, t0_ = sm.procrustes(model.mean, jnp.asarray(template))
     mean_tf = np.asarray(s0 * model.mean @ R0.T + t0_)
     spec = sm.ShapeModelTransform(model, n_modes=a.n_modes)
     cols = ["before", "nonrigid", "mean", "prior", "prior-iso", "mean@pose", "k-modes@pose",
-            "nonrigid+3lm", "prior+3lm", "prior-iso+3lm"]
+            "nonrigid+3lm", "prior+3lm", "prior-iso+3lm", "mean-shared", "known-pose",
+            "known-pose-iso"]
     rows = []
     print(f"{'face':>4} {'vis':>4} {'view':>4} " + " ".join(f"{c:>13}" for c in cols)
           + f" {'b_maha':>7} {'s':>6}")
-    times = {"nonrigid": [], "prior": [], "prior-iso": []}
+    times = {"nonrigid": [], "prior": [], "prior-iso": [], "known-pose": []}
     for i in range(40, 50):
         truth = faces[i]
         s1, R1, t1 = sm.procrustes(model.mean, jnp.asarray(truth))
@@ -129,13 +140,19 @@ def main(argv=None):
                 r_i = acpd.register(X, model.mean, transform=spec, noise="isotropic")
                 r_i.moved.block_until_ready()
                 times["prior-iso"].append(time.perf_counter() - tt)
+                tt = time.perf_counter()
+                r_k = acpd.register(X, shared.mean, transform=known)
+                r_k.moved.block_until_ready()
+                times["known-pose"].append(time.perf_counter() - tt)
+                r_ki = acpd.register(X, shared.mean, transform=known, noise="isotropic")
                 with_lm = [acpd.register(X, template, landmarks=lm),
                            acpd.register(X, model.mean, transform=spec, landmarks=lm),
                            acpd.register(X, model.mean, transform=spec, noise="isotropic",
                                          landmarks=lm)]
                 row = [rms(template, truth), rms(r_nr.moved, truth), rms(mean_tf, truth),
                        rms(r_p.moved, truth), rms(r_i.moved, truth), rms(oracle_mean, truth),
-                       rms(oracle_k, truth)] + [rms(r.moved, truth) for r in with_lm]
+                       rms(oracle_k, truth)] + [rms(r.moved, truth) for r in with_lm] + \
+                    [rms(shared.mean, truth), rms(r_k.moved, truth), rms(r_ki.moved, truth)]
                 rows.append(row)
                 print(f"{i + 1:>4} {vis:>4.2f} {v:>4} " + " ".join(f"{x:>13.4f}" for x in row)
                       + f" {float(r_p.mahalanobis):>7.2f} {float(r_p.s):>6.3f}")
@@ -158,6 +175,12 @@ def main(argv=None):
               f"{c['prior+3lm'] / c['mean']:.3f}, / prior-iso+3lm "
               f"{c['prior+3lm'] / c['prior-iso+3lm']:.3f}; better than the mean in "
               f"{int(np.sum(S[:, j['prior+3lm']] < S[:, j['mean']]))} of {len(S)}")
+        print(f"  pose known (shared-frame model): known-pose / nonrigid "
+              f"{c['known-pose'] / c['nonrigid']:.3f}, / mean {c['known-pose'] / c['mean']:.3f}, "
+              f"/ mean-shared {c['known-pose'] / c['mean-shared']:.3f}, / known-pose-iso "
+              f"{c['known-pose'] / c['known-pose-iso']:.3f}; better than the mean in "
+              f"{int(np.sum(S[:, j['known-pose']] < S[:, j['mean']]))} and than mean-shared in "
+              f"{int(np.sum(S[:, j['known-pose']] < S[:, j['mean-shared']]))} of {len(S)}")
     print("seconds per registration (median, warm after the first): "
           + ", ".join(f"{k} {np.median(v[1:] if len(v) > 1 else v):.3f}" for k, v in times.items()))
     return 0

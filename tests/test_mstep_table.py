@@ -211,3 +211,27 @@ def test_noise_mstep_zeroes_grad_Q(noise, variant):
     g0 = jax.grad(lambda p: Qs(jnp.einsum("k,kij->ij", p, Bs)))(nm.to_params(Sigma))
     assert float(jnp.linalg.norm(g1)) <= 1e-7 * max(float(jnp.linalg.norm(g0)), 1e-3), \
         (float(jnp.linalg.norm(g1)), float(jnp.linalg.norm(g0)))
+
+
+@pytest.mark.parametrize("variant", ["plain", "landmarks", "x_cov"])
+def test_shape_prior_with_a_known_pose_steps_b_alone(variant):
+    """``ShapePrior(pose=False)``: the similarity is the fixed identity of the original units
+    (from the frames' means and scales), and the step's b zeroes grad_b Q there."""
+    X, Y, Sigma, hyper, tm, aux, p_init, st = _problem("shape_model", "anisotropic", variant)
+    hyper = dict(hyper, x_mean=jnp.array([0.1, -0.2, 0.3]), y_mean=jnp.array([0.4, 0.0, -0.1]),
+                 x_scale=jnp.asarray(0.8))
+    tm = dataclasses.replace(tm, pose=False)
+    aux = tm.prepare(Y, jnp.ones(M), hyper)
+    p0 = tm.init(Y, aux)
+    np.testing.assert_allclose(p0.R, np.eye(D))
+    assert float(p0.s) == pytest.approx(1.3 / 0.8)  # y_scale / x_scale
+    np.testing.assert_allclose(p0.t, (np.array([0.3, 0.2, -0.4])) / 0.8, rtol=1e-12)
+    p0 = p0._replace(b=0.03 * jnp.sin(jnp.arange(N_MODES) + 1.0))
+    p1 = tm.update(p0, aux, Y, X, st, Sigma, NOISE_MODELS["anisotropic"], hyper)
+    for a, b in zip(p1[:3], p0[:3]):  # R, s, t held exactly
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    Q = _q_transform(tm, aux, Y, Sigma, st, hyper)
+    assert float(Q(p1)) <= float(Q(p0))
+    g1 = jax.grad(lambda b: Q(p1._replace(b=b)))(p1.b)
+    g0 = jax.grad(lambda b: Q(p0._replace(b=b)))(p0.b)
+    assert float(jnp.linalg.norm(g1)) <= 1e-7 * max(float(jnp.linalg.norm(g0)), 1e-3)

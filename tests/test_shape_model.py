@@ -34,6 +34,26 @@ def test_procrustes_recovers_similarity():
     np.testing.assert_allclose(t, [0.3, -1.0, 2.0], atol=1e-12)
 
 
+def test_model_from_correspondences_is_alignment_then_pca():
+    """The alignment and PCA steps alone: the Procrustes frame equals generalised Procrustes
+    followed by PCA; the shared frame is PCA of the shapes as given."""
+    fam = datasets.shape_family(10, n=40, seed=1, rotate=0.1)
+    C = jnp.asarray(fam.truth)
+    m = sm.model_from_correspondences(C, fam.template, n_modes=4)
+    aligned, _, _ = sm.generalized_procrustes(C)
+    mean, modes, var, total = sm.pca(aligned, 4)
+    np.testing.assert_allclose(m.mean, mean, atol=1e-12)
+    np.testing.assert_allclose(m.variances, var, rtol=1e-12)
+    np.testing.assert_allclose(m.scores, jnp.einsum("kmd,smd->sk", modes, aligned - mean),
+                               atol=1e-12)
+    assert m.frame == "procrustes" and m.n_modes == 4
+    sh = sm.model_from_correspondences(C, fam.template, frame="shared")
+    np.testing.assert_allclose(sh.mean, C.mean(0), atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(sh.aligned), np.asarray(C))
+    with pytest.raises(ValueError, match="frame"):
+        sm.model_from_correspondences(C, fam.template, frame="none")
+
+
 def _family_check():
     fam = datasets.shape_family(22, n=80, seed=2, rotate=0.1, stds=(0.15, 0.1, 0.06), noise=0.005)
     train, test = fam.shapes[:18], fam.shapes[18:]

@@ -24,11 +24,8 @@ def _model(n_train=24, n=70, seed=3):
     and the family (the shapes after ``n_train`` are held out)."""
     fam = datasets.shape_family(n_shapes=n_train + 4, n=n, n_modes=3, stds=(0.2, 0.12, 0.06),
                                 seed=seed)
-    aligned, _, _ = sm.generalized_procrustes(jnp.asarray(fam.truth[:n_train]))
-    mean, modes, var, tot = sm.pca(aligned, 6)
-    model = sm.ShapeModel(mean=mean, modes=modes, variances=var, total_variance=tot,
-                          template=jnp.asarray(fam.template), scores=jnp.zeros((n_train, 6)),
-                          aligned=aligned)
+    model = sm.model_from_correspondences(jnp.asarray(fam.truth[:n_train]), fam.template,
+                                          n_modes=6)
     return model, fam
 
 
@@ -142,12 +139,15 @@ def test_landmarks_and_point_covariances_run_monotone(model_fam):
 
 
 @pytest.mark.slow
-def test_jit_vmap_and_gradient(model_fam):
+@pytest.mark.parametrize("pose", [True, False])
+def test_jit_vmap_and_gradient(model_fam, pose):
     """A jitted, vmapped fit equals the loop of single fits; the (implicit) gradient of a loss
-    of the fitted coefficients with respect to the scan equals central differences."""
+    of the fitted coefficients with respect to the scan equals central differences; with the
+    pose estimated and held (``pose=False``: the scans unrotated, at the model's scale)."""
     model, fam = model_fam
-    spec = sm.ShapeModelTransform(model, n_modes=2)
-    Xs = np.stack([_scan(fam.truth[24 + k], 10 + k)[0] for k in range(2)])
+    spec = sm.ShapeModelTransform(model, n_modes=2, pose=pose)
+    kw = {} if pose else {"angle": 0.0, "scale": 1.0}
+    Xs = np.stack([_scan(fam.truth[24 + k], 10 + k, **kw)[0] for k in range(2)])
 
     def fit(X):
         return acpd.register(X, model.mean, transform=spec, starts=("cold",), tol=1e-10,
@@ -189,3 +189,84 @@ def test_boundary_errors(model_fam):
         acpd.register(X, model.mean, transform=spec, low_rank=5)
     with pytest.raises(ValueError, match="transform"):
         acpd.register(X, model.mean, transform=spec.transform_model())
+
+
+def test_known_pose_fits_the_shape_in_the_models_frame(model_fam):
+    """``pose=False``: the scan is in the model's frame and only b is fitted.  The similarity
+    stays the identity of the original units (with register's normalisation, which moves and
+    scales the two sets differently); a full view is fitted near the model's best; a partial
+    view (half the points, one side) far better than the mean, which is already in place."""
+    model, fam = model_fam
+    truth = np.asarray(fam.truth[25])
+    s1, R1, t1 = sm.procrustes(jnp.asarray(truth), model.mean)  # the truth in the model's frame
+    target = np.asarray(s1 * truth @ R1.T + t1)
+    rng = np.random.default_rng(7)
+    X = target + datasets.anisotropic_noise(len(target), (0.004, 0.004, 0.02),
+                                            rotation=datasets.random_rotation(3, rng), seed=7)
+    spec = sm.ShapeModelTransform(model, n_modes=3, pose=False)
+    e_k = rmse(model.approximate(jnp.asarray(target), 3), target)
+    e_mean = rmse(model.mean, target)
+    full = acpd.register(X[rng.permutation(len(X))], model.mean, transform=spec)
+    assert_nonincreasing(full)
+    np.testing.assert_allclose(np.asarray(full.R), np.eye(3), atol=1e-12)
+    assert abs(float(full.s) - 1.0) < 1e-12 and float(jnp.max(jnp.abs(full.t))) < 1e-12
+    assert rmse(full.moved, target) < 1.6 * e_k + 0.01, (rmse(full.moved, target), e_k)
+    side = np.argsort(-(target - target.mean(0)) @ np.array([0.6, 0.8, 0.0]))[: len(X) // 2]
+    part = acpd.register(X[side], model.mean, transform=spec)
+    assert_nonincreasing(part)
+    e_part = rmse(part.moved, target)  # over every point, the unseen half included
+    assert e_part < 0.5 * e_mean and e_part < 2 * e_k + 0.01, (e_part, e_mean, e_k)
+
+
+def test_known_pose_boundary(model_fam):
+    model, fam = model_fam
+    X, _ = _scan(fam.truth[24], 5)
+    with pytest.raises(ValueError, match="pose"):
+        sm.ShapeModelTransform(model, n_modes=2, pose="no")
+    spec = sm.ShapeModelTransform(model, n_modes=2, pose=False)
+    with pytest.raises(ValueError, match="init"):
+        acpd.register(X, model.mean, transform=spec, starts=acpd.Starts(init="pca"))
+
+
+def test_shared_frame_model_boundary_and_alignment(model_fam):
+    """``frame="shared"``: checked before any registration runs; such a model's alignment is
+    the identity (its shapes keep the frame they share)."""
+    model, fam = model_fam
+    with pytest.raises(ValueError, match="frame"):
+        sm.build_shape_model([fam.shapes[0]], fam.template, frame="gpa")
+    shared = sm.ShapeModel(mean=model.mean, modes=model.modes, variances=model.variances,
+                           total_variance=model.total_variance, template=model.template,
+                           scores=model.scores, aligned=model.aligned, frame="shared")
+    C = 1.3 * model.mean + 0.2
+    a, (s, R, t) = shared.align(C)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(C))
+    assert float(s) == 1.0 and float(jnp.abs(R - jnp.eye(3)).max()) == 0.0
+    np.testing.assert_allclose(shared.approximate(C, 0), model.mean)
+
+
+@pytest.mark.slow
+def test_shared_frame_model_fits_partial_scans_with_a_known_pose():
+    """A model built in the frame its training shapes share (no Procrustes; shuffled raw scans,
+    small rotations): its mean is the average of the corresponded shapes, and held-out half
+    scans in that frame are fitted with ``pose=False`` over every point far better than the
+    mean, and than the same model with the pose estimated."""
+    fam = datasets.shape_family(n_shapes=24, n=70, n_modes=3, stds=(0.2, 0.12, 0.06),
+                                rotate=0.05, noise=0.002, seed=4)
+    model, br = sm.build_shape_model(fam.shapes[:20], fam.template, frame="shared", beta=2.0,
+                                     lam=2.0, max_iter=100)
+    assert model.frame == "shared"
+    C = np.asarray(br.result.moved)
+    np.testing.assert_allclose(np.asarray(model.mean), C.mean(0), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(model.aligned), C, atol=1e-12)
+    known = sm.ShapeModelTransform(model, n_modes=6, pose=False)
+    free = sm.ShapeModelTransform(model, n_modes=6)
+    e = {"known": [], "free": [], "mean": []}
+    for i in range(20, 24):
+        truth = np.asarray(fam.truth[i])  # point m of the truth is the template's point m
+        side = np.argsort(-(truth - truth.mean(0)) @ np.array([0.0, 0.6, 0.8]))[:35]
+        X = truth[side] + datasets.anisotropic_noise(35, (0.003, 0.003, 0.015), seed=i)
+        e["known"].append(rmse(acpd.register(X, model.mean, transform=known).moved, truth))
+        e["free"].append(rmse(acpd.register(X, model.mean, transform=free).moved, truth))
+        e["mean"].append(rmse(model.mean, truth))
+    med = {k: float(np.median(v)) for k, v in e.items()}
+    assert med["known"] < 0.5 * med["mean"] and med["known"] < 0.5 * med["free"], e

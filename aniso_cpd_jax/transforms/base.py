@@ -39,7 +39,8 @@ Capabilities, as class attributes (read by ``register``, the command line and sa
 * ``kernel``: the model has a Gaussian-kernel displacement field (``low_rank`` applies; the
   exact kernel costs M^2 memory);
 * ``scale_option``: ``scale=False`` (keep s = 1) is meaningful;
-* ``rotation_init``: ``init="pca"`` has principal-axes rotation candidates to offer;
+* ``rotation_init``: ``init="pca"`` has principal-axes rotation candidates to offer (a class
+  attribute, or a property where an option of the model decides it);
 * ``saved_types``: the NamedTuples of its ``params`` / ``fitted`` (to rebuild a saved result);
 * ``default_starts(noise)``: the starts ``register`` runs when ``starts`` is not given;
 * ``build(low_rank=None, scale=True)``: the model for ``register``'s options.

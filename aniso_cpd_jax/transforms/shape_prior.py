@@ -30,6 +30,13 @@ static options: one compiled program serves every model of the same size.
 Warm-up: the ``"isotropic"`` start fits the similarity alone first (b = 0: rigid CPD on the
 mean shape), which brings a large pose difference into reach before the modes can absorb part
 of it; like rigid+nonrigid the model is *staged* and runs both starts by default.
+
+Known pose (``pose=False``): the scan is already in the model's frame, so the similarity is
+held at the identity in the original units -- in ``register``'s normalised frame the fixed map
+s = y_scale / x_scale, R = I, t = (y_mean - x_mean) / x_scale -- and the M-step is the b step
+alone.  This is the case of a partial scan: with the similarity free, the large-Sigma phase of
+EM moves the mean's centroid onto the seen part's centroid (every posterior is nearly uniform
+then) and the fit can settle there; with the pose known, only the shape is estimated.
 """
 
 from __future__ import annotations
@@ -80,16 +87,23 @@ class ShapePrior(TransformModel):
     """T(y_m) = s R (y_m + Phi_m b) + t under the prior b ~ N(0, diag(variances)).
 
     Built by :class:`aniso_cpd_jax.shape_model.ShapeModelTransform` (which carries the model's
-    arrays); ``n_modes`` is K, ``scale`` estimates s (True) or keeps s = 1 in the original units.
+    arrays); ``n_modes`` is K, ``scale`` estimates s (True) or keeps s = 1 in the original units,
+    ``pose`` estimates the similarity (True) or holds it at the identity of the original units
+    (False: the scan is in the model's frame; the module doc).
     """
 
     name: str = "shape_model"
     n_modes: int = 1
     scale: bool = True
+    pose: bool = True
     #: inner iterations of the anisotropic rotation solver (as :class:`~.rigid.Rigid`)
     n_inner: int = 8
 
-    rotation_init = True
+    @property
+    def rotation_init(self) -> bool:
+        """``init="pca"``'s rotation candidates: only where the pose is estimated."""
+        return self.pose
+
     saved_types = (ShapePriorParams, ShapePriorFitted, RigidParams)
 
     @classmethod
@@ -115,11 +129,17 @@ class ShapePrior(TransformModel):
         var = jnp.asarray(data.variances, Y.dtype)[:K]
         # a mode without variance is held at 0 (its prior precision is huge, not infinite)
         prec = 1.0 / jnp.maximum(var, jnp.finfo(Y.dtype).tiny ** 0.5)
-        return {"Phi": Phi, "prec": prec,
-                "motion": self._rigid.prepare(Y, y_weights, hyper)}
+        aux = {"Phi": Phi, "prec": prec, "motion": self._rigid.prepare(Y, y_weights, hyper)}
+        if not self.pose:  # the identity of the original units, in the normalised frame
+            x_scale = jnp.asarray(hyper.get("x_scale", 1.0), Y.dtype)
+            shift = jnp.asarray(hyper.get("y_mean", 0.0), Y.dtype) - \
+                jnp.asarray(hyper.get("x_mean", 0.0), Y.dtype)
+            aux["fixed"] = RigidParams(R=jnp.eye(d, dtype=Y.dtype), s=y_scale / x_scale,
+                                       t=shift / x_scale + jnp.zeros((d,), Y.dtype))
+        return aux
 
     def init(self, Y, aux):
-        m = self._rigid.init(Y, aux["motion"])
+        m = self._rigid.init(Y, aux["motion"]) if self.pose else aux["fixed"]
         return ShapePriorParams(R=m.R, s=m.s, t=m.t,
                                 b=jnp.zeros((self.n_modes,), Y.dtype))
 
@@ -136,7 +156,9 @@ class ShapePrior(TransformModel):
         return 0.5 * jnp.sum(aux["prec"] * params.b * params.b)
 
     def _motion_step(self, params, aux, Y, X, stats, Sigma, noise, hyper):
-        """The similarity's M-step on the deformed mean Y + Phi b."""
+        """The similarity's M-step on the deformed mean Y + Phi b (held with a known pose)."""
+        if not self.pose:
+            return aux["fixed"]
         return self._rigid.update(RigidParams(R=params.R, s=params.s, t=params.t),
                                   aux["motion"], self._deformed(params, aux, Y), X, stats,
                                   Sigma, noise, hyper)
@@ -219,6 +241,12 @@ class ShapeModelTransform(eqx.Module, TransformSpec):
       n_modes: modes used, 1 <= n_modes <= the model's (default: all).
       scale: estimate the similarity's scale (True, default: a model built with
         ``scale=True`` has unit size) or keep s = 1 in the original units.
+      pose: estimate the similarity (True, default) or hold it at the identity (False): the
+        scan X is already in the frame of the model passed here (its mean and modes in X's
+        units and position), and only the coefficients b are fitted.  For partial scans whose
+        pose is known (a scanner's or a tracker's frame, or an earlier rigid registration),
+        where estimating the pose as well lets the fit slide onto the seen part.  ``scale``
+        then has no effect, and ``init="pca"`` is refused.
 
     The moving set given to ``register`` must be the model's mean, or a shape in the model's
     frame with its points in the model's order (the modes are displacements of those points).
@@ -231,8 +259,10 @@ class ShapeModelTransform(eqx.Module, TransformSpec):
     variances: Float[Array, " K"]
     n_modes: int = eqx.field(static=True)
     scale: bool = eqx.field(static=True)
+    pose: bool = eqx.field(static=True)
 
-    def __init__(self, model, n_modes: int | None = None, *, scale: bool = True):
+    def __init__(self, model, n_modes: int | None = None, *, scale: bool = True,
+                 pose: bool = True):
         for name in ("mean", "modes", "variances"):
             if not hasattr(model, name):
                 raise ValueError(f"model: expected a ShapeModel (with mean, modes and "
@@ -253,6 +283,8 @@ class ShapeModelTransform(eqx.Module, TransformSpec):
                              f"got {n_modes!r}")
         if not isinstance(scale, (bool, np.bool_)):
             raise ValueError(f"scale: must be True or False, got {scale!r}")
+        if not isinstance(pose, (bool, np.bool_)):
+            raise ValueError(f"pose: must be True or False, got {pose!r}")
         if not isinstance(var, jax.core.Tracer):
             v = np.asarray(var)[:n_modes]
             if not np.all(np.isfinite(v)) or np.any(v < 0):
@@ -262,9 +294,10 @@ class ShapeModelTransform(eqx.Module, TransformSpec):
         self.variances = jnp.asarray(var)[:n_modes]
         self.n_modes = int(n_modes)
         self.scale = bool(scale)
+        self.pose = bool(pose)
 
     def transform_model(self) -> ShapePrior:
-        return ShapePrior(n_modes=self.n_modes, scale=self.scale)
+        return ShapePrior(n_modes=self.n_modes, scale=self.scale, pose=self.pose)
 
     def transform_data(self, Y) -> ShapePriorData:
         if tuple(jnp.shape(Y)) != tuple(self.mean.shape):
