@@ -385,7 +385,7 @@ def _chunk_prepare(args, config: Config):
     prob = _problem(su, config)
     theta0 = prob.theta0()
     plan = config.plan
-    start_theta = em.initial_states(prob, theta0, plan.inits)
+    start_theta = em.initial_states(prob, theta0, plan.inits, plan.init)
     states = tuple(em.init_state(prob, start_theta(i), config.max_iter, L, final=True)
                    for L, i in zip(plan.warm_limits, plan.inits))
     return su, prob, states
@@ -679,6 +679,14 @@ def register(
         of them, all in the one compiled program, the best objective winning as for ``starts``
         (names such as ``"isotropic+pca2"``).  For rotations far outside EM's basin of
         convergence (beyond about 90 degrees), at 2^(d-1) + 1 times the cost.
+        ``"partial"`` (models with a pose: rigid, rigid+nonrigid, a shape model): also from
+        placements of X over parts of Y, for an X that covers only part of Y (a partial
+        scan), where the identity start matches the sets' centroids and sizes and the fit
+        settles there.  Eight anchors spread over Y (farthest-point sampling); each
+        placement moves Y so that the anchor's n nearest points (n = the smaller set's size:
+        a scan sampled as densely as the model) land on X's centroid and, where the model
+        estimates a scale, its RMS radius, and starts from 0.05 of the standard Sigma, so
+        its first posteriors are local; names such as ``"cold+part3"``, at 9 times the cost.
       kernel: the non-rigid field's kernel (``transform="nonrigid"``).  ``"gaussian"``
         (default): exp(-|y_i - y_j|^2 / (2 beta^2)), CPD's.  A
         :class:`~aniso_cpd_jax.geodesic.GeodesicKernel` (``faces=`` Y's triangles, or

@@ -521,9 +521,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "fitted jointly, for large rotations)")
     r.add_argument("-n", "--noise", default="anisotropic",
                    choices=tuple(NOISE_MODELS), help="noise model")
-    r.add_argument("--init", default="identity", choices=("identity", "pca"),
+    r.add_argument("--init", default="identity", choices=("identity", "pca", "partial"),
                    help="rigid, rigid+nonrigid: 'pca' also starts from the principal-axes "
-                   "alignments (large rotations; about 5x the cost in 3-D)")
+                   "alignments (large rotations; about 5x the cost in 3-D); 'partial' also from "
+                   "placements of FIXED over parts of MOVING (a partial scan; 9x the cost)")
     r.add_argument("--landmarks", metavar="PAIRS", help="text file of known correspondences, "
                    "one pair per line: MOVING point index, FIXED point index (0-based), "
                    "optionally a confidence")

@@ -38,7 +38,7 @@ __all__ = ["Starts", "Downsample", "EStep", "Landmarks", "START_NAMES", "STRATEG
 START_NAMES = ("cold", "isotropic")
 STRATEGIES = ("auto", "map", "vmap")
 SELECTIONS = ("bic", "objective")
-INITS = ("identity", "pca")
+INITS = ("identity", "pca", "partial")
 ESTEP_KINDS = ("auto", "dense", "local")
 #: ``Starts(coarse="auto")``: the points kept of each set for the starts, and the size from
 #: which both sets must have at least that many points
@@ -82,9 +82,10 @@ class Starts(eqx.Module):
       select: ``"bic"`` (default: the lowest final objective, but the isotropic (CPD) fit is
         kept when no anisotropic fit lowers E by more than the information criterion's price
         of its extra parameters) or ``"objective"`` (the lowest final objective).
-      init: ``"identity"`` (default) or ``"pca"``: also start from each rotation that takes
+      init: ``"identity"`` (default), ``"pca"``: also start from each rotation that takes
         Y's principal axes onto X's (models with a rotation), for rotations beyond EM's basin
-        of convergence.
+        of convergence, or ``"partial"``: also start from placements of X over parts of Y
+        (models with a pose), for an X that covers only part of Y.
       coarse: where the starts run on large sets.  An integer K: every start runs on K points
         drawn from each set larger than K, and only the chosen fit continues on all points,
         until ``tol`` or ``max_iter`` (one start: from the chosen fit's field and Σ; when the
@@ -236,6 +237,7 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
     import jax
 
     from .em import StartPlan
+    from .transforms.rigid import PARTIAL_ANCHORS
 
     names = starts.names
     if names is None:
@@ -250,19 +252,23 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
     cap = max(1, max_iter // 2) if starts.warm_iters in (None, 0) else int(starts.warm_iters)
     limits = tuple(0 if (n == "cold" or same_run) else cap for n in names)
     inits = (0,) * len(names)
-    if starts.init == "pca":
+    if starts.init in ("pca", "partial"):
         if not tcls.rotation_init:
-            raise ValueError(f"init: 'pca' searches over rotations, which the {tcls.name!r} "
-                             f"transform does not estimate")
-        n_cand = 1 + 2 ** (d - 1)  # the identity, then one alignment per choice of signs
-        names = tuple(nm if j == 0 else f"{nm}+pca{j}" for j in range(n_cand) for nm in names)
+            what = "rotations" if starts.init == "pca" else "placements of the pose"
+            raise ValueError(f"init: {starts.init!r} searches over {what}, which the "
+                             f"{tcls.name!r} transform does not estimate")
+        if starts.init == "pca":  # the identity, then one alignment per choice of signs
+            n_cand, tag = 1 + 2 ** (d - 1), "pca"
+        else:  # the identity, then one placement per anchor
+            n_cand, tag = 1 + PARTIAL_ANCHORS, "part"
+        names = tuple(nm if j == 0 else f"{nm}+{tag}{j}" for j in range(n_cand) for nm in names)
         inits = tuple(j for j in range(n_cand) for _ in limits)
         limits = tuple(L for _ in range(n_cand) for L in limits)
     strategy = starts.strategy
     if strategy == "auto":
         strategy = "map" if jax.default_backend() == "cpu" else "vmap"
     return StartPlan(names=names, warm_limits=limits, inits=inits, strategy=strategy,
-                     select=starts.select)
+                     select=starts.select, init=starts.init)
 
 
 def resolve_coarse(starts: Starts, M: int, N: int, n_starts: int, *, downsample=None,

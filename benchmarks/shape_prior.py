@@ -12,6 +12,8 @@ anisotropic noise.  Methods, each scored by the RMSE over *every* vertex of the 
 * ``prior``: ``register(X, model.mean, transform=ShapeModelTransform(model, n_modes=k))``,
   defaults (anisotropic noise);
 * ``prior-iso``: the same with ``noise="isotropic"``;
+* ``partial``, ``partial-iso``: ``prior`` / ``prior-iso`` with ``Starts(init="partial")`` (also
+  starting from placements of the scan over parts of the mean);
 * oracles, for scale: the mean at the truth's best similarity (``mean@pose``) and the truth's
   best k-mode approximation (``k-modes@pose``), both computed from the full noise-free face;
 * ``nonrigid+3lm``, ``prior+3lm``, ``prior-iso+3lm``: the same registrations with three
@@ -112,13 +114,15 @@ def main(argv=None):
     s0, R0, t0_ = sm.procrustes(model.mean, jnp.asarray(template))
     mean_tf = np.asarray(s0 * model.mean @ R0.T + t0_)
     spec = sm.ShapeModelTransform(model, n_modes=a.n_modes)
-    cols = ["before", "nonrigid", "mean", "prior", "prior-iso", "mean@pose", "k-modes@pose",
+    partial = acpd.Starts(init="partial")
+    cols = ["before", "nonrigid", "mean", "prior", "prior-iso", "partial", "partial-iso",
+            "mean@pose", "k-modes@pose",
             "nonrigid+3lm", "prior+3lm", "prior-iso+3lm", "mean-shared", "known-pose",
             "known-pose-iso"]
     rows = []
     print(f"{'face':>4} {'vis':>4} {'view':>4} " + " ".join(f"{c:>13}" for c in cols)
           + f" {'b_maha':>7} {'s':>6}")
-    times = {"nonrigid": [], "prior": [], "prior-iso": [], "known-pose": []}
+    times = {"nonrigid": [], "prior": [], "prior-iso": [], "partial": [], "known-pose": []}
     for i in range(40, 50):
         truth = faces[i]
         s1, R1, t1 = sm.procrustes(model.mean, jnp.asarray(truth))
@@ -141,6 +145,12 @@ def main(argv=None):
                 r_i.moved.block_until_ready()
                 times["prior-iso"].append(time.perf_counter() - tt)
                 tt = time.perf_counter()
+                r_pp = acpd.register(X, model.mean, transform=spec, starts=partial)
+                r_pp.moved.block_until_ready()
+                times["partial"].append(time.perf_counter() - tt)
+                r_pi = acpd.register(X, model.mean, transform=spec, noise="isotropic",
+                                     starts=partial)
+                tt = time.perf_counter()
                 r_k = acpd.register(X, shared.mean, transform=known)
                 r_k.moved.block_until_ready()
                 times["known-pose"].append(time.perf_counter() - tt)
@@ -150,7 +160,8 @@ def main(argv=None):
                            acpd.register(X, model.mean, transform=spec, noise="isotropic",
                                          landmarks=lm)]
                 row = [rms(template, truth), rms(r_nr.moved, truth), rms(mean_tf, truth),
-                       rms(r_p.moved, truth), rms(r_i.moved, truth), rms(oracle_mean, truth),
+                       rms(r_p.moved, truth), rms(r_i.moved, truth), rms(r_pp.moved, truth),
+                       rms(r_pi.moved, truth), rms(oracle_mean, truth),
                        rms(oracle_k, truth)] + [rms(r.moved, truth) for r in with_lm] + \
                     [rms(shared.mean, truth), rms(r_k.moved, truth), rms(r_ki.moved, truth)]
                 rows.append(row)
@@ -170,6 +181,12 @@ def main(argv=None):
               f"prior / prior-iso {c['prior'] / c['prior-iso']:.3f}; prior better than nonrigid "
               f"in {int(np.sum(S[:, j['prior']] < S[:, j['nonrigid']]))} of {len(S)}, than the "
               f"mean in {int(np.sum(S[:, j['prior']] < S[:, j['mean']]))}")
+        print(f"  init='partial': partial / nonrigid {c['partial'] / c['nonrigid']:.3f}, / mean "
+              f"{c['partial'] / c['mean']:.3f}, / partial-iso "
+              f"{c['partial'] / c['partial-iso']:.3f}, partial-iso / mean "
+              f"{c['partial-iso'] / c['mean']:.3f}; partial better than the mean in "
+              f"{int(np.sum(S[:, j['partial']] < S[:, j['mean']]))}, partial-iso in "
+              f"{int(np.sum(S[:, j['partial-iso']] < S[:, j['mean']]))} of {len(S)}")
         print(f"  with 3 landmarks: prior+3lm / nonrigid {c['prior+3lm'] / c['nonrigid']:.3f}, "
               f"/ nonrigid+3lm {c['prior+3lm'] / c['nonrigid+3lm']:.3f}, / mean "
               f"{c['prior+3lm'] / c['mean']:.3f}, / prior-iso+3lm "

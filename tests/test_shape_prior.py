@@ -218,14 +218,37 @@ def test_known_pose_fits_the_shape_in_the_models_frame(model_fam):
     assert e_part < 0.5 * e_mean and e_part < 2 * e_k + 0.01, (e_part, e_mean, e_k)
 
 
+@pytest.mark.slow
+def test_partial_placements_fit_a_third_of_a_shape(model_fam):
+    """``Starts(init="partial")`` with the pose estimated: a third of a held-out shape, posed and
+    scanned with anisotropic noise.  The placements' starts run beside the identity's (one
+    program).  From the identity alone the fit slides onto the seen part and ends worse than
+    the mean at its best pose; with the placements the error over every point, the unseen two
+    thirds included, is a fraction of the mean's."""
+    model, fam = model_fam
+    spec = sm.ShapeModelTransform(model, n_modes=3)
+    X, target = _scan(fam.truth[26], 3)
+    side = np.argsort(-(X - X.mean(0)) @ np.array([0.8, 0.0, 0.6]))[: len(X) // 3]
+    s, R, t = sm.procrustes(model.mean, jnp.asarray(target))
+    e_mean = rmse(s * model.mean @ R.T + t, target)
+    plain = acpd.register(X[side], model.mean, transform=spec)
+    res = acpd.register(X[side], model.mean, transform=spec,
+                        starts=acpd.Starts(init="partial"))
+    assert len(res.starts) == 2 * 9 and "+part" in res.start_name
+    assert_nonincreasing(res)
+    assert rmse(plain.moved, target) > e_mean, (rmse(plain.moved, target), e_mean)
+    assert rmse(res.moved, target) < 0.25 * e_mean, (rmse(res.moved, target), e_mean)
+
+
 def test_known_pose_boundary(model_fam):
     model, fam = model_fam
     X, _ = _scan(fam.truth[24], 5)
     with pytest.raises(ValueError, match="pose"):
         sm.ShapeModelTransform(model, n_modes=2, pose="no")
     spec = sm.ShapeModelTransform(model, n_modes=2, pose=False)
-    with pytest.raises(ValueError, match="init"):
-        acpd.register(X, model.mean, transform=spec, starts=acpd.Starts(init="pca"))
+    for init in ("pca", "partial"):
+        with pytest.raises(ValueError, match="init"):
+            acpd.register(X, model.mean, transform=spec, starts=acpd.Starts(init=init))
 
 
 def test_shared_frame_model_boundary_and_alignment(model_fam):

@@ -140,8 +140,9 @@ def test_every_transform_declares_its_capabilities(name):
         with pytest.raises(ValueError, match="scale"):
             acpd.register(X, X, scale=False, **kw)
     if not cls.rotation_init:
-        with pytest.raises(ValueError, match="init"):
-            acpd.register(X, X, starts=acpd.Starts(init="pca"), **kw)
+        for init in ("pca", "partial"):
+            with pytest.raises(ValueError, match="init"):
+                acpd.register(X, X, starts=acpd.Starts(init=init), **kw)
 
 
 def test_the_command_line_offers_the_registry():

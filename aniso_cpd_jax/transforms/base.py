@@ -26,8 +26,8 @@ Optional (defaults here):
   phase lasts (rigid+nonrigid: the similarity alone).  A model with one is ``staged``: its
   warm-up state is not a fit of the same model, so it is never a candidate result, and its
   starts differ even under isotropic noise;
-* ``init_candidates(params0, X, Y, x_weights, y_weights) -> [params]``: initial states a start may
-  begin from (``register(init="pca")``); ``[params0]``;
+* ``init_candidates(params0, X, Y, x_weights, y_weights, kind) -> [params]``: initial states a
+  start may begin from (``register(init=kind)``, ``"pca"`` or ``"partial"``); ``[params0]``;
 * ``embed(params, aux, index, M)``: parameters on all M model points that reproduce a fit on
   ``Y[index]`` (``downsample`` with ``refine``); unchanged by default;
 * ``parameters(fitted, frame) -> dict``: named parameters in the original frames (``R, s, t``,
@@ -39,8 +39,9 @@ Capabilities, as class attributes (read by ``register``, the command line and sa
 * ``kernel``: the model has a Gaussian-kernel displacement field (``low_rank`` applies; the
   exact kernel costs M^2 memory);
 * ``scale_option``: ``scale=False`` (keep s = 1) is meaningful;
-* ``rotation_init``: ``init="pca"`` has principal-axes rotation candidates to offer (a class
-  attribute, or a property where an option of the model decides it);
+* ``rotation_init``: the model estimates a pose, so ``init="pca"`` (principal-axes rotations) and
+  ``init="partial"`` (placements over parts of Y) have candidates to offer (a class attribute,
+  or a property where an option of the model decides it);
 * ``saved_types``: the NamedTuples of its ``params`` / ``fitted`` (to rebuild a saved result);
 * ``default_starts(noise)``: the starts ``register`` runs when ``starts`` is not given;
 * ``build(low_rank=None, scale=True)``: the model for ``register``'s options.
@@ -118,8 +119,8 @@ class TransformModel(abc.ABC):
     def penalty(self, params, aux, hyper):
         return 0.0
 
-    def init_candidates(self, params0, X, Y, x_weights, y_weights) -> list:
-        """Initial states a start may begin from (``register(init=...)``); [params0] here."""
+    def init_candidates(self, params0, X, Y, x_weights, y_weights, kind="pca") -> list:
+        """Initial states a start may begin from (``register(init=kind)``); [params0] here."""
         return [params0]
 
     def step(self, params, aux, Y, X, stats, Sigma, noise, hyper, warm=None):

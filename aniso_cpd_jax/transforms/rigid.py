@@ -58,7 +58,9 @@ from ..landmarks import fold_landmarks
 from .base import TransformModel
 
 __all__ = ["Rigid", "RigidParams", "procrustes", "rigid_moments", "rigid_rotation_step",
-           "cayley", "principal_alignments", "rotation_candidates"]
+           "cayley", "principal_alignments", "rotation_candidates",
+           "partial_regions", "partial_candidates", "pose_candidates", "PARTIAL_ANCHORS",
+           "PARTIAL_SIGMA"]
 
 
 class RigidParams(NamedTuple):
@@ -136,6 +138,71 @@ def rotation_candidates(params0, X, Y, x_weights, y_weights):
     """params0 and params0 moved by each principal-axes alignment (R, and t matching the means)."""
     mx, my, Rs = principal_alignments(X, Y, x_weights, y_weights)
     return [params0] + [params0._replace(R=R, t=mx - params0.s * (R @ my)) for R in Rs]
+
+
+#: ``register(init="partial")``: the anchors spread over Y, one placement of X each
+PARTIAL_ANCHORS = 8
+#: the placements' starting Sigma, a fraction of the standard start's (all pairs of points):
+#: small enough that the first posteriors are local to the placement, so EM refines it instead
+#: of sliding every start back to matching the sets' centroids
+PARTIAL_SIGMA = 0.05
+
+
+def partial_regions(X, Y, x_weights, y_weights, n_anchors: int):
+    """Where a partial X may lie on Y: (mu_x, rms_x, centres (K, d), rms (K,)).
+
+    K = ``n_anchors`` anchor points spread over Y by farthest-point sampling (from the point
+    nearest Y's weighted mean); region k is anchor k's n nearest points of Y, n the smaller
+    number of points of positive weight in X and Y (a scan sampled as densely as the model
+    covers as many of its points as it has), with its weighted centroid and RMS radius;
+    mu_x, rms_x are X's.  No derivative (a start needs none); one loop, no unrolling."""
+    sg = jax.lax.stop_gradient
+    X, Y, xw, yw = sg(X), sg(Y), sg(x_weights), sg(y_weights)
+    live = yw > 0
+    n = jnp.minimum(jnp.sum(live), jnp.sum(xw > 0))
+    mx = (xw @ X) / jnp.sum(xw)
+    rx = jnp.sqrt((xw @ jnp.sum((X - mx) ** 2, axis=1)) / jnp.sum(xw))
+    my = (yw @ Y) / jnp.sum(yw)
+    far = jnp.asarray(jnp.inf, Y.dtype)
+    sq = lambda j: jnp.where(live, jnp.sum((Y - Y[j]) ** 2, axis=1), far)  # noqa: E731
+    first = jnp.argmin(jnp.where(live, jnp.sum((Y - my) ** 2, axis=1), far))
+
+    def pick(k, carry):
+        idx, dmin = carry
+        j = jnp.argmax(jnp.where(live, dmin, -1.0)).astype(jnp.int32)
+        return idx.at[k].set(j), jnp.minimum(dmin, sq(j))
+
+    idx0 = jnp.zeros((n_anchors,), jnp.int32).at[0].set(first.astype(jnp.int32))
+    idx, _ = lax.fori_loop(1, n_anchors, pick, (idx0, sq(first)))
+
+    def region(j):
+        d2 = sq(j)
+        w = jnp.where(d2 <= jnp.sort(d2)[n - 1], yw, 0.0)
+        c = (w @ Y) / jnp.sum(w)
+        return c, jnp.sqrt((w @ jnp.sum((Y - c) ** 2, axis=1)) / jnp.sum(w))
+
+    cs, rs = jax.vmap(region)(idx)
+    return mx, rx, cs, rs
+
+
+def partial_candidates(params0, X, Y, x_weights, y_weights, *, scale: bool):
+    """params0 and, per region of :func:`partial_regions`, params0 moved so that the region
+    lands on X: its centroid onto X's and, with ``scale``, its RMS radius onto X's (the
+    rotation kept).  For a partial X, whose centroid and size are not Y's."""
+    mx, rx, cs, rs = partial_regions(X, Y, x_weights, y_weights, PARTIAL_ANCHORS)
+    out = [params0]
+    for k in range(PARTIAL_ANCHORS):
+        s = params0.s * rx / jnp.maximum(rs[k], jnp.finfo(rs.dtype).tiny) if scale else params0.s
+        out.append(params0._replace(s=s, t=mx - s * (params0.R @ cs[k])))
+    return out
+
+
+def pose_candidates(kind: str, params0, X, Y, x_weights, y_weights, *, scale: bool):
+    """The initial states of ``register(init=kind)`` for a model with a similarity (R, s, t):
+    ``"pca"`` principal-axes rotations, ``"partial"`` placements over parts of Y."""
+    if kind == "partial":
+        return partial_candidates(params0, X, Y, x_weights, y_weights, scale=scale)
+    return rotation_candidates(params0, X, Y, x_weights, y_weights)
 
 
 def _precision(Sigma):
@@ -467,8 +534,8 @@ class Rigid(TransformModel):
     def apply(self, params, aux, Y):
         return params.s * (Y @ params.R.T) + params.t
 
-    def init_candidates(self, params0, X, Y, x_weights, y_weights):
-        return rotation_candidates(params0, X, Y, x_weights, y_weights)
+    def init_candidates(self, params0, X, Y, x_weights, y_weights, kind="pca"):
+        return pose_candidates(kind, params0, X, Y, x_weights, y_weights, scale=self.scale)
 
     def penalty(self, params, aux, hyper):
         return jnp.zeros((), params.R.dtype)

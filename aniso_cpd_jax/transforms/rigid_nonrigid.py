@@ -36,7 +36,7 @@ from ..landmarks import fold_landmarks
 from ..noise import NOISE_MODELS
 from .base import TransformModel
 from .nonrigid import Nonrigid, NonrigidFitted, NonrigidParams
-from .rigid import Rigid, RigidParams, rotation_candidates
+from .rigid import Rigid, RigidParams, pose_candidates
 
 __all__ = ["RigidNonrigid", "RigidNonrigidParams", "RigidNonrigidFitted"]
 
@@ -104,8 +104,9 @@ class RigidNonrigid(TransformModel):
         m = self._rigid.init(Y, aux["motion"])
         return RigidNonrigidParams(R=m.R, s=m.s, t=m.t, W=jnp.zeros_like(Y))
 
-    def init_candidates(self, params0, X, Y, x_weights, y_weights):
-        return rotation_candidates(params0, X, Y, x_weights, y_weights)
+    def init_candidates(self, params0, X, Y, x_weights, y_weights, kind="pca"):
+        # the scale is held (the class doc): a placement moves t only
+        return pose_candidates(kind, params0, X, Y, x_weights, y_weights, scale=False)
 
     def _deformed(self, params, aux, Y):
         return self._field.apply(NonrigidParams(W=params.W), aux["field"], Y)

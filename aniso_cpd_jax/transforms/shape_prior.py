@@ -54,7 +54,7 @@ from jaxtyping import Array, Float
 from ..kernels import interpolate_inverse, shape_interpolate
 from ..landmarks import fold_landmarks
 from .base import TransformModel, TransformSpec
-from .rigid import Rigid, RigidParams, _precision, rotation_candidates
+from .rigid import Rigid, RigidParams, _precision, pose_candidates
 
 __all__ = ["ShapeModelTransform", "ShapePrior", "ShapePriorParams", "ShapePriorFitted",
            "ShapePriorData"]
@@ -143,8 +143,8 @@ class ShapePrior(TransformModel):
         return ShapePriorParams(R=m.R, s=m.s, t=m.t,
                                 b=jnp.zeros((self.n_modes,), Y.dtype))
 
-    def init_candidates(self, params0, X, Y, x_weights, y_weights):
-        return rotation_candidates(params0, X, Y, x_weights, y_weights)
+    def init_candidates(self, params0, X, Y, x_weights, y_weights, kind="pca"):
+        return pose_candidates(kind, params0, X, Y, x_weights, y_weights, scale=self.scale)
 
     def _deformed(self, params, aux, Y):
         return Y + jnp.einsum("mdk,k->md", aux["Phi"], params.b)
