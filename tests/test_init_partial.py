@@ -69,7 +69,7 @@ def test_regions_and_placements():
     assert 0 < PARTIAL_SIGMA < 1
 
 
-@pytest.mark.parametrize("scale", [True, False])
+@pytest.mark.parametrize("scale", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_partial_scan_pose_recovered(scale):
     X, Y, R, t = _partial_scan()
     base = acpd.register(X, Y, transform="rigid", scale=scale)
@@ -84,12 +84,35 @@ def test_partial_scan_pose_recovered(scale):
     assert float(res.objective) < float(base.objective)
 
 
+@pytest.mark.slow
 def test_partial_under_jit_matches_eager():
     X, Y, _, _ = _partial_scan(seed=0, n=200, keep=70)
     kw = dict(transform="rigid", starts=PARTIAL, max_iter=40)
     eager = acpd.register(X, Y, **kw)
     jitted = jax.jit(lambda X, Y: acpd.register(X, Y, **kw).moved)(jnp.asarray(X), jnp.asarray(Y))
     np.testing.assert_allclose(jitted, eager.moved, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_partial_with_padding_equals_unpadded():
+    """Weight-0 padding points (``pad_to``, the command line's default) are never anchors nor
+    counted in a region, so the placements and the result are the unpadded run's."""
+    X, Y, _, _ = _partial_scan(seed=0, n=150, keep=53)
+    kw = dict(transform="rigid", starts=PARTIAL, max_iter=40)
+    a = acpd.register(X, Y, **kw)
+    b = acpd.register(X, Y, pad_to="bucket", **kw)
+    assert b.start_name == a.start_name
+    np.testing.assert_allclose(b.R, a.R, atol=1e-9)
+    np.testing.assert_allclose(b.t, a.t, atol=1e-9)
+    np.testing.assert_allclose(b.moved, a.moved, atol=1e-9)
+
+
+def test_the_command_line_offers_it():
+    from aniso_cpd_jax.cli import build_parser
+
+    args = build_parser().parse_args([
+        "register", "a.txt", "b.txt", "-o", "c.txt", "--init", "partial"])
+    assert args.init == "partial"
 
 
 def test_partial_refused_without_a_pose():
