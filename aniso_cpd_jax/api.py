@@ -40,7 +40,7 @@ from .options import (
 )
 from .result import Frame, RegistrationResult, unpad_result
 from .transforms import TRANSFORM_MODELS, TransformModel, TransformSpec, make_transform, transform_class
-from .transforms.geodesic import GeodesicNonrigid
+from .transforms.geodesic import GeodesicNonrigid, GeodesicRigidNonrigid
 
 __all__ = ["register", "RegistrationResult", "bucket_size", "TRANSFORMS", "NOISES", "ORDERS", "STARTS",
            "STARTS_STRATEGIES", "SELECTIONS"]
@@ -687,7 +687,7 @@ def register(
         a scan sampled as densely as the model) land on X's centroid and, where the model
         estimates a scale, its RMS radius, and starts from 0.05 of the standard Sigma, so
         its first posteriors are local; names such as ``"cold+part3"``, at 9 times the cost.
-      kernel: the non-rigid field's kernel (``transform="nonrigid"``).  ``"gaussian"``
+      kernel: the non-rigid field's kernel (``transform="nonrigid"`` or ``"rigid+nonrigid"``).  ``"gaussian"``
         (default): exp(-|y_i - y_j|^2 / (2 beta^2)), CPD's.  A
         :class:`~aniso_cpd_jax.geodesic.GeodesicKernel` (``faces=`` Y's triangles, or
         ``neighbors=k``): the Gaussian of the distance *along* Y's mesh or graph, with the
@@ -749,9 +749,9 @@ def register(
     if not (isinstance(kernel, str) and kernel == "gaussian"):
         if not isinstance(kernel, GeodesicKernel):
             raise ValueError(f"kernel: must be 'gaussian' or a GeodesicKernel, got {kernel!r}")
-        if transform != "nonrigid":
-            raise ValueError(f"kernel: a geodesic kernel applies to transform='nonrigid', got "
-                             f"transform={transform!r}")
+        if transform not in ("nonrigid", "rigid+nonrigid"):
+            raise ValueError(f"kernel: a geodesic kernel applies to transform='nonrigid' or "
+                             f"'rigid+nonrigid', got transform={transform!r}")
         if downsample is not None:
             raise ValueError("downsample: not supported with a geodesic kernel (the kernel "
                              "is built on every model point's mesh or graph)")
@@ -818,10 +818,11 @@ def register(
     scal = lambda v: jnp.asarray(v, dt)  # noqa: E731
     args = (X, Y, x_weights, y_weights, scal(beta), scal(lam), scal(w), scal(tol),
             lms, None if lms is None else scal(lm_alpha), x_cov, tdata)
-    if geodesic is not None:  # the non-rigid model with the geodesic kernel
-        transform = GeodesicNonrigid(low_rank=None if low_rank is None else int(low_rank),
-                                     neighbors=geodesic.neighbors or 0, dim=geodesic.dim,
-                                     method=geodesic.method)
+    if geodesic is not None:  # the model's field with the geodesic kernel
+        gkw = dict(low_rank=None if low_rank is None else int(low_rank),
+                   neighbors=geodesic.neighbors or 0, dim=geodesic.dim, method=geodesic.method)
+        transform = (GeodesicNonrigid(**gkw) if transform == "nonrigid" else
+                     GeodesicRigidNonrigid(scale=scale, **gkw))
     config = Config(transform=transform, noise=noise, max_iter=int(max_iter),
                     normalize=bool(normalize),
                     low_rank=None if low_rank is None else int(low_rank), order=order,

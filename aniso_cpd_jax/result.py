@@ -171,6 +171,13 @@ class RegistrationResult(eqx.Module):
         return self._parameter("V")
 
     @property
+    def U(self) -> Float[Array, "M d"]:
+        """Geodesic-kernel fits (non-rigid and rigid+nonrigid): the fitted displacement of every
+        model point in Y's units, moved = y + U (rigid+nonrigid: s R (y + U) + t), in the
+        original frames."""
+        return self._parameter("U")
+
+    @property
     def B(self) -> Float[Array, "d d"]:
         """Affine: linear part, T(y) = B y + t."""
         return self._parameter("B")

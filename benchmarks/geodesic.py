@@ -14,6 +14,11 @@ and the kernel's one-off set-up, from warm runs of 10 and 210 iterations (the fa
     python benchmarks/geodesic.py                       # 10 seeds, beta 2 and 1, rank 100
     python benchmarks/geodesic.py --seeds 20 --betas 2 1 0.7 --rank 0   # 0: the exact kernel
     python benchmarks/geodesic.py --bcpd /path/to/bcpd  # also BCPD, Gaussian and geodesic (-G)
+    python benchmarks/geodesic.py --rotate 70 --transform rigid+nonrigid --betas 1
+
+``--rotate DEG`` turns the observed hand (and the truth) by DEG degrees about the origin and
+shifts it by (0.4, -0.2), out of the non-rigid model's reach; ``--transform rigid+nonrigid``
+registers every kernel with the joint similarity + deformation model instead.
 
 With ``--bcpd`` the same cases also go to BCPD (Hirose; its geodesic kernel is GBCPD's ``-G
 geodesic,tau,k,r`` on its own k-nearest-neighbour graph of the model, k = ``--neighbors``, r
@@ -47,6 +52,16 @@ def rms(A, B):
     return float(np.sqrt(np.mean(np.sum((np.asarray(A) - np.asarray(B)) ** 2, axis=1))))
 
 
+def turned(P, degrees):
+    """P (n, 2) turned by ``degrees`` about the origin and shifted by (0.4, -0.2); P itself
+    for 0."""
+    if not degrees:
+        return P
+    th = np.deg2rad(degrees)
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    return P @ R.T + np.array([0.4, -0.2])
+
+
 def run_bcpd(binary, X, Y, beta, extra=()):
     """BCPD on (X fixed, Y moving): (moved Y, iterations, whole-process seconds)."""
     with tempfile.TemporaryDirectory() as d:
@@ -72,6 +87,10 @@ def main(argv=None):
     ap.add_argument("--rank", type=int, default=100, help="low_rank of both kernels (0: exact)")
     ap.add_argument("--neighbors", type=int, default=6,
                     help="the graph's k (6: no edge between fingers at this spacing; 8 has one)")
+    ap.add_argument("--rotate", type=float, default=0.0,
+                    help="turn the observed hand by this many degrees (and shift it)")
+    ap.add_argument("--transform", default="nonrigid", choices=("nonrigid", "rigid+nonrigid"),
+                    help="the transform every kernel is registered with")
     ap.add_argument("--cost-only", action="store_true",
                     help="only the EM iteration's cost and the kernel set-up (no seeds)")
     ap.add_argument("--success", type=float, default=0.05,
@@ -100,12 +119,13 @@ def main(argv=None):
     for seed in range(0 if a.cost_only else a.seeds):
         c = datasets.articulated_case(seed)
         f = c.part == c.bent
+        X, truth = turned(c.X, a.rotate), turned(c.truth, a.rotate)
 
         def record(name, beta, m, iters, dt, timed):
             """One run's errors against the truth, its time per iteration (when ``timed``)."""
             if timed:
                 per_it.setdefault((name, beta), []).append(dt / max(iters, 1))
-            ef, ea = rms(m[f], c.truth[f]), rms(m, c.truth)
+            ef, ea = rms(m[f], truth[f]), rms(m, truth)
             res.setdefault((name, beta), []).append((ef, ea))
             print(f"{seed:>4} {beta:>5.2f} {name:>9} {ef:>8.4f} {ea:>8.4f} {iters:>5} "
                   f"{dt:>6.2f}", flush=True)
@@ -113,7 +133,8 @@ def main(argv=None):
         for beta in a.betas:
             for name, kern in kernels.items():
                 t0 = time.perf_counter()
-                r = acpd.register(c.X, c.Y, beta=beta, low_rank=rank, kernel=kern)
+                r = acpd.register(X, c.Y, beta=beta, low_rank=rank, kernel=kern,
+                                  transform=a.transform)
                 r.moved.block_until_ready()
                 dt = time.perf_counter() - t0
                 # warm from seed 1 (seed 0 compiled)
@@ -125,7 +146,7 @@ def main(argv=None):
                                                   f"{a.bcpd_radius:g}")}
             for name, extra in peers.items():
                 bb = beta * (np.sqrt(c.Y.shape[1]) if a.bcpd_beta_frame == "ours" else 1.0)
-                record(name, beta, *run_bcpd(a.bcpd, c.X, c.Y, bb, extra), True)
+                record(name, beta, *run_bcpd(a.bcpd, X, c.Y, bb, extra), True)
     # the EM iteration's own cost and the kernel's one-off cost, from warm runs of two
     # lengths (one start, tol=0: every iteration runs; the faster of two runs of each)
     c = datasets.articulated_case(0)
@@ -135,15 +156,17 @@ def main(argv=None):
             ts = {10: [], 210: []}
             for n in (10, 210, 10, 210, 10, 210):  # the first of each length compiles
                 t0 = time.perf_counter()
-                r = acpd.register(c.X, c.Y, beta=beta, low_rank=rank, kernel=kern, tol=0.0,
-                                  max_iter=n, starts=("cold",))
+                r = acpd.register(turned(c.X, a.rotate), c.Y, beta=beta, low_rank=rank,
+                                  kernel=kern, tol=0.0, max_iter=n, starts=("cold",),
+                                  transform=a.transform)
                 r.moved.block_until_ready()
                 ts[n].append(time.perf_counter() - t0)
             short, long_ = min(ts[10][1:]), min(ts[210][1:])
             it = (long_ - short) / 200
             cost[(name, beta)] = (it, short - 10 * it)
     print(f"\n{len(datasets.hand2d()[0])} model points; rank {a.rank or 'exact'}; success: bent "
-          f"finger RMSE < {a.success}")
+          f"finger RMSE < {a.success}; transform {a.transform}, observed hand turned by "
+          f"{a.rotate:g} degrees")
     if a.cost_only:
         for (name, beta), (it, setup) in cost.items():
             print(f"beta {beta:>4.2f} {name:>9}: EM iteration "

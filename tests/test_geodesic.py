@@ -140,6 +140,39 @@ def test_registration_with_the_geodesic_kernel():
 
 
 @pytest.mark.slow
+def test_rigid_plus_nonrigid_with_the_geodesic_kernel(tmp_path):
+    """transform="rigid+nonrigid" with a geodesic kernel: the articulated hand turned by 70
+    degrees, out of the non-rigid model's reach.  The joint model with the geodesic field
+    registers the bent finger far better than with the Gaussian field (measured 0.023 against
+    0.126 on this seed); EM is monotone; the exported R, s, t and U reproduce ``moved``; new
+    points, the saved fit and its reload agree."""
+    c = datasets.articulated_case(0)
+    th = np.deg2rad(70.0)
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    X, truth = c.X @ R.T + [0.4, -0.2], c.truth @ R.T + [0.4, -0.2]
+    f = c.part == c.bent
+    kw = dict(transform="rigid+nonrigid", beta=1.0, low_rank=100)
+    geo = acpd.register(X, c.Y, kernel=acpd.GeodesicKernel(neighbors=6), **kw)
+    gau = acpd.register(X, c.Y, **kw)
+    assert_nonincreasing(geo)
+    e_geo = rmse(np.asarray(geo.moved)[f], truth[f])
+    e_gau = rmse(np.asarray(gau.moved)[f], truth[f])
+    assert e_geo < 0.5 * e_gau and e_geo < 0.05, (e_geo, e_gau)
+    # the rotation: the turn (the field takes up a few degrees of it along with the bend)
+    angle = np.degrees(np.arctan2(float(geo.R[1, 0]), float(geo.R[0, 0])))
+    assert abs(angle - 70.0) < 8.0, angle
+    again = float(geo.s) * (c.Y + np.asarray(geo.U)) @ np.asarray(geo.R).T + np.asarray(geo.t)
+    np.testing.assert_allclose(again, np.asarray(geo.moved), atol=1e-10)
+    np.testing.assert_allclose(np.asarray(geo.transform(c.Y)), np.asarray(geo.moved),
+                               atol=1e-12)
+    geo.save(tmp_path / "fit.npz")
+    back = acpd.load_result(tmp_path / "fit.npz")
+    Z = c.Y[:40] + 0.003
+    np.testing.assert_allclose(np.asarray(back.transform(Z)), np.asarray(geo.transform(Z)),
+                               atol=1e-12)
+
+
+@pytest.mark.slow
 def test_mesh_kernel_jit_and_gradient():
     """faces=: a jitted registration of a small sheet equals the plain call; the implicit
     gradient of a loss of the result w.r.t. X is finite and matches central differences."""

@@ -34,7 +34,13 @@ from aniso_cpd_jax.estep import estep
 from aniso_cpd_jax.landmarks import landmark_energy, make_landmarks
 from aniso_cpd_jax.noise import NOISE_MODELS, relative_floor
 from aniso_cpd_jax.percov import estep_cov, percov_objective
-from aniso_cpd_jax.transforms import SAVED_MODELS, GeodesicNonrigid, ShapePrior, ShapePriorData
+from aniso_cpd_jax.transforms import (
+    SAVED_MODELS,
+    GeodesicNonrigid,
+    GeodesicRigidNonrigid,
+    ShapePrior,
+    ShapePriorData,
+)
 
 M, N, D = 14, 17, 3
 
@@ -63,6 +69,10 @@ DIRECTIONS = {
                        ("t", D, lambda p, p0, v: p._replace(t=p.t + v, W=p0.W)),
                        ("W", M * D, lambda p, p0, v: p._replace(W=p.W + v.reshape(M, D)))],
     "nonrigid-geodesic": [("W", M * D, lambda p, p0, v: p._replace(W=p.W + v.reshape(M, D)))],
+    "rigid+nonrigid-geodesic": [
+        ("R", 3, lambda p, p0, v: p._replace(R=_rot(p.R, v), W=p0.W)),
+        ("t", D, lambda p, p0, v: p._replace(t=p.t + v, W=p0.W)),
+        ("W", M * D, lambda p, p0, v: p._replace(W=p.W + v.reshape(M, D)))],
     # the shape-model prior's sweep: the similarity at the previous b, then b
     "shape_model": [("R", 3, lambda p, p0, v: p._replace(R=_rot(p.R, v), b=p0.b)),
                     ("s", 1, lambda p, p0, v: p._replace(s=p.s + v[0], b=p0.b)),
@@ -112,8 +122,10 @@ def _problem(name, noise, variant, seed=0):
             variances=jnp.asarray([0.3, 0.1, 0.05, 0.01]))
         hyper["y_scale"] = jnp.asarray(1.3)
         tm = ShapePrior(n_modes=N_MODES)
-    if cls is GeodesicNonrigid:  # the heat kernel of Y's 4-nearest-neighbour graph
+    if cls is GeodesicNonrigid:  # the geodesic kernel of Y's 4-nearest-neighbour graph
         tm = GeodesicNonrigid(neighbors=4)
+    if cls is GeodesicRigidNonrigid:  # the joint model with that kernel
+        tm = GeodesicRigidNonrigid(neighbors=4)
     if any(f.name == "n_inner" for f in dataclasses.fields(tm)):
         tm = dataclasses.replace(tm, n_inner=40)  # the rotation's Newton iterations converge
     ones_x, ones_y = jnp.ones(N), jnp.ones(M)
@@ -164,9 +176,9 @@ def test_transform_mstep_zeroes_grad_Q(name, noise, variant):
     p0 = tm.update(p_init, aux, Y, X, st, Sigma, nm, hyper)
     p0 = jax.tree_util.tree_map(lambda a: a + 0.03 * jnp.sin(jnp.arange(a.size).reshape(a.shape)
                                                              + 1.0), p0)
-    if name in ("rigid", "rigid+nonrigid", "shape_model"):
+    if name in ("rigid", "rigid+nonrigid", "rigid+nonrigid-geodesic", "shape_model"):
         p0 = p0._replace(R=_rot(jnp.eye(D), jnp.array([0.2, -0.1, 0.15])))
-    if name == "rigid+nonrigid":
+    if name.startswith("rigid+nonrigid"):
         p0 = p0._replace(s=p_init.s)  # held (aux's s_fixed)
     p1 = tm.update(p0, aux, Y, X, st, Sigma, nm, hyper)
     Q = _q_transform(tm, aux, Y, Sigma, st, hyper)

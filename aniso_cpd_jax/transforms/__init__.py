@@ -2,7 +2,7 @@
 
 from .affine import Affine, AffineParams
 from .base import TransformModel, TransformSpec
-from .geodesic import GeodesicFitted, GeodesicNonrigid
+from .geodesic import GeodesicFitted, GeodesicNonrigid, GeodesicRigidNonrigid
 from .nonrigid import Nonrigid, NonrigidFitted, NonrigidParams
 from .rigid import Rigid, RigidParams
 from .rigid_nonrigid import RigidNonrigid, RigidNonrigidFitted, RigidNonrigidParams
@@ -12,6 +12,7 @@ __all__ = ["TransformModel", "TransformSpec", "Nonrigid", "NonrigidParams", "Non
            "Rigid", "RigidParams", "Affine", "AffineParams", "RigidNonrigid",
            "RigidNonrigidParams", "RigidNonrigidFitted", "ShapePrior", "ShapePriorParams",
            "ShapePriorFitted", "ShapePriorData", "GeodesicNonrigid", "GeodesicFitted",
+           "GeodesicRigidNonrigid",
            "TRANSFORM_MODELS", "SAVED_MODELS",
            "make_transform", "transform_class"]
 
@@ -22,9 +23,10 @@ TRANSFORM_MODELS: dict[str, type[TransformModel]] = {
 
 #: every model a saved result may hold: the named ones and those ``register`` builds from an
 #: object (a shape model's prior, a :class:`TransformSpec`; the non-rigid model with a
-#: geodesic kernel, ``register(kernel=GeodesicKernel(...))``)
+#: geodesic kernel, ``register(kernel=GeodesicKernel(...))``, and the joint model with one)
 SAVED_MODELS: dict[str, type[TransformModel]] = {
-    **TRANSFORM_MODELS, ShapePrior.name: ShapePrior, GeodesicNonrigid.name: GeodesicNonrigid}
+    **TRANSFORM_MODELS, ShapePrior.name: ShapePrior, GeodesicNonrigid.name: GeodesicNonrigid,
+    GeodesicRigidNonrigid.name: GeodesicRigidNonrigid}
 
 
 def transform_class(name) -> type[TransformModel]:

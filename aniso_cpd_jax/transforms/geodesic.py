@@ -26,8 +26,9 @@ from jax import lax
 from ..geodesic import distance_kernel, graph_distances, graph_operator, heat_kernel, mesh_operator
 from ..kernels import interpolate_inverse, shape_interpolate
 from .nonrigid import EXACT_TOL, FACTORED_MIN_M, Nonrigid, NonrigidParams, _exact_rank
+from .rigid_nonrigid import RigidNonrigid, RigidNonrigidFitted, RigidNonrigidParams
 
-__all__ = ["GeodesicNonrigid", "GeodesicFitted"]
+__all__ = ["GeodesicNonrigid", "GeodesicFitted", "GeodesicRigidNonrigid"]
 
 
 class GeodesicFitted(NamedTuple):
@@ -89,3 +90,31 @@ class GeodesicNonrigid(Nonrigid):
         """U, the fitted displacement of every model point in Y's units (moved = y + U before
         the change of frame to X's)."""
         return {"U": fitted.U * frame.y_scale[..., None, None]}
+
+
+@dataclass(frozen=True)
+class GeodesicRigidNonrigid(RigidNonrigid):
+    """T = s R (y + G W) + t (``transform="rigid+nonrigid"``) with G the geodesic kernel of
+    :class:`GeodesicNonrigid` (Y's mesh, or its ``neighbors``-nearest-neighbour graph): the
+    similarity and its ECM sweep are :class:`~.rigid_nonrigid.RigidNonrigid`'s, which reaches
+    the field only through its ``_field`` model, so the deformation, its M-W step, new points
+    (interpolated from the model points) and saved fits are the geodesic field's."""
+
+    name: str = "rigid+nonrigid-geodesic"
+    neighbors: int = 0
+    dim: int = 2
+    method: str = "distance"
+
+    saved_types = (RigidNonrigidParams, RigidNonrigidFitted, GeodesicFitted)
+
+    @property
+    def _field(self):
+        return GeodesicNonrigid(low_rank=self.low_rank, neighbors=self.neighbors, dim=self.dim,
+                                method=self.method)
+
+    def parameters(self, fitted, frame):
+        """R, s, t in the original frames and U, the deformation's displacement of every model
+        point in Y's units (T(y_m) = s R (y_m + U_m) + t in the original frames)."""
+        p = self._rigid.parameters(fitted.motion, frame)
+        p.update(self._field.parameters(fitted.field, frame))
+        return p
