@@ -326,6 +326,16 @@ def _register_files(args) -> int:
         raise io.PointFileError(f"FIXED {args.fixed} has {X.shape[1]}-D points, MOVING "
                                 f"{args.moving} {Y.shape[1]}-D: both sets need the same "
                                 f"dimension")
+    kernel = "gaussian"
+    if args.geodesic is not None:  # the field's kernel along MOVING's mesh or graph
+        from .geodesic import GeodesicKernel
+
+        if args.geodesic == 0:
+            kernel = GeodesicKernel(faces=io.load_mesh(args.moving)[1])
+        else:
+            kernel = GeodesicKernel(neighbors=args.geodesic)
+        if args.downsample == "auto":  # the kernel is built on every model point's graph
+            args.downsample = "none"
     low_rank, downsample = _size_rule(len(Y), len(X), args.low_rank, args.downsample)
     if not transform_class(args.transform).kernel:
         low_rank = None
@@ -345,7 +355,7 @@ def _register_files(args) -> int:
                 starts=Starts(names=starts, init=args.init,
                               coarse=None if args.coarse == "none" else args.coarse),
                 estep=EStep(kind=args.estep),
-                pad_to=None if args.pad == "none" else "bucket")
+                pad_to=None if args.pad == "none" else "bucket", kernel=kernel)
     if args.landmarks:
         opts["landmarks"] = Landmarks(*_read_landmarks(args.landmarks), alpha=args.landmark_alpha)
     if args.x_cov:
@@ -362,7 +372,8 @@ def _register_files(args) -> int:
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))  # noqa: E731
     say(f"fixed {args.fixed}: {len(X)} points; moving {args.moving}: {len(Y)} points; "
         f"{args.transform}, {args.noise} noise, "
-        f"{'exact kernel' if low_rank is None else f'rank-{low_rank} kernel'}"
+        f"{'exact' if low_rank is None else f'rank-{low_rank}'}"
+        f"{' geodesic' if args.geodesic is not None else ''} kernel"
         f"{'' if downsample is None else f', {downsample} points of each set'}")
     prog = Progress(args.max_iter, args.quiet)
     t0 = time.perf_counter()
@@ -377,7 +388,11 @@ def _register_files(args) -> int:
         if args.save_result:
             meta = {"fixed": str(args.fixed), "moving": str(args.moving),
                     "options": {k: _jsonable(v) for k, v in opts.items()
-                                if k not in ("landmarks", "x_cov")}}
+                                if k not in ("landmarks", "x_cov", "kernel")}}
+            if args.geodesic is not None:
+                meta["options"]["kernel"] = (
+                    "geodesic, MOVING's mesh" if args.geodesic == 0 else
+                    f"geodesic, {args.geodesic}-nearest-neighbour graph of MOVING")
             if args.landmarks:
                 meta["landmarks"] = str(args.landmarks)
             if args.x_cov:
@@ -538,6 +553,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="add surface-aware covariances from FIXED's local geometry "
                    "(tangent_scale TS, e.g. 0.3-1): for scans that sample one surface "
                    "independently; hurts one-to-one data")
+    r.add_argument("--geodesic", type=_nonneg_int, default=None, metavar="K",
+                   help="the field's kernel along MOVING's surface (nonrigid, rigid+nonrigid): "
+                   "0 uses MOVING's mesh faces (a mesh file), K >= 2 its K-nearest-neighbour "
+                   "graph; at most 4000 moving points, no --downsample")
     r.add_argument("-b", "--beta", type=float, default=2.0, help="kernel width (normalised frame)")
     r.add_argument("-l", "--lam", type=float, default=2.0, help="smoothness weight lambda")
     r.add_argument("-w", "--w", type=float, default=0.0, help="outlier weight in [0, 1)")

@@ -10,6 +10,7 @@ import pytest
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import cli, datasets
 from aniso_cpd_jax.io import PointFileError, load_points, save_points
+from aniso_cpd_jax.result import describe_result
 
 meshio = pytest.importorskip("meshio")
 
@@ -204,6 +205,24 @@ def _case_files(tmp_path, c):
     save_points(X, c.X)
     save_points(Y, c.Y)
     return X, Y, out
+
+
+@pytest.mark.slow
+def test_cli_geodesic_kernel(tmp_path, monkeypatch):
+    """--geodesic K registers with GeodesicKernel(neighbors=K) (0: MOVING's mesh faces) and
+    says so in the saved fit; --geodesic 1 is a one-line error."""
+    monkeypatch.setenv("ACPD_CACHE_DIR", "off")
+    c = datasets.synthetic_case(60, seed=3)
+    X, Y, out = _case_files(tmp_path, c)
+    fit = tmp_path / "fit.npz"
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--geodesic", "6",
+                     "--transform", "rigid+nonrigid", "--max-iter", "15", "--pad", "none",
+                     "-q", "-s", str(fit)]) == 0
+    ref = acpd.register(c.X, c.Y, kernel=acpd.GeodesicKernel(neighbors=6),
+                        transform="rigid+nonrigid", max_iter=15)
+    np.testing.assert_allclose(load_points(out), np.asarray(ref.moved), atol=1e-8)
+    assert "6-nearest-neighbour graph" in describe_result(fit)
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--geodesic", "1", "-q"]) == 1
 
 
 @pytest.mark.slow
