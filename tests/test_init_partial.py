@@ -69,7 +69,8 @@ def test_regions_and_placements():
     assert 0 < PARTIAL_SIGMA < 1
 
 
-@pytest.mark.parametrize("scale", [True, pytest.param(False, marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("scale", [True, False])
 def test_partial_scan_pose_recovered(scale):
     X, Y, R, t = _partial_scan()
     base = acpd.register(X, Y, transform="rigid", scale=scale)

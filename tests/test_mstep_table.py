@@ -157,8 +157,12 @@ def _q_transform(tm, aux, Y, Sigma, st, hyper):
 
 def _transform_cases():
     """Every combination; the quick suite keeps the anisotropic noise model's (every transform
-    and variant), the rest run with the slow tests."""
-    return [(t, n, v) if n == "anisotropic" else pytest.param(t, n, v, marks=pytest.mark.slow)
+    and variant; for the joint model with the geodesic field, whose two steps are the joint
+    model's and the geodesic field's, the plain variant), the rest run with the slow tests."""
+    def quick(t, n, v):
+        return n == "anisotropic" and (t != "rigid+nonrigid-geodesic" or v == "plain")
+
+    return [(t, n, v) if quick(t, n, v) else pytest.param(t, n, v, marks=pytest.mark.slow)
             for t in MODELS for n in NOISE_MODELS for v in ("plain", "landmarks", "x_cov")]
 
 
