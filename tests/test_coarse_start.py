@@ -175,6 +175,7 @@ def test_padding_keeps_auto_per_stage_unless_it_flips():
     assert _estep_unflipped(fixed, real, padded, 3) == fixed
 
 
+@pytest.mark.slow  # compile-heavy; the quick suite's time
 def test_coarse_start_padded_equals_unpadded(case):
     """pad_to with a coarse start (as the command line runs it): the same result to rounding."""
     X, Y = case.X, case.Y[:380]

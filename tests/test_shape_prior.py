@@ -71,6 +71,7 @@ def test_fits_held_out_shapes_near_the_models_best(model_fam):
         assert float(res.s) == pytest.approx(float(s), rel=0.05)
 
 
+@pytest.mark.slow  # compile-heavy; the quick suite's time
 def test_without_variance_it_is_rigid_cpd_on_the_mean(model_fam):
     """Prior variances -> 0 hold b at 0: the result is the similarity of the mean that
     ``transform="rigid"`` finds (an independent model and M-step), to rounding."""
