@@ -687,8 +687,9 @@ def register(
         a scan sampled as densely as the model) land on X's centroid and, where the model
         estimates a scale, its RMS radius, and starts from 0.05 of the standard Sigma, so
         its first posteriors are local; names such as ``"cold+part3"``, at 9 times the cost.
-      kernel: the non-rigid field's kernel (``transform="nonrigid"`` or ``"rigid+nonrigid"``).  ``"gaussian"``
-        (default): exp(-|y_i - y_j|^2 / (2 beta^2)), CPD's.  A
+      kernel: the non-rigid field's kernel (``transform="nonrigid"`` or
+        ``"rigid+nonrigid"``).  ``"gaussian"`` (default): exp(-|y_i - y_j|^2 / (2 beta^2)),
+        CPD's.  A
         :class:`~aniso_cpd_jax.geodesic.GeodesicKernel` (``faces=`` Y's triangles, or
         ``neighbors=k``): the Gaussian of the distance *along* Y's mesh or graph, with the
         same beta, made positive semi-definite (or, ``method="heat"``, its heat kernel), so
