@@ -385,7 +385,7 @@ def _chunk_prepare(args, config: Config):
     prob = _problem(su, config)
     theta0 = prob.theta0()
     plan = config.plan
-    start_theta = em.initial_states(prob, theta0, plan.inits, plan.init)
+    start_theta = em.initial_states(prob, theta0, plan)
     states = tuple(em.init_state(prob, start_theta(i), config.max_iter, L, final=True)
                    for L, i in zip(plan.warm_limits, plan.inits))
     return su, prob, states

@@ -427,7 +427,7 @@ def _unrolled(prob: EMProblem, theta0, max_iter: int, mode: Unrolled, plan: Star
     start's iterations, up to its warm-up's end for a warm-up candidate; the selection itself is
     piecewise constant).  Reverse mode then pays for every start's backward pass."""
 
-    start_theta = initial_states(prob, theta0, plan.inits, plan.init)
+    start_theta = initial_states(prob, theta0, plan)
 
     def one(limit, init):
         step = lambda s, _: (em_step(prob, s), None)  # noqa: E731

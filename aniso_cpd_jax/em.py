@@ -54,7 +54,6 @@ from .estep_nystrom import estep_nystrom
 from .landmarks import landmark_energy
 from .noise import Isotropic, NoiseModel, initial_sigma2, relative_floor
 from .percov import estep_cov
-from .transforms.rigid import PARTIAL_SIGMA
 
 __all__ = ["EMState", "EMOutput", "EMProblem", "make_problem", "run_em", "run_problem",
            "run_loop", "loop_output", "choose_output", "chosen_output", "em_update",
@@ -588,6 +587,9 @@ class StartPlan(NamedTuple):
     select: str = "bic"
     #: the kind of the candidates ``inits`` index (``Starts.init``)
     init: str = "identity"
+    #: the candidates' starting Sigma as a fraction of theta0's (the start at index 0 keeps
+    #: theta0's): ``Starts(init="partial")``'s placements start local
+    init_sigma: float = 1.0
 
     @property
     def warm_iters(self) -> int:
@@ -599,22 +601,22 @@ class StartPlan(NamedTuple):
 ONE_START = StartPlan()
 
 
-def initial_states(prob: EMProblem, theta0, inits, kind: str = "pca"):
-    """``start_theta(init)`` for the starts' initial-state indices: theta0 itself when every
+def initial_states(prob: EMProblem, theta0, plan: StartPlan):
+    """``start_theta(init)`` for the plan's initial-state indices: theta0 itself when every
     start begins there, else a gather from the stacked candidates of the transform model
-    (``kind``: ``StartPlan.init``).  A ``"partial"`` placement starts from a fraction
-    (:data:`~aniso_cpd_jax.transforms.rigid.PARTIAL_SIGMA`) of theta0's Sigma, which is the
-    spread over all pairs of points: the placement would be lost at once at that size."""
-    if max(inits) == 0:
+    (``plan.init`` their kind), each candidate from ``plan.init_sigma`` of theta0's Sigma
+    (the spread over all pairs of points, at which a ``"partial"`` placement would be lost at
+    once)."""
+    if max(plan.inits) == 0:
         return lambda i: theta0
     params0, Sigma0 = theta0
     cands = prob.tmodel.init_candidates(params0, prob.X, prob.Y, prob.x_weights, prob.y_weights,
-                                        kind=kind)
+                                        kind=plan.init)
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *cands)
-    if kind != "partial":
+    if plan.init_sigma == 1.0:
         return lambda i: (take_start(stacked, i), Sigma0)
     return lambda i: (take_start(stacked, i),
-                      Sigma0 * jnp.where(i == 0, 1.0, PARTIAL_SIGMA).astype(Sigma0.dtype))
+                      Sigma0 * jnp.where(i == 0, 1.0, plan.init_sigma).astype(Sigma0.dtype))
 
 
 def map_starts(fn, plan: StartPlan):
@@ -701,7 +703,7 @@ def run_starts(prob: EMProblem, *, max_iter: int, plan: StartPlan = ONE_START,
     statistics, objective: from the loop's own E-step) and diagnostics (:class:`Chosen`).
     """
     theta0 = prob.theta0() if theta0 is None else theta0
-    start_theta = initial_states(prob, theta0, plan.inits, plan.init)
+    start_theta = initial_states(prob, theta0, plan)
     outs = map_starts(lambda L, i: run_problem(prob, max_iter=max_iter, theta0=start_theta(i),
                                                warm_limit=L), plan)
     return choose_output(prob, outs, plan.select)

@@ -30,7 +30,8 @@ import equinox as eqx
 import numpy as np
 
 __all__ = ["Starts", "Downsample", "EStep", "Landmarks", "START_NAMES", "STRATEGIES",
-           "SELECTIONS", "INITS", "ESTEP_KINDS", "COARSE_SIZE", "COARSE_FROM", "resolve_coarse",
+           "SELECTIONS", "INITS", "PARTIAL_ANCHORS", "PARTIAL_SIGMA", "ESTEP_KINDS",
+           "COARSE_SIZE", "COARSE_FROM", "resolve_coarse",
            "as_starts", "as_downsample", "as_estep"]
 
 #: "cold": the noise model from the first iteration; "isotropic": CPD's isotropic update until
@@ -39,6 +40,12 @@ START_NAMES = ("cold", "isotropic")
 STRATEGIES = ("auto", "map", "vmap")
 SELECTIONS = ("bic", "objective")
 INITS = ("identity", "pca", "partial")
+#: ``Starts(init="partial")``: the anchors spread over Y, one placement of X each
+PARTIAL_ANCHORS = 8
+#: the placements' starting Sigma, a fraction of the standard start's (all pairs of points):
+#: small enough that the first posteriors are local to the placement, so EM refines it instead
+#: of sliding every start back to matching the sets' centroids
+PARTIAL_SIGMA = 0.05
 ESTEP_KINDS = ("auto", "dense", "local")
 #: ``Starts(coarse="auto")``: the points kept of each set for the starts, and the size from
 #: which both sets must have at least that many points
@@ -237,7 +244,6 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
     import jax
 
     from .em import StartPlan
-    from .transforms.rigid import PARTIAL_ANCHORS
 
     names = starts.names
     if names is None:
@@ -268,7 +274,8 @@ def _plan(starts: Starts, tcls, noise: str, max_iter: int, d: int):
     if strategy == "auto":
         strategy = "map" if jax.default_backend() == "cpu" else "vmap"
     return StartPlan(names=names, warm_limits=limits, inits=inits, strategy=strategy,
-                     select=starts.select, init=starts.init)
+                     select=starts.select, init=starts.init,
+                     init_sigma=PARTIAL_SIGMA if starts.init == "partial" else 1.0)
 
 
 def resolve_coarse(starts: Starts, M: int, N: int, n_starts: int, *, downsample=None,

@@ -15,13 +15,8 @@ import pytest
 
 import aniso_cpd_jax as acpd
 from aniso_cpd_jax import datasets
-from aniso_cpd_jax.transforms.rigid import (
-    PARTIAL_ANCHORS,
-    PARTIAL_SIGMA,
-    RigidParams,
-    partial_candidates,
-    partial_regions,
-)
+from aniso_cpd_jax.options import PARTIAL_ANCHORS, PARTIAL_SIGMA
+from aniso_cpd_jax.transforms.rigid import RigidParams, partial_candidates, partial_regions
 
 PARTIAL = acpd.Starts(init="partial")
 

@@ -55,12 +55,12 @@ import numpy as np
 from jax import lax
 
 from ..landmarks import fold_landmarks
+from ..options import PARTIAL_ANCHORS
 from .base import TransformModel
 
 __all__ = ["Rigid", "RigidParams", "procrustes", "rigid_moments", "rigid_rotation_step",
            "cayley", "principal_alignments", "rotation_candidates",
-           "partial_regions", "partial_candidates", "pose_candidates", "PARTIAL_ANCHORS",
-           "PARTIAL_SIGMA"]
+           "partial_regions", "partial_candidates", "pose_candidates"]
 
 
 class RigidParams(NamedTuple):
@@ -138,14 +138,6 @@ def rotation_candidates(params0, X, Y, x_weights, y_weights):
     """params0 and params0 moved by each principal-axes alignment (R, and t matching the means)."""
     mx, my, Rs = principal_alignments(X, Y, x_weights, y_weights)
     return [params0] + [params0._replace(R=R, t=mx - params0.s * (R @ my)) for R in Rs]
-
-
-#: ``register(init="partial")``: the anchors spread over Y, one placement of X each
-PARTIAL_ANCHORS = 8
-#: the placements' starting Sigma, a fraction of the standard start's (all pairs of points):
-#: small enough that the first posteriors are local to the placement, so EM refines it instead
-#: of sliding every start back to matching the sets' centroids
-PARTIAL_SIGMA = 0.05
 
 
 def partial_regions(X, Y, x_weights, y_weights, n_anchors: int):

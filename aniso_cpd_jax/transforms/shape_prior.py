@@ -101,7 +101,8 @@ class ShapePrior(TransformModel):
 
     @property
     def rotation_init(self) -> bool:
-        """``init="pca"``'s rotation candidates: only where the pose is estimated."""
+        """``init="pca"``'s rotations and ``init="partial"``'s placements: only where the pose
+        is estimated."""
         return self.pose
 
     saved_types = (ShapePriorParams, ShapePriorFitted, RigidParams)
