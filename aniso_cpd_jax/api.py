@@ -262,6 +262,7 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
                             Y.shape[0])
     Cn = None if x_cov is None else x_cov / frame.x_scale**2  # a covariance in X's units
     lm_full, Cn_full = lm, Cn
+    tmodel = make_transform(cf.transform, low_rank=cf.low_rank, scale=cf.scale)
     ds = cf.downsample
     downsample = None if ds is None else ds.size
     if ds is not None:  # register K kept points of each set, then map all of Y
@@ -282,7 +283,8 @@ def _setup(X, Y, x_weights, y_weights, beta, lam, w, tol, landmarks=None, landma
                 pos = jnp.clip(jnp.searchsorted(y_index, lm.idx), 0, downsample - 1)
                 lm = lm._replace(idx=pos.astype(lm.idx.dtype),
                                  w=jnp.where(y_index[pos] == lm.idx, lm.w, 0.0))
-    tmodel = make_transform(cf.transform, low_rank=cf.low_rank, scale=cf.scale)
+            # a model's arrays tied to the model points (a geodesic kernel's mesh), for the kept
+            tdata = tmodel.keep_points(tdata, Yn_all, full[3], y_index)
     nmodel = NOISE_MODELS[cf.noise]
     hyper = {"beta": beta, "lam": lam, "w": w, "tol": tol,
              "rms_ratio": rms_ratio,
@@ -329,7 +331,9 @@ def _conclude(su, out, sinfo, config: Config, fine=None):
     else:
         y_index_fit = y_index
     fitted = tmodel.export(out.params, out.aux, Yn, hyper)
-    T_all = out.T if y_index_fit is None else tmodel.apply_new(fitted, Yn_all)
+    T_all = out.T
+    if y_index_fit is not None:  # the kept points' fit carried to every model point
+        fitted, T_all = tmodel.carry(fitted, Yn_all, y_index_fit, hyper)
     return RegistrationResult(
         moved=T_all * frame.x_scale + frame.x_mean,
         cov=out.Sigma * frame.x_scale**2,
@@ -753,10 +757,13 @@ def register(
         if transform not in ("nonrigid", "rigid+nonrigid"):
             raise ValueError(f"kernel: a geodesic kernel applies to transform='nonrigid' or "
                              f"'rigid+nonrigid', got transform={transform!r}")
-        if downsample is not None:
-            raise ValueError("downsample: not supported with a geodesic kernel (the kernel "
-                             "is built on every model point's mesh or graph)")
-        kernel.check(Y.shape[0])
+        ds_ = as_downsample(downsample)
+        if ds_ is not None and ds_.refine:
+            raise ValueError("downsample: refine is not supported with a geodesic kernel (a "
+                             "full-resolution stage would need the kernel on every model "
+                             "point); with refine=0 the kept points' field is carried to every "
+                             "model point along the mesh or graph")
+        kernel.check(Y.shape[0], None if ds_ is None else min(ds_.size, Y.shape[0]))
         geodesic = kernel
         tdata = kernel.faces
     _check_options(transform, noise, max_iter, low_rank, order)

@@ -318,14 +318,18 @@ class HandCase(NamedTuple):
     truth: np.ndarray  # (M, 2) the model's points after the bend (known correspondence)
     part: np.ndarray  # (M,) int: 0 palm, k the k-th finger
     bent: int  # the finger that was bent
+    faces: np.ndarray | None = None  # (F, 3) the model's triangles (articulated_case(mesh=True))
 
 
 def hand2d(spacing: float = 0.035, fingers: int = 4, gap: float = 0.08, width: float = 0.16,
-           length: float = 1.1, seed: int = 0):
+           length: float = 1.1, seed: int = 0, mesh: bool = False):
     """Points filling a 2-D hand-like shape: a palm (the unit square) and ``fingers`` parallel
     strips of ``width`` and ``length`` on its top edge, ``gap`` apart -- parts close in space
     but far apart along the shape.  Jittered grid samples at ``spacing``.  Returns
-    (points (M, 2), part (M,) with 0 the palm and k = 1..fingers the fingers)."""
+    (points (M, 2), part (M,) with 0 the palm and k = 1..fingers the fingers), and with
+    ``mesh`` also faces (F, 3): two triangles for every grid cell whose four corners are in the
+    hand (so no triangle bridges a gap wider than ``spacing``); a point in no cell stays, with
+    no triangle."""
     rng = np.random.default_rng(seed)
     span = fingers * width + (fingers - 1) * gap
     x0 = 0.5 - span / 2
@@ -340,17 +344,28 @@ def hand2d(spacing: float = 0.035, fingers: int = 4, gap: float = 0.08, width: f
         f = (P[:, 0] >= a) & (P[:, 0] <= a + width) & (P[:, 1] > 1) & (P[:, 1] <= 1 + length)
         part[f] = k + 1
     keep = part >= 0
-    return P[keep], part[keep]
+    if not mesh:
+        return P[keep], part[keep]
+    n = len(g)
+    ins = keep.reshape(n, n)
+    i, j = np.nonzero(ins[:-1, :-1] & ins[1:, :-1] & ins[1:, 1:] & ins[:-1, 1:])
+    a, b, c, e = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, e], 1)])
+    new_index = np.cumsum(keep) - 1
+    return P[keep], part[keep], new_index[F].astype(np.int64)
 
 
 def articulated_case(seed: int = 0, angle: float = 35.0, noise: float = 0.01,
-                     spacing: float = 0.035, gap: float = 0.08) -> HandCase:
+                     spacing: float = 0.035, gap: float = 0.08, mesh: bool = False) -> HandCase:
     """The hand of :func:`hand2d` with its first finger rotated outwards by ``angle`` degrees
     (+-25 % at random) about the base of its outer edge, isotropic noise of std ``noise``, a
-    small random rotation and shift of the whole, and the points shuffled.  ``spacing`` and
-    ``gap`` as :func:`hand2d`'s."""
+    small random rotation and shift of the whole, and the points shuffled.  ``spacing``,
+    ``gap`` and ``mesh`` (the model's triangles in ``faces``) as :func:`hand2d`'s."""
     rng = np.random.default_rng(seed)
-    Y, part = hand2d(spacing=spacing, gap=gap, seed=seed)
+    if mesh:
+        Y, part, faces = hand2d(spacing=spacing, gap=gap, seed=seed, mesh=True)
+    else:
+        (Y, part), faces = hand2d(spacing=spacing, gap=gap, seed=seed), None
     bent = 1
     f = part == bent
     pivot = np.array([Y[f, 0].min(), 1.0])
@@ -363,4 +378,5 @@ def articulated_case(seed: int = 0, angle: float = 35.0, noise: float = 0.01,
     Rg = np.array([[np.cos(b), -np.sin(b)], [np.sin(b), np.cos(b)]])
     truth = truth @ Rg.T + rng.uniform(-0.05, 0.05, 2)
     X = truth + noise * rng.standard_normal(truth.shape)
-    return HandCase(Y=Y, X=X[rng.permutation(len(X))], truth=truth, part=part, bent=bent)
+    return HandCase(Y=Y, X=X[rng.permutation(len(X))], truth=truth, part=part, bent=bent,
+                    faces=faces)

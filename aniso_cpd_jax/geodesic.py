@@ -48,14 +48,21 @@ from jaxtyping import Array, Int
 from .kernels import factor_eig
 from .linalg import sym_eigh
 
-__all__ = ["GeodesicKernel", "mesh_operator", "graph_operator", "heat_kernel",
-           "graph_distances", "distance_kernel", "METHODS", "MAX_POINTS"]
+__all__ = ["GeodesicKernel", "mesh_operator", "graph_operator", "adjacency_operator",
+           "heat_kernel", "graph_distances", "distance_kernel", "mesh_edges", "nearest_sources",
+           "kept_adjacency", "nearest_index", "graph_interpolate", "METHODS", "MAX_POINTS",
+           "CARRY_NEIGHBOURS"]
 
 #: how the kernel is built from the mesh or graph (``GeodesicKernel(method=...)``)
 METHODS = ("distance", "heat")
 
-#: the largest model set the geodesic kernel accepts (a dense M x M eigendecomposition)
+#: the largest model set the geodesic kernel is built on (a dense M x M eigendecomposition); a
+#: larger mesh is registered with ``downsample=K`` (the kernel on the K kept points)
 MAX_POINTS = 4000
+
+#: with ``downsample``, a model point's displacement is interpolated from its anchor kept point
+#: and at most this many of the anchor's neighbours in the kept points' graph
+CARRY_NEIGHBOURS = 12
 
 
 class GeodesicKernel(eqx.Module):
@@ -102,18 +109,22 @@ class GeodesicKernel(eqx.Module):
         self.dim = int(dim)
         self.method = method
 
-    def check(self, M: int):
-        """Validate against a model set of M points (``register`` calls it)."""
-        if M > MAX_POINTS:
-            raise ValueError(f"kernel: the geodesic kernel takes at most {MAX_POINTS} model "
-                             f"points (a dense M x M eigendecomposition), got {M}; register a "
-                             f"subsample of the mesh")
+    def check(self, M: int, kept: int | None = None):
+        """Validate against a model set of M points of which ``kept`` (``downsample``; None:
+        all) carry the kernel (``register`` calls it)."""
+        n = M if kept is None else kept
+        if n > MAX_POINTS:
+            raise ValueError(f"kernel: the geodesic kernel is built on at most {MAX_POINTS} "
+                             f"model points (a dense eigendecomposition), got {n}; register "
+                             f"with downsample=K, K <= {MAX_POINTS} (the kernel on K kept "
+                             f"points, the field carried to every model point along the mesh)")
+        if self.neighbors is not None and self.neighbors >= n:
+            raise ValueError(f"neighbors: must be < the {n} (kept) model points, got "
+                             f"{self.neighbors}")
         if self.faces is not None:
             top = int(np.asarray(self.faces).max())
             if top >= M:
                 raise ValueError(f"faces: index {top} out of range for {M} model points")
-        elif self.neighbors >= M:
-            raise ValueError(f"neighbors: must be < the {M} model points, got {self.neighbors}")
 
 
 def mesh_operator(Y, faces, valid):
@@ -160,10 +171,116 @@ def graph_operator(Y, k: int, dim: int, valid):
     A = jnp.zeros((M, M), bool).at[jnp.arange(M)[:, None], idx].set(True)
     A = (A | A.T) & valid[:, None] & valid[None, :]
     A = A & ~jnp.eye(M, dtype=bool)
+    return adjacency_operator(Y, A, dim, k)
+
+
+def adjacency_operator(Y, A, dim: int, k):
+    """(C, mass 1, A) of the graph Laplacian of the edges A (M, M) bool, symmetric, with weights
+    2 m / (k l^2) for an edge of length l (m = ``dim``, k the graph's neighbours per point: the
+    scale at which the graph Laplacian of |y - y_i|^2 at y_i is -2 m, as the continuous
+    operator's)."""
+    dt = Y.dtype
+    D2 = jnp.sum((Y[:, None, :] - Y[None, :, :]) ** 2, -1)
     floor = jnp.finfo(dt).tiny ** 0.5
     Wt = jnp.where(A, (2.0 * dim / k) / jnp.maximum(D2, floor), 0.0)
     C = jnp.diag(jnp.sum(Wt, axis=1)) - Wt
-    return C, jnp.ones((M,), dt), A
+    return C, jnp.ones((Y.shape[0],), dt), A
+
+
+# --- downsampled meshes: the kept points' graph and the field carried along the mesh ---------
+
+def mesh_edges(faces):
+    """Both directions of every triangle edge, (u, v) each (6 n_faces,): an edge shared by two
+    triangles appears twice, which changes nothing below."""
+    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
+    return (jnp.concatenate([f0, f1, f2, f1, f2, f0]),
+            jnp.concatenate([f1, f2, f0, f0, f1, f2]))
+
+
+def nearest_sources(Y, u, v, index, valid):
+    """For every point of Y (M, d), its geodesically nearest source among ``Y[index]`` (K,):
+    (source (M,) int, position in ``index``, -1 where no source is reachable; distance (M,),
+    inf there), by shortest paths over the edges (u, v) with straight-line lengths --
+    Bellman-Ford from all sources at once (each round relaxes every edge; rounds until nothing
+    changes, at most as many as the longest shortest path has edges: a few times the radius,
+    in edges, of a source's region).  Edges touching an invalid point (``valid`` False, the
+    padding) are cut.  Computed without gradient."""
+    Y = jax.lax.stop_gradient(Y)
+    M, K = Y.shape[0], index.shape[0]
+    dt = Y.dtype
+    ok = valid[u] & valid[v]
+    length = jnp.where(ok, jnp.sqrt(jnp.sum((Y[u] - Y[v]) ** 2, 1)), jnp.inf)
+    dist = jnp.full((M,), jnp.inf, dt).at[index].set(jnp.where(valid[index], 0.0, jnp.inf))
+    src = jnp.full((M,), -1, jnp.int32).at[index].set(
+        jnp.where(valid[index], jnp.arange(K, dtype=jnp.int32), -1))
+
+    def body(c):
+        dist, src, _, it = c
+        cand = dist[u] + length
+        nd = dist.at[v].min(cand)
+        better = nd < dist
+        won = better[v] & (cand == nd[v])  # the edges that reach v's new distance
+        ns = jnp.full((M,), -1, jnp.int32).at[v].max(jnp.where(won, src[u], -1))
+        return nd, jnp.where(better, ns, src), jnp.any(better), it + 1
+
+    dist, src, _, _ = jax.lax.while_loop(lambda c: c[2] & (c[3] < M), body,
+                                         (dist, src, jnp.asarray(True), jnp.asarray(0)))
+    return src, dist
+
+
+def kept_adjacency(u, v, src, K: int):
+    """The kept points' graph of a downsampled mesh: sources a and b are joined where a mesh
+    edge joins a point nearest to a to a point nearest to b (the dual of the geodesic Voronoi
+    regions: like a Delaunay triangulation of the kept points drawn on the surface, so it joins
+    neighbours along the surface and never across a gap the mesh keeps).  (K, K) bool."""
+    a, b = src[u], src[v]
+    cross = (a >= 0) & (b >= 0) & (a != b)
+    A = jnp.zeros((K, K), bool).at[jnp.where(cross, a, K), jnp.where(cross, b, K)].set(
+        True, mode="drop")
+    return A | A.T
+
+
+def nearest_index(Z, P, block: int = 512):
+    """The index of each point of Z's nearest point of P (Euclidean), streamed over blocks of
+    Z (memory O(block |P|))."""
+    Z, P = jax.lax.stop_gradient(Z), jax.lax.stop_gradient(P)
+
+    def one(Zb):
+        D2 = jnp.sum((Zb[:, None, :] - P[None, :, :]) ** 2, -1)
+        return jnp.argmin(D2, axis=1)[:, None]
+
+    n, d = Z.shape
+    nb = -(-n // block)
+    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
+    return jax.lax.map(one, Zp.reshape(nb, block, d)).reshape(-1)[:n]
+
+
+def graph_interpolate(Yk, U, A, anchor, Z, valid=None):
+    """The displacement at points Z (n, d) carried from the kept points Yk (K, d) with
+    displacements U along their graph A (K, K): each point z takes inverse-distance weights
+    1 / |z - y|^4 over its anchor kept point (``anchor`` (n,), the geodesically nearest one on
+    a mesh) and that point's ``CARRY_NEIGHBOURS`` nearest graph neighbours -- so a kept point
+    keeps its own displacement (to rounding), and a point never borrows the displacement of a
+    part the graph does not join to its anchor (a finger that nearly touches another).  The
+    weights change little across the border of two anchors' regions, since both anchors are
+    neighbours there and the field is smooth on the scale of the kept points' spacing."""
+    K = Yk.shape[0]
+    J = int(min(CARRY_NEIGHBOURS, K - 1))
+    dt = Yk.dtype
+    Ys = jax.lax.stop_gradient(Yk)
+    D2 = jnp.sum((Ys[:, None, :] - Ys[None, :, :]) ** 2, -1)
+    if valid is not None:
+        A = A & valid[:, None] & valid[None, :]
+    negd, nbr = jax.lax.top_k(jnp.where(A, -D2, -jnp.inf), J)
+    has = jnp.isfinite(negd)  # fewer than J neighbours: the rest are unused
+    idx = jnp.concatenate([anchor[:, None], nbr[anchor]], axis=1)  # (n, J + 1)
+    use = jnp.concatenate([jnp.ones((Z.shape[0], 1), bool), has[anchor]], axis=1)
+    scale2 = jnp.mean(jnp.sum((Ys - jnp.mean(Ys, 0)) ** 2, 1)) + jnp.finfo(dt).tiny
+    tiny = (jnp.finfo(dt).eps ** 2) * scale2
+    d2 = jnp.sum((jax.lax.stop_gradient(Z)[:, None, :] - Ys[idx]) ** 2, -1)
+    wgt = jnp.where(use, 1.0 / (d2 + tiny) ** 2, 0.0)
+    wgt = wgt / jnp.sum(wgt, axis=1, keepdims=True)
+    return jnp.einsum("nj,njd->nd", wgt, U[idx])
 
 
 def heat_kernel(C, a, beta, valid, rank: int | None):

@@ -91,6 +91,14 @@ def main(argv=None):
                     help="turn the observed hand by this many degrees (and shift it)")
     ap.add_argument("--transform", default="nonrigid", choices=("nonrigid", "rigid+nonrigid"),
                     help="the transform every kernel is registered with")
+    ap.add_argument("--mesh", action="store_true",
+                    help="the geodesic kernels on the hand's triangle mesh (faces=) instead of "
+                         "its k-nearest-neighbour graph")
+    ap.add_argument("--spacing", type=float, default=0.035,
+                    help="the hand's sample spacing (0.035: 1396 points; 0.0125: ~11 000)")
+    ap.add_argument("--downsample", type=int, default=None, metavar="K",
+                    help="register every kernel with downsample=K (the geodesic kernel on K "
+                         "kept points, the field carried to every point along the mesh)")
     ap.add_argument("--cost-only", action="store_true",
                     help="only the EM iteration's cost and the kernel set-up (no seeds)")
     ap.add_argument("--success", type=float, default=0.05,
@@ -110,14 +118,21 @@ def main(argv=None):
                     help="BCPD -G's neighbour radius (its normalised units; 1.0: k decides)")
     a = ap.parse_args(argv)
     rank = None if a.rank == 0 else a.rank
-    kernels = {"gaussian": "gaussian",
-               "geodesic": acpd.GeodesicKernel(neighbors=a.neighbors),
-               "heat": acpd.GeodesicKernel(neighbors=a.neighbors, method="heat")}
+    case = lambda seed: datasets.articulated_case(seed, spacing=a.spacing,  # noqa: E731
+                                                  mesh=a.mesh)
+
+    def kernels_of(c):
+        g = dict(faces=c.faces) if a.mesh else dict(neighbors=a.neighbors)
+        return {"gaussian": "gaussian", "geodesic": acpd.GeodesicKernel(**g),
+                "heat": acpd.GeodesicKernel(**g, method="heat")}
+
+    kernels = kernels_of(case(0))
     res = {}
     per_it = {}
     print(f"{'seed':>4} {'beta':>5} {'kernel':>9} {'finger':>8} {'all':>8} {'iters':>5} {'s':>6}")
     for seed in range(0 if a.cost_only else a.seeds):
-        c = datasets.articulated_case(seed)
+        c = case(seed)
+        kernels = kernels_of(c)
         f = c.part == c.bent
         X, truth = turned(c.X, a.rotate), turned(c.truth, a.rotate)
 
@@ -134,7 +149,7 @@ def main(argv=None):
             for name, kern in kernels.items():
                 t0 = time.perf_counter()
                 r = acpd.register(X, c.Y, beta=beta, low_rank=rank, kernel=kern,
-                                  transform=a.transform)
+                                  transform=a.transform, downsample=a.downsample)
                 r.moved.block_until_ready()
                 dt = time.perf_counter() - t0
                 # warm from seed 1 (seed 0 compiled)
@@ -149,7 +164,8 @@ def main(argv=None):
                 record(name, beta, *run_bcpd(a.bcpd, X, c.Y, bb, extra), True)
     # the EM iteration's own cost and the kernel's one-off cost, from warm runs of two
     # lengths (one start, tol=0: every iteration runs; the faster of two runs of each)
-    c = datasets.articulated_case(0)
+    c = case(0)
+    kernels = kernels_of(c)
     cost = {}
     for beta in a.betas:
         for name, kern in kernels.items():
@@ -158,15 +174,17 @@ def main(argv=None):
                 t0 = time.perf_counter()
                 r = acpd.register(turned(c.X, a.rotate), c.Y, beta=beta, low_rank=rank,
                                   kernel=kern, tol=0.0, max_iter=n, starts=("cold",),
-                                  transform=a.transform)
+                                  transform=a.transform, downsample=a.downsample)
                 r.moved.block_until_ready()
                 ts[n].append(time.perf_counter() - t0)
             short, long_ = min(ts[10][1:]), min(ts[210][1:])
             it = (long_ - short) / 200
             cost[(name, beta)] = (it, short - 10 * it)
-    print(f"\n{len(datasets.hand2d()[0])} model points; rank {a.rank or 'exact'}; success: bent "
+    graph = "the hand's mesh" if a.mesh else f"its {a.neighbors}-nearest-neighbour graph"
+    kept = "" if a.downsample is None else f", downsample={a.downsample} (RMSE over every point)"
+    print(f"\n{len(c.Y)} model points; rank {a.rank or 'exact'}; success: bent "
           f"finger RMSE < {a.success}; transform {a.transform}, observed hand turned by "
-          f"{a.rotate:g} degrees")
+          f"{a.rotate:g} degrees; geodesic kernels on {graph}{kept}")
     if a.cost_only:
         for (name, beta), (it, setup) in cost.items():
             print(f"beta {beta:>4.2f} {name:>9}: EM iteration "

@@ -216,8 +216,9 @@ def test_boundary_errors():
         acpd.register(X, P[:10], kernel=acpd.GeodesicKernel(faces=F))
     with pytest.raises(ValueError, match="transform='nonrigid'"):
         acpd.register(X, P, transform="rigid", kernel=acpd.GeodesicKernel(faces=F))
-    with pytest.raises(ValueError, match="downsample"):
-        acpd.register(X, P, downsample=10, kernel=acpd.GeodesicKernel(neighbors=4))
+    with pytest.raises(ValueError, match="refine"):
+        acpd.register(X, P, downsample=acpd.Downsample(10, refine=3),
+                      kernel=acpd.GeodesicKernel(neighbors=4))
     with pytest.raises(ValueError, match="kernel"):
         acpd.register(X, P, kernel="laplace")
     with pytest.raises(ValueError, match="carries arrays"):  # a static batch option cannot

@@ -139,6 +139,20 @@ class TransformModel(abc.ABC):
         returned unchanged."""
         return params
 
+    def keep_points(self, tdata, Y, y_weights, index) -> Any:
+        """The model's arrays (``hyper["transform_data"]``) for the kept model points
+        ``Y[index]`` of ``register(downsample=K)``, from those of all M points ``Y``
+        (normalised frame); ``tdata`` unchanged here (a model whose arrays are tied to the
+        model points says what they become)."""
+        return tdata
+
+    def carry(self, fitted, Y, index, hyper):
+        """(fitted, moved): the transform fitted on the kept points ``Y[index]`` of
+        ``register(downsample=K)`` and every model point ``Y`` (M, d) moved by it.  Here
+        ``apply_new`` evaluates the fit at every point; a model whose field lives on the model
+        points (a geodesic kernel) carries it along its own structure instead."""
+        return fitted, self.apply_new(fitted, Y)
+
     def parameters(self, fitted, frame) -> dict:
         return {}
 

@@ -23,7 +23,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from ..geodesic import distance_kernel, graph_distances, graph_operator, heat_kernel, mesh_operator
+from ..geodesic import (adjacency_operator, distance_kernel, graph_distances, graph_interpolate,
+                        graph_operator, heat_kernel, kept_adjacency, mesh_edges, mesh_operator,
+                        nearest_index, nearest_sources)
 from ..kernels import interpolate_inverse, shape_interpolate
 from .nonrigid import EXACT_TOL, FACTORED_MIN_M, Nonrigid, NonrigidParams, _exact_rank
 from .rigid_nonrigid import RigidNonrigid, RigidNonrigidFitted, RigidNonrigidParams
@@ -53,10 +55,17 @@ class GeodesicNonrigid(Nonrigid):
     def prepare(self, Y, y_weights, hyper):
         valid = y_weights > 0
         Ys = lax.stop_gradient(Y)
-        if self.neighbors:
+        td = hyper.get("transform_data")
+        if isinstance(td, dict):  # the kept points of a downsampled set: their graph
+            adj = td["adj"] & valid[:, None] & valid[None, :]
+            if self.method == "heat":
+                k = self.neighbors or jnp.maximum(
+                    jnp.sum(adj) / jnp.maximum(jnp.sum(valid), 1), 1.0)  # mean degree
+                C, a, adj = adjacency_operator(Ys, adj, self.dim, k)
+        elif self.neighbors:
             C, a, adj = graph_operator(Ys, self.neighbors, self.dim, valid)
         else:
-            C, a, adj = mesh_operator(Ys, hyper["transform_data"], valid)
+            C, a, adj = mesh_operator(Ys, td, valid)
         beta = lax.stop_gradient(hyper["beta"])
         if self.method == "heat":
             out = heat_kernel(C, a, beta, valid, self.low_rank)
@@ -75,6 +84,36 @@ class GeodesicNonrigid(Nonrigid):
             return {"G": G, "F": F, "F_ok": tail <= EXACT_TOL}
         Q, lam = out
         return {"Q": Q, "lam": lam}
+
+    def keep_points(self, tdata, Y, y_weights, index):
+        """``downsample=K``: the kept points' graph -- on a mesh the dual of the geodesic
+        Voronoi regions of the kept points over the whole mesh (:func:`kept_adjacency`), for
+        ``neighbors=k`` the k-nearest-neighbour graph of the kept points -- and every model
+        point's geodesically nearest kept point (-1 off the mesh's kept components, or with a
+        graph), for :meth:`carry`."""
+        valid = y_weights > 0
+        K = index.shape[0]
+        if self.neighbors:
+            _, _, A = graph_operator(lax.stop_gradient(Y[index]), self.neighbors, self.dim,
+                                     valid[index])
+            src = jnp.full((Y.shape[0],), -1, jnp.int32)
+        else:
+            u, v = mesh_edges(tdata)
+            src, _ = nearest_sources(Y, u, v, index, valid)
+            A = kept_adjacency(u, v, src, K) & ~jnp.eye(K, dtype=bool)
+        return {"adj": A, "src": src}
+
+    def carry(self, fitted, Y, index, hyper):
+        """The kept points' displacement carried to every model point along the kept points'
+        graph (:func:`~aniso_cpd_jax.geodesic.graph_interpolate`), from each point's
+        geodesically nearest kept point on a mesh (the straight-line nearest with a graph, or
+        for a point no kept point reaches along the mesh)."""
+        td = hyper["transform_data"]
+        anchor = nearest_index(Y, fitted.Y)
+        anchor = jnp.where(td["src"] >= 0, td["src"], anchor)
+        U = graph_interpolate(fitted.Y, fitted.U, td["adj"], anchor, Y)
+        U = U.at[index].set(fitted.U)  # the kept points keep theirs exactly
+        return GeodesicFitted(Y=Y, U=U), Y + U
 
     def export(self, params, aux, Y, hyper):
         return GeodesicFitted(Y=Y, U=self._GW(aux, params.W))
@@ -111,6 +150,15 @@ class GeodesicRigidNonrigid(RigidNonrigid):
     def _field(self):
         return GeodesicNonrigid(low_rank=self.low_rank, neighbors=self.neighbors, dim=self.dim,
                                 method=self.method)
+
+    def keep_points(self, tdata, Y, y_weights, index):
+        return self._field.keep_points(tdata, Y, y_weights, index)
+
+    def carry(self, fitted, Y, index, hyper):
+        """The deformation carried as :meth:`GeodesicNonrigid.carry` does, then the motion."""
+        field, Yd = self._field.carry(fitted.field, Y, index, hyper)
+        m = fitted.motion
+        return fitted._replace(field=field), m.s * (Yd @ m.R.T) + m.t
 
     def parameters(self, fitted, frame):
         """R, s, t in the original frames and U, the deformation's displacement of every model
