@@ -698,8 +698,10 @@ def register(
         ``neighbors=k``): the Gaussian of the distance *along* Y's mesh or graph, with the
         same beta, made positive semi-definite (or, ``method="heat"``, its heat kernel), so
         parts close in space but far apart on the surface move independently.  With
-        ``low_rank=K`` its K leading modes.  Not with ``downsample``; new points get the
-        displacement interpolated from the model points.
+        ``low_rank=K`` its K leading modes.  Built on at most 4000 model points; with
+        ``downsample=K`` on the K kept points' graph drawn on the whole mesh, and every model
+        point's displacement carried from the kept points along it (``refine`` refused).  New
+        points get the displacement interpolated from the model points.
       x_cov: None, or the known localisation error of each observed point, in X's squared
         units: (N, d, d) symmetric PSD covariances C_n, (N, d) per-axis variances or (N,)
         isotropic variances.  The component density of x_n becomes N(x_n; T(y_m), Sigma + C_n):

@@ -112,6 +112,9 @@ AUTO_EXACT_MAX_M = 3000
 AUTO_RANK = 150
 AUTO_DOWNSAMPLE_OVER = 20000
 AUTO_DOWNSAMPLE = 5000
+#: --geodesic with --downsample auto: a mesh of more model points than the geodesic kernel is
+#: built on (MAX_POINTS) is registered on this many kept points
+AUTO_GEODESIC_DOWNSAMPLE = 2000
 
 
 def _setup_jax(float32: bool):
@@ -334,8 +337,10 @@ def _register_files(args) -> int:
             kernel = GeodesicKernel(faces=io.load_mesh(args.moving)[1])
         else:
             kernel = GeodesicKernel(neighbors=args.geodesic)
-        if args.downsample == "auto":  # the kernel is built on every model point's graph
-            args.downsample = "none"
+        if args.downsample == "auto":  # the kernel on every model point while it may be
+            from .geodesic import MAX_POINTS
+
+            args.downsample = "none" if len(Y) <= MAX_POINTS else str(AUTO_GEODESIC_DOWNSAMPLE)
     low_rank, downsample = _size_rule(len(Y), len(X), args.low_rank, args.downsample)
     if not transform_class(args.transform).kernel:
         low_rank = None

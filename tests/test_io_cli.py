@@ -226,6 +226,36 @@ def test_cli_geodesic_kernel(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
+def test_cli_geodesic_mesh_downsampled(tmp_path, monkeypatch):
+    """--geodesic 0 --downsample K on a mesh file: the kernel on K kept points, every moving
+    point written, equal to register(kernel=GeodesicKernel(faces=F), downsample=K); --refine
+    with it is a one-line error."""
+    meshio = pytest.importorskip("meshio")
+    monkeypatch.setenv("ACPD_CACHE_DIR", "off")
+    n = 16
+    g = np.linspace(-1, 1, n)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    Yp = np.stack([gx.ravel(), gy.ravel(), 0.3 * np.sin(2 * gx.ravel())], 1)
+    F = [[i * n + j, (i + 1) * n + j, i * n + j + 1] for i in range(n - 1) for j in range(n - 1)]
+    F += [[i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1]
+          for i in range(n - 1) for j in range(n - 1)]
+    F = np.asarray(F)
+    Xp = Yp + 0.05 * np.stack([np.sin(Yp[:, 1]), np.cos(Yp[:, 0]), 0 * Yp[:, 0]], 1)
+    Y, X, out = tmp_path / "y.obj", tmp_path / "x.txt", tmp_path / "out.txt"
+    meshio.write_points_cells(str(Y), Yp, [("triangle", F)])
+    save_points(X, Xp)
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--geodesic", "0",
+                     "--downsample", "120", "--max-iter", "15", "--pad", "none", "-q"]) == 0
+    ref = acpd.register(Xp, Yp, kernel=acpd.GeodesicKernel(faces=F), downsample=120,
+                        max_iter=15)
+    got = load_points(out)
+    assert got.shape == Yp.shape
+    np.testing.assert_allclose(got, np.asarray(ref.moved), atol=1e-8)
+    assert cli.main(["register", str(X), str(Y), "-o", str(out), "--geodesic", "0",
+                     "--downsample", "120", "--refine", "5", "-q"]) == 1
+
+
+@pytest.mark.slow
 def test_cli_surface_cov(tmp_path, monkeypatch):
     """--surface-cov TS registers with x_cov = surface_covariances(FIXED, tangent_scale=TS)."""
     monkeypatch.setenv("ACPD_CACHE_DIR", "off")

@@ -23,9 +23,19 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from ..geodesic import (adjacency_operator, distance_kernel, graph_distances, graph_interpolate,
-                        graph_operator, heat_kernel, kept_adjacency, mesh_edges, mesh_operator,
-                        nearest_index, nearest_sources)
+from ..geodesic import (
+    adjacency_operator,
+    distance_kernel,
+    graph_distances,
+    graph_interpolate,
+    graph_operator,
+    heat_kernel,
+    kept_adjacency,
+    mesh_edges,
+    mesh_operator,
+    nearest_index,
+    nearest_sources,
+)
 from ..kernels import interpolate_inverse, shape_interpolate
 from .nonrigid import EXACT_TOL, FACTORED_MIN_M, Nonrigid, NonrigidParams, _exact_rank
 from .rigid_nonrigid import RigidNonrigid, RigidNonrigidFitted, RigidNonrigidParams
