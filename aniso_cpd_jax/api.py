@@ -205,8 +205,10 @@ def subsample_indices(key, weights, K: int, keep=None):
     """K distinct indices drawn uniformly among the points of positive weight (Gumbel top-K:
     O(n log K), static shape, jittable and vmappable).  Points of weight 0 come last, so with
     fewer than K real points the padding is picked and keeps its weight 0.  ``keep``: optional
-    (n,) bool of points that are always kept (landmarks); the rest are drawn uniformly."""
-    g = jax.random.gumbel(key, weights.shape, weights.dtype)
+    (n,) bool of points that are always kept (landmarks); the rest are drawn uniformly.  The
+    draw is made in float32 whatever the points' type, so float32 and float64 inputs keep the
+    same points."""
+    g = jax.random.gumbel(key, weights.shape, jnp.float32)
     score = jnp.where(weights > 0, g, -jnp.inf)
     if keep is not None:
         score = jnp.where(keep, jnp.inf, score)

@@ -61,6 +61,17 @@ def test_subsample_skips_weight_zero_points():
     assert set(range(50, 80)) <= set(idx.tolist())
 
 
+def test_subsample_is_the_same_draw_in_float32_and_float64():
+    """The kept points do not depend on the points' type (the draw is made in float32), so a
+    float32 registration is comparable with its float64 reference."""
+    w = np.ones(500)
+    key = jax.random.PRNGKey(3)
+    i32 = np.asarray(subsample_indices(key, jnp.asarray(w, jnp.float32), 100))
+    i64 = np.asarray(subsample_indices(key, jnp.asarray(w, jnp.float64), 100))
+    np.testing.assert_array_equal(i32, i64)
+    assert len(np.unique(i64)) == 100
+
+
 @pytest.mark.slow
 def test_downsample_under_jit_vmap_and_rigid(case):
     Xs = jnp.stack([jnp.asarray(case.X), jnp.asarray(case.X[::-1])])

@@ -152,6 +152,31 @@ def test_register_a_downsampled_mesh(transform):
         np.testing.assert_allclose(j, r.moved, atol=1e-9)
 
 
+@pytest.mark.slow
+def test_downsampled_mesh_vmap_grad_and_float32():
+    """vmap equals one registration at a time; the unrolled gradient equals central
+    differences; float32 keeps the same points and lands within 2e-2 of float64 (measured:
+    1e-3 RMS, 4e-3 max on the articulated case)."""
+    P, part, F = datasets.hand2d(spacing=0.07, mesh=True)
+    rng = np.random.default_rng(0)
+    X = P + 0.02 * np.sin(P[:, ::-1]) + 0.005 * rng.standard_normal(P.shape)
+    kw = dict(kernel=acpd.GeodesicKernel(faces=F), downsample=150, max_iter=20, low_rank=40)
+    Xs = jnp.stack([jnp.asarray(X), jnp.asarray(X) + 0.01])
+    mv = jax.vmap(lambda X: acpd.register(X, P, **kw).moved)(Xs)
+    np.testing.assert_allclose(mv[1], acpd.register(Xs[1], P, **kw).moved, atol=1e-10)
+    f = lambda X: jnp.sum(acpd.register(X, P, grad_mode="unrolled", **kw).moved ** 2)  # noqa: E731
+    g = jax.grad(f)(jnp.asarray(X))
+    v = jnp.asarray(rng.standard_normal(X.shape))
+    h = 1e-5
+    fd = (f(X + h * v) - f(X - h * v)) / (2 * h)
+    assert float(jnp.vdot(g, v)) == pytest.approx(float(fd), rel=1e-5)
+    r32 = acpd.register(X.astype(np.float32), P.astype(np.float32), **kw)
+    r64 = acpd.register(X, P, **kw)
+    np.testing.assert_array_equal(np.asarray(r32.y_index), np.asarray(r64.y_index))
+    assert r32.moved.dtype == np.float32
+    np.testing.assert_allclose(np.asarray(r32.moved), np.asarray(r64.moved), atol=2e-2)
+
+
 def test_downsample_boundary():
     P, part, F = datasets.hand2d(spacing=0.07, mesh=True)
     geo = acpd.GeodesicKernel(faces=F)
