@@ -58,6 +58,7 @@ def test_coarse_option_checks_and_resolution():
         resolve_coarse(k, 400, 400, 2, n_landmarks=301)
 
 
+@pytest.mark.slow
 def test_coarse_start_continues_the_chosen_fit_on_all_points(case):
     """The coarse stage is ``downsample=K``'s registration; the full-resolution stage is one
     start from its choice, i.e. ``Downsample(K, refine=max_iter)`` when that choice is an

@@ -206,7 +206,9 @@ def test_readme_and_guide_blocks_run(tmp_path, x64):
     pages = [{"file": "README.md", "seeded": False, "blocks": code_blocks(README)}]
     pages += [{"file": _rel(p), "seeded": True, "blocks": code_blocks(p)}
               for p in GUIDE if code_blocks(p)]
-    out = _run(tmp_path, pages, x64, seed=code_blocks(README)[:1])
+    # the float64 process ran 485 s beside a single other job and 858 s inside the slow suite
+    # beside its other worker on a loaded host (2026-12-22): the timeout only catches a hang
+    out = _run(tmp_path, pages, x64, seed=code_blocks(README)[:1], timeout=2400)
     for p in pages:
         assert f"ok {p['file']}" in out
 

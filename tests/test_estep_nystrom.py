@@ -132,6 +132,7 @@ def test_farthest_point_sampling_covers_and_skips_invalid():
     np.testing.assert_allclose(float(cover), D.max(), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_register_history_matches_without_it():
     """25 iterations (tol = 0: a fixed count) from the same start: the approximation is used in
     the first iterations and then no more, and the objective of every iteration is within 1e-6

@@ -176,6 +176,7 @@ def test_cli_size_rule():
     assert cli.cache_dir() is None or os.path.isabs(cli.cache_dir())
 
 
+@pytest.mark.slow
 def test_cli_x_cov_file(tmp_path, capsys, monkeypatch):
     """--x-cov reads per-point covariances (.npy (N, d, d) or text of d*d columns) and gives
     register(x_cov=...)'s result; a wrong row count is a one-line error."""

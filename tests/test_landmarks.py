@@ -247,6 +247,7 @@ def test_validation_errors():
             acpd.register(X, Y, landmarks=acpd.Landmarks([0], [0], alpha=a), max_iter=3)
 
 
+@pytest.mark.slow
 def test_empty_duplicates_and_zero_confidence():
     X, Y, _, _ = _pair(n=30)
     kw = dict(noise="anisotropic", max_iter=5, tol=0.0, starts=("cold",))

@@ -288,6 +288,7 @@ def test_x_cov_validation():
         ac.register_batch([c.X, c.X], [c.Y, c.Y], x_cov=[c.x_cov, c.x_cov[:-1]])
 
 
+@pytest.mark.slow
 def test_x_cov_check_at_the_inputs_precision():
     """float32 covariances built as U diag(l) U^T (surface_covariances in float32) are PSD to
     float32 rounding: accepted (their smallest eigenvalue was -4e-7 of the largest entry here,

@@ -384,7 +384,8 @@ def test_rigid_metric_update_vmaps():
             np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=0, atol=1e-11)
 
 
-@pytest.mark.parametrize("d", _cases([(3,)], [2, 3]))
+@pytest.mark.slow
+@pytest.mark.parametrize("d", [2, 3])
 def test_rigid_metric_jvp_matches_finite_differences(d):
     X, Y, st, Sigma, rng = _percov_problem(d, 4)
     tm = Rigid(n_inner=20)

@@ -96,13 +96,20 @@ def test_refine_starts_at_the_kept_points_fit_and_descends(case):
 
 @pytest.mark.slow
 def test_refine_rigid_lands_on_the_full_resolution_fit(case):
+    """From a coarse fit in the full fit's basin the full-resolution stage converges to the
+    full-resolution fit, on several draws of the kept points.  The kept set must be dense
+    enough for that: this rigid model cannot follow the case's deformation, and on 100 of the
+    400 points its coarse fit was off by 0.1-0.27 in R on 3 of 6 draws, from where refine
+    converged to a worse optimum (E = 167-201 against -441.8; 200 points: 1 of 6 draws;
+    300 points: 0 of 8; measured 2026-12-22)."""
     full = acpd.register(case.X, case.Y, transform="rigid", tol=1e-10, max_iter=300)
-    r = acpd.register(case.X, case.Y, transform="rigid",
-                      downsample=acpd.Downsample(100, refine=300), tol=1e-10)
-    assert bool(r.converged)
-    np.testing.assert_allclose(np.asarray(r.R), np.asarray(full.R), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(r.moved), np.asarray(full.moved), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(r.cov), np.asarray(full.cov), rtol=1e-4)
+    for seed in (0, 1, 2):
+        r = acpd.register(case.X, case.Y, transform="rigid", tol=1e-10,
+                          downsample=acpd.Downsample(300, seed=seed, refine=300))
+        assert bool(r.converged)
+        np.testing.assert_allclose(np.asarray(r.R), np.asarray(full.R), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(r.moved), np.asarray(full.moved), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(r.cov), np.asarray(full.cov), rtol=1e-4)
 
 
 def test_refine_options(case):

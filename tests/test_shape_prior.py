@@ -90,6 +90,7 @@ def test_without_variance_it_is_rigid_cpd_on_the_mean(model_fam):
         assert int(a.n_iter) == int(b.n_iter)
 
 
+@pytest.mark.slow
 def test_new_points_inverse_save_and_padding(model_fam, tmp_path):
     model, fam = model_fam
     X, _ = _scan(fam.truth[25], 3)

@@ -238,6 +238,7 @@ def iso_case():
     return datasets.synthetic_case(120, stds=(0.03, 0.03, 0.03), seed=4)
 
 
+@pytest.mark.slow
 def test_bic_falls_back_to_cpd_under_isotropic_noise(iso_case, small):
     X, Y = iso_case.X, iso_case.Y
     res = acpd.register(X, Y)
