@@ -3,6 +3,7 @@
     python benchmarks/starts.py cost                        # M = N = 1500, exact kernel
     python benchmarks/starts.py cost --n 3000 --iters 15 --repeats 5
     python benchmarks/starts.py schedules                   # face50 (needs ../shared/data)
+    python benchmarks/starts.py abandon                     # face50 (needs ../shared/data)
     python benchmarks/starts.py rigid-affine
     python benchmarks/starts.py coarse                      # CPD's bunny scan (needs ../shared/data)
 
@@ -12,6 +13,8 @@ Subcommands (``python benchmarks/starts.py SUB --help`` prints each one's full d
   fixed number of EM iterations (non-rigid, a synthetic 3-D blob);
 * ``schedules``: start schedules beyond the default -- is a third start (a short isotropic
   warm-up) worth it?  (CPD's face50, non-rigid);
+* ``abandon``: could a start be abandoned early, once its objective is behind the other
+  start's final one?  (CPD's face50, non-rigid, the default two starts);
 * ``rigid-affine``: which starts rigid and affine registration should use (the measurements
   behind ``default_starts``);
 * ``coarse``: the starts on 5000 points, then one start on all points (the default from 10 000
@@ -174,6 +177,72 @@ def schedules(a):
             r = np.array(rm[name])[sl]
             print(f"  {name:42s} {r.mean():9.4f} {100 * (r.mean() / cpd[sl].mean() - 1):+6.1f}% "
                   f"{np.max(r / cpd[sl]):11.2f} {np.mean(np.array(it[name])[sl]):10.1f}")
+
+
+def _face50_cases():
+    """(k, X, T) for CPD's face50 under rotated anisotropic noise, as ``schedules`` builds them."""
+    for k in range(1, 51):
+        T = np.loadtxt(FACE50 / f"Y_{k:02d}.txt")
+        rng = np.random.default_rng(k)
+        R = datasets.random_rotation(3, rng)
+        X = T + datasets.anisotropic_noise(len(T), (0.005, 0.005, 0.05), R, seed=1000 + k)
+        yield k, X[rng.permutation(len(X))], T
+
+
+def abandon(a):
+    """Could the second start be abandoned early, once its objective is behind the other start's
+    final one by a margin?
+
+        python benchmarks/starts.py abandon                     # face50 (needs ../shared/data)
+
+    Each face of ``schedules``' data (CPD's face50 under rotated anisotropic noise) is
+    registered with the default two starts and with each start alone (``starts=("cold",)``,
+    ``starts=("isotropic",)``), keeping every start's objective history.  Two rules are then
+    scored, in either order: the start run second is abandoned at iteration k when its
+    objective E_k exceeds the first start's final E by more than m |E|.  Each row gives, per
+    half (faces 1-25 choose, 26-50 are held out), the faces where the abandoned start was the
+    one that wins (a lost robust-start rescue) and the share of all EM iterations saved.
+    """
+    if not (FACE50 / "X.txt").exists():
+        print(f"face50 not found under {FACE50}: nothing to do")
+        return
+    Y = np.loadtxt(FACE50 / "X.txt")
+    rows = []
+    for k, X, _ in _face50_cases():
+        c = acpd.register(X, Y, starts=("cold",))
+        i = acpd.register(X, Y, starts=("isotropic",))
+        Ec, Ei = float(c.objective), float(i.objective)
+        rows.append(dict(k=k, Ec=Ec, Ei=Ei, hc=np.asarray(c.history)[:int(c.n_iter)],
+                         hi=np.asarray(i.history)[:int(i.n_iter)],
+                         # the default's choice: the earlier start wins a tie (em.select_start)
+                         iso_wins=Ei < Ec - 1e-5 * abs(Ec), cold_wins=Ec < Ei - 1e-5 * abs(Ei)))
+    n_iso, n_cold = sum(r["iso_wins"] for r in rows), sum(r["cold_wins"] for r in rows)
+    print(f"faces where the isotropic start reaches a lower objective: {n_iso}; the cold start: "
+          f"{n_cold}; the same fixed point: {len(rows) - n_iso - n_cold}")
+
+    def score(sl, k, m, second):
+        lost, saved, total = [], 0, 0
+        for r in rows[sl]:
+            first_E = r["Ec"] if second == "hi" else r["Ei"]
+            h = r[second]
+            total += len(r["hc"]) + len(r["hi"])
+            if len(h) > k and h[k] > first_E + m * abs(first_E):
+                saved += len(h) - k
+                if r["iso_wins" if second == "hi" else "cold_wins"]:
+                    lost.append(r["k"])
+        return lost, saved / total
+
+    for second, label in (("hi", "cold first, the isotropic start abandoned"),
+                          ("hc", "isotropic first, the cold start abandoned")):
+        print(f"\n{label}:")
+        print(f"  {'k':>3} {'m':>5}  {'lost (choose)':>13} {'saved':>6}  {'lost (held out)':>15} "
+              f"{'saved':>6}  faces lost")
+        for k in (5, 10, 15, 20, 25):
+            for m in (0.0, 0.1, 0.5):
+                la, sa = score(slice(0, 25), k, m, second)
+                lb, sb = score(slice(25, 50), k, m, second)
+                print(f"  {k:3d} {m:5.2f}  {len(la):13d} {100 * sa:5.1f}%  {len(lb):15d} "
+                      f"{100 * sb:5.1f}%  {la + lb}")
 
 
 # -------------------------------------------------------------------------------- rigid-affine
@@ -341,6 +410,7 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--low-rank", type=int, default=None)
     add("schedules", schedules)
+    add("abandon", abandon)
     add("rigid-affine", rigid_affine)
     p = add("coarse", coarse)
     p.add_argument("--sizes", default="12000", help="comma-separated n (at most 17 973)")
