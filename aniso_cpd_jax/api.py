@@ -761,13 +761,13 @@ def register(
         if transform not in ("nonrigid", "rigid+nonrigid"):
             raise ValueError(f"kernel: a geodesic kernel applies to transform='nonrigid' or "
                              f"'rigid+nonrigid', got transform={transform!r}")
-        ds_ = as_downsample(downsample)
-        if ds_ is not None and ds_.refine:
+        downsample = as_downsample(downsample)
+        if downsample is not None and downsample.refine:
             raise ValueError("downsample: refine is not supported with a geodesic kernel (a "
                              "full-resolution stage would need the kernel on every model "
                              "point); with refine=0 the kept points' field is carried to every "
                              "model point along the mesh or graph")
-        kernel.check(Y.shape[0], None if ds_ is None else min(ds_.size, Y.shape[0]))
+        kernel.check(Y.shape[0], None if downsample is None else min(downsample.size, Y.shape[0]))
         geodesic = kernel
         tdata = kernel.faces
     _check_options(transform, noise, max_iter, low_rank, order)

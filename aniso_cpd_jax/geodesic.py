@@ -45,10 +45,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Int
 
-from .kernels import factor_eig
+from .kernels import _over_blocks, factor_eig, idw_average, idw_floor
 from .linalg import sym_eigh
 
-__all__ = ["GeodesicKernel", "mesh_operator", "graph_operator", "adjacency_operator",
+__all__ = ["GeodesicKernel", "mesh_operator", "graph_operator", "knn_adjacency",
+           "adjacency_operator",
            "heat_kernel", "graph_distances", "distance_kernel", "mesh_edges", "nearest_sources",
            "kept_adjacency", "nearest_index", "graph_interpolate", "METHODS", "MAX_POINTS",
            "CARRY_NEIGHBOURS"]
@@ -161,17 +162,23 @@ def mesh_operator(Y, faces, valid):
 def graph_operator(Y, k: int, dim: int, valid):
     """(C, mass 1, adjacency) of the k-nearest-neighbour graph Laplacian with weights
     2 m / (k l^2), symmetrised (an edge in either direction counts); padding has no edges."""
+    return adjacency_operator(Y, knn_adjacency(Y, k, valid), dim, k)
+
+
+def knn_adjacency(Y, k: int, valid):
+    """(M, M) bool: the symmetrised k-nearest-neighbour graph of Y (an edge in either direction
+    counts), no self-loops, no edge touching a point with ``valid`` False (the padding)."""
     M = Y.shape[0]
     dt = Y.dtype
-    D2 = jnp.sum((Y[:, None, :] - Y[None, :, :]) ** 2, -1)
+    Ys = jax.lax.stop_gradient(Y)
+    D2 = jnp.sum((Ys[:, None, :] - Ys[None, :, :]) ** 2, -1)
     big = jnp.asarray(jnp.finfo(dt).max / 4, dt)
     D2m = jnp.where(valid[:, None] & valid[None, :], D2, big)
     D2m = D2m + jnp.diag(jnp.full((M,), big, dt))
-    _, idx = jax.lax.top_k(-jax.lax.stop_gradient(D2m), k)
+    _, idx = jax.lax.top_k(-D2m, k)
     A = jnp.zeros((M, M), bool).at[jnp.arange(M)[:, None], idx].set(True)
     A = (A | A.T) & valid[:, None] & valid[None, :]
-    A = A & ~jnp.eye(M, dtype=bool)
-    return adjacency_operator(Y, A, dim, k)
+    return A & ~jnp.eye(M, dtype=bool)
 
 
 def adjacency_operator(Y, A, dim: int, k):
@@ -232,7 +239,8 @@ def kept_adjacency(u, v, src, K: int):
     """The kept points' graph of a downsampled mesh: sources a and b are joined where a mesh
     edge joins a point nearest to a to a point nearest to b (the dual of the geodesic Voronoi
     regions: like a Delaunay triangulation of the kept points drawn on the surface, so it joins
-    neighbours along the surface and never across a gap the mesh keeps).  (K, K) bool."""
+    neighbours along the surface and never across a gap the mesh keeps).  (K, K) bool,
+    symmetric, no self-loops."""
     a, b = src[u], src[v]
     cross = (a >= 0) & (b >= 0) & (a != b)
     A = jnp.zeros((K, K), bool).at[jnp.where(cross, a, K), jnp.where(cross, b, K)].set(
@@ -249,10 +257,7 @@ def nearest_index(Z, P, block: int = 512):
         D2 = jnp.sum((Zb[:, None, :] - P[None, :, :]) ** 2, -1)
         return jnp.argmin(D2, axis=1)[:, None]
 
-    n, d = Z.shape
-    nb = -(-n // block)
-    Zp = jnp.concatenate([Z, jnp.zeros((nb * block - n, d), Z.dtype)]) if nb * block != n else Z
-    return jax.lax.map(one, Zp.reshape(nb, block, d)).reshape(-1)[:n]
+    return _over_blocks(one, Z, block)[:, 0]
 
 
 def graph_interpolate(Yk, U, A, anchor, Z, valid=None):
@@ -275,12 +280,8 @@ def graph_interpolate(Yk, U, A, anchor, Z, valid=None):
     has = jnp.isfinite(negd)  # fewer than J neighbours: the rest are unused
     idx = jnp.concatenate([anchor[:, None], nbr[anchor]], axis=1)  # (n, J + 1)
     use = jnp.concatenate([jnp.ones((Z.shape[0], 1), bool), has[anchor]], axis=1)
-    scale2 = jnp.mean(jnp.sum((Ys - jnp.mean(Ys, 0)) ** 2, 1)) + jnp.finfo(dt).tiny
-    tiny = (jnp.finfo(dt).eps ** 2) * scale2
     d2 = jnp.sum((jax.lax.stop_gradient(Z)[:, None, :] - Ys[idx]) ** 2, -1)
-    wgt = jnp.where(use, 1.0 / (d2 + tiny) ** 2, 0.0)
-    wgt = wgt / jnp.sum(wgt, axis=1, keepdims=True)
-    return jnp.einsum("nj,njd->nd", wgt, U[idx])
+    return idw_average(d2, U[idx], idw_floor(Ys, dt), use)
 
 
 def heat_kernel(C, a, beta, valid, rank: int | None):

@@ -299,17 +299,34 @@ def shape_interpolate(Yc, U, Z, k: int = NEIGHBOURS, block: int = 256):
     to a model point gets that point's displacement (to rounding) and others a smooth local
     average.  Streamed over blocks of Z (memory O(block M))."""
     k = int(min(k, Yc.shape[0]))
-    scale2 = jnp.mean(jnp.sum((Yc - jnp.mean(Yc, 0)) ** 2, 1)) + jnp.finfo(Z.dtype).tiny
-    tiny = (jnp.finfo(Z.dtype).eps ** 2) * scale2
+    floor = idw_floor(Yc, Z.dtype)
 
     def one(Zb):
         D2 = jnp.sum((Zb[:, None, :] - Yc[None, :, :]) ** 2, -1)
         negd, idx = lax.top_k(-D2, k)
-        wgt = 1.0 / (jnp.maximum(-negd, 0.0) + tiny) ** 2
-        wgt = wgt / jnp.sum(wgt, axis=1, keepdims=True)
-        return jnp.einsum("bk,bkd->bd", wgt, U[idx])
+        return idw_average(jnp.maximum(-negd, 0.0), U[idx], floor)
 
     return _over_blocks(one, Z, block)
+
+
+def idw_floor(Yc, dtype):
+    """The squared distance added in :func:`idw_average`'s weights: eps^2 times the mean squared
+    spread of the points Yc, so a query equal to a point gets that point's value to rounding and
+    the weights stay finite."""
+    scale2 = jnp.mean(jnp.sum((Yc - jnp.mean(Yc, 0)) ** 2, 1)) + jnp.finfo(dtype).tiny
+    return (jnp.finfo(dtype).eps ** 2) * scale2
+
+
+def idw_average(d2, values, floor, use=None):
+    """Inverse-distance average over each query's neighbours: weights 1 / (d2 + floor)^2
+    (1 / |z - y|^4), normalised per query.  d2 (n, k) squared distances, values (n, k, d) the
+    neighbours' values, ``use`` (n, k) optional bool of the neighbours that count (each query
+    needs at least one)."""
+    wgt = 1.0 / (d2 + floor) ** 2
+    if use is not None:
+        wgt = jnp.where(use, wgt, 0.0)
+    wgt = wgt / jnp.sum(wgt, axis=1, keepdims=True)
+    return jnp.einsum("nk,nkd->nd", wgt, values)
 
 
 #: the damped steps of :func:`interpolate_inverse`, tried in this order

@@ -31,6 +31,7 @@ from ..geodesic import (
     graph_operator,
     heat_kernel,
     kept_adjacency,
+    knn_adjacency,
     mesh_edges,
     mesh_operator,
     nearest_index,
@@ -102,15 +103,13 @@ class GeodesicNonrigid(Nonrigid):
         point's geodesically nearest kept point (-1 off the mesh's kept components, or with a
         graph), for :meth:`carry`."""
         valid = y_weights > 0
-        K = index.shape[0]
         if self.neighbors:
-            _, _, A = graph_operator(lax.stop_gradient(Y[index]), self.neighbors, self.dim,
-                                     valid[index])
+            A = knn_adjacency(Y[index], self.neighbors, valid[index])
             src = jnp.full((Y.shape[0],), -1, jnp.int32)
         else:
             u, v = mesh_edges(tdata)
             src, _ = nearest_sources(Y, u, v, index, valid)
-            A = kept_adjacency(u, v, src, K) & ~jnp.eye(K, dtype=bool)
+            A = kept_adjacency(u, v, src, index.shape[0])
         return {"adj": A, "src": src}
 
     def carry(self, fitted, Y, index, hyper):
