@@ -9,6 +9,7 @@ configuration, each in a fresh process (empty in-memory caches; no persistent ca
     python benchmarks/compile.py --cache /tmp/acpd-cache --only defaults   # run twice: hits
     python benchmarks/compile.py --only defaults_jit,vmap_grad \
         --xla-option xla_cpu_use_fusion_emitters=false   # per-program XLA options of jax.jit
+    python benchmarks/compile.py --threads             # does XLA use both cores? (see threads())
     git worktree add /tmp/before <commit>                        # an earlier version of the package
     python benchmarks/compile.py --compare /tmp/before --repeat 2   # before/after, interleaved
 
@@ -65,6 +66,8 @@ CONFIGS = {
     # on all points (two stages of programs); "_full": every start on all points
     "large_12000_coarse": (12000, {"low_rank": 100}, "forward"),
     "large_12000_full": (12000, {"low_rank": 100, "starts": "coarse_none"}, "forward"),
+    # benchmarks/large.py's 100 000-point row against BCPD++: 50 iterations on 5000 kept points
+    "large_100000_ds": (100000, {"low_rank": 100, "downsample": 5000, "max_iter": 50}, "forward"),
     # floors: the dense E-step alone (one call), and a minimal isotropic non-rigid CPD (dense
     # posterior, exact M x M solve, one start, no options) in a while loop of at most 150
     # iterations -- what the simplest program doing one EM iteration, or the whole job, costs
@@ -256,6 +259,44 @@ def child(name: str, float32: bool, cache: str | None, xla_options: dict | None 
             "hlo_kib": size / 1024}
 
 
+def threads(n: int = 1000, repeat: int = 2):
+    """Could separate programs compile at once?  Two default programs (M = N = n and n + 1),
+    lowered first, then compiled one after the other and in two threads; wall and process CPU
+    seconds of the compilations, ``repeat`` rounds, each in this process (the in-memory caches
+    cleared between rounds).  CPU / wall near the core count means XLA already compiles one
+    program on every core, and threads cannot help."""
+    import threading
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import aniso_cpd_jax as acpd
+    from aniso_cpd_jax import datasets
+
+    print(f"# two programs compiled: one after the other, or in two threads; {machine()}")
+    print("| round | how | wall s | CPU s | CPU / wall |")
+    print("|---|---|---|---|---|")
+    for k in range(repeat):
+        for how in ("one after the other", "two threads"):
+            jax.clear_caches()
+            low = []
+            for m in (n, n + 1):
+                case = datasets.synthetic_case(m, stds=(0.01, 0.01, 0.05), seed=0)
+                low.append(jax.jit(lambda X, Y: acpd.register(X, Y).moved).lower(case.X, case.Y))
+            t, c = time.perf_counter(), time.process_time()
+            if how == "two threads":
+                ths = [threading.Thread(target=lw.compile) for lw in low]
+                for th in ths:
+                    th.start()
+                for th in ths:
+                    th.join()
+            else:
+                for lw in low:
+                    lw.compile()
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
+            print(f"| {k + 1} | {how} | {wall:.2f} | {cpu:.2f} | {cpu / wall:.2f} |", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", default=None, help="comma-separated configuration names")
@@ -264,6 +305,8 @@ def main():
     ap.add_argument("--float32", action="store_true", help="JAX's default dtype (else float64)")
     ap.add_argument("--cache", default=None, help="persistent compilation cache folder")
     ap.add_argument("--repeat", type=int, default=1, help="fresh processes per configuration")
+    ap.add_argument("--threads", action="store_true",
+                    help="two programs compiled one after the other and in two threads")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", default=None, help="also write the rows to this file")
     ap.add_argument("--compare", default=None, metavar="DIR",
@@ -279,6 +322,9 @@ def main():
         xla_options[k] = {"true": True, "false": False}.get(v.lower(), v)
     if a.child:
         print(json.dumps(child(a.child, a.float32, a.cache, xla_options)))
+        return
+    if a.threads:
+        threads(repeat=a.repeat if a.repeat > 1 else 2)
         return
     if a.list:
         for k, (n, kw, mode) in CONFIGS.items():

@@ -5,6 +5,7 @@
     python benchmarks/large.py --sizes 20000 --bcpd /path/to/bcpd --out benchmarks/results/large.md
     python benchmarks/large.py --sizes 1000000 --methods ours-aniso-ds,ours-iso-ds,bcpd++
     python benchmarks/large.py --sizes 5000 --methods ours-aniso-k100,ours-iso-k100,rcpd,biocpd,bcpd-A
+    python benchmarks/large.py --sizes 5000 --coarse-size 2000 --methods ours-aniso-k100,ours-aniso-k100-c2000
 
 Data (``aniso_cpd_jax.datasets.synthetic_case``, the same as ``bench_transform.py``): the 3-D
 "blob" surface with M points, its smooth deformation (the noise-free truth) and an observation
@@ -19,6 +20,10 @@ Methods (each in its own subprocess, so the peak RSS is the method's own: the ch
 
 * ours, anisotropic / isotropic, ``low_rank=100`` on all points (only up to ``--full-max``
   points, 20 000 by default: beyond that it is E-step bound and takes many minutes);
+* with ``--coarse-size K``, ours, anisotropic / isotropic, ``low_rank=100,
+  starts=Starts(coarse=K)`` on all points (keys ``ours-{aniso,iso}-k100-cK``): the starts on K
+  points of each set, then the chosen fit on all points, below the 10 000 points from which the
+  default does that;
 * ours, anisotropic / isotropic, ``register(X, Y, downsample=5000, low_rank=100)``: a fit on
   5000 random points of each set, then ``moved`` for every model point through the fitted field;
 * ours, anisotropic / isotropic, ``register(X, Y, downsample=Downsample(5000, refine=R),
@@ -184,8 +189,10 @@ def worker_ours(a):
     detail = [int(i) for i in np.asarray(r.start_iters)]
     if r.coarse_n_iter is not None:  # refine: the kept points' starts, then all points
         detail.append(int(r.n_iter))
+    kept = None if r.y_index is None else int(np.asarray(r.y_index).shape[0])
     return dict(cold=cold, warm=warm, iters=int(np.sum(detail)), iters_detail=detail,
                 fallback=bool(r.isotropic_fallback), refined=r.coarse_n_iter is not None,
+                kept=kept,
                 process=first_answer)
 
 
@@ -350,12 +357,15 @@ def main():
                          "took less than this")
     ap.add_argument("--methods", default="",
                     help="comma-separated subset of the method keys: "
-                         "ours-{aniso,iso}-{k100,k100-f32,full,ds,ref}, "
+                         "ours-{aniso,iso}-{k100,k100-f32,k100-cK,full,ds,ref}, "
                          "bcpd-A, bcpd++, rustcpd, rcpd, biocpd (default: all)")
     ap.add_argument("--out", default=None, help="markdown file to write (default: print only)")
     ap.add_argument("--ds", type=int, default=None,
                     help=f"points kept by the downsampled modes, ours and BCPD++ (default {DS}; "
                          "1000 with --quick)")
+    ap.add_argument("--coarse-size", type=int, default=None,
+                    help="also run the full-resolution rows with Starts(coarse=K) (keys "
+                         "ours-{aniso,iso}-k100-cK)")
     # worker mode
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--data", default=None, help=argparse.SUPPRESS)
@@ -446,6 +456,11 @@ def main():
                     # JAX's default dtype (no jax_enable_x64): what a fresh process computes in
                     jobs.append((f"ours-{tag}-k100-f32", f"ours, {tag}, `low_rank=100`, float32",
                                  "ours", dict(noise=noise, downsample=0, dtype="float32")))
+                    if a.coarse_size:  # the starts on K points, below the default's 10 000
+                        K = a.coarse_size
+                        jobs.append((f"ours-{tag}-k100-c{K}",
+                                     f"ours, {tag}, `low_rank=100, Starts(coarse={K})`",
+                                     "ours", dict(noise=noise, downsample=0, coarse=str(K))))
                     if n >= 10000:  # the default's coarse start, and every start on all points
                         jobs.append((f"ours-{tag}-full",
                                      f"ours, {tag}, `low_rank=100, Starts(coarse=None)`",
@@ -491,7 +506,8 @@ def main():
                                    process=info.get("process"),
                                    warm=info["warm"] is not None, iters=info["iters"],
                                    iters_detail=info.get("iters_detail"),
-                                   fallback=info.get("fallback"), refined=info.get("refined"))
+                                   fallback=info.get("fallback"), refined=info.get("refined"),
+                                   kept=info.get("kept"))
                         rss = info["rss"] or rss
                         P = np.load(moved)
                         if info.get("note"):
@@ -572,7 +588,8 @@ def render(rows, notes, sizes):
         it = r.get("iters")
         if r.get("refined"):  # the kept points' starts, then the full-resolution stage
             co = r["iters_detail"][:-1]
-            it = f"{' + '.join(map(str, co))} on {DS}, then {r['iters_detail'][-1]} on all"
+            it = (f"{' + '.join(map(str, co))} on {r.get('kept') or DS}, "
+                  f"then {r['iters_detail'][-1]} on all")
         elif r.get("iters_detail") and len(r["iters_detail"]) > 1:
             it = f"{it} ({' + '.join(map(str, r['iters_detail']))})"
         wall = f"{r['wall']:.2f}" + ("" if r.get("warm") or r["key"].startswith(("bcpd", "rust"))

@@ -319,6 +319,7 @@ def coarse(a):
 
         python benchmarks/starts.py coarse                      # n = 12 000 of the 35 947 points
         python benchmarks/starts.py coarse --sizes 12000,16000
+        python benchmarks/starts.py coarse --sizes 5000 --coarse-size 2000
 
     Held-out data: CPD's Stanford bunny scan (``bun_zipper.txt``, 35 947 points; not used to
     choose anything), unit RMS radius, deformed by a smooth random field (amplitude 0.06).  For
@@ -330,6 +331,9 @@ def coarse(a):
     and with ``Starts(coarse=None)`` (every start on all points), and the same with
     ``noise="isotropic"`` (CPD, one start, which "auto" leaves at full resolution) with
     ``Starts(coarse=5000)`` and ``Starts(coarse=None)``; default tol and max_iter, float64.
+    ``--coarse-size K`` runs the non-rigid default with ``Starts(coarse=K)`` instead of "auto"
+    (a coarse start below 10 000 points, which "auto" does not make: would one pay inside
+    ``downsample=5000``?) and the isotropic rows with the same K.
     Errors: RMSE of every moved model point to its true position, and the mean distance to
     the deformed scan (all 35 947 points).  Seconds are one call each; the first case of each
     configuration includes its compilation.
@@ -347,8 +351,11 @@ def coarse(a):
     R = datasets.random_rotation(3, np.random.default_rng(0))
     full = dict(starts=acpd.Starts(coarse=None))
     iso = dict(noise="isotropic")  # one start: "auto" leaves it at full resolution
-    configs = {"default": ({}, full),
-               "noise=isotropic": (dict(iso, starts=acpd.Starts(coarse=5000)), dict(full, **iso))}
+    K = a.coarse_size
+    dflt = {} if K is None else dict(starts=acpd.Starts(coarse=K))
+    K = 5000 if K is None else K
+    configs = {"default": (dflt, full),
+               "noise=isotropic": (dict(iso, starts=acpd.Starts(coarse=K)), dict(full, **iso))}
     print(f"{'n':>6} {'sampling':12} {'noise':6} {'configuration':28} {'s':>7} {'iters':>16} "
           f"{'fallback':>8} {'RMSE':>8} {'surface':>8}")
     ratios = []
@@ -363,7 +370,8 @@ def coarse(a):
                 Y = P[iy]
                 for cname, pair in configs.items():
                     row = []
-                    labels = (cname if cname == "default" else f"{cname}, coarse=5000",
+                    labels = (cname if cname == "default" and a.coarse_size is None
+                              else f"{cname}, coarse={K}",
                               f"{cname}, coarse=None")
                     for label, kw in zip(labels, pair):
                         t = time.perf_counter()
@@ -414,6 +422,8 @@ def main(argv=None):
     add("rigid-affine", rigid_affine)
     p = add("coarse", coarse)
     p.add_argument("--sizes", default="12000", help="comma-separated n (at most 17 973)")
+    p.add_argument("--coarse-size", type=int, default=None,
+                   help="K of Starts(coarse=K) for the default rows (default: 'auto')")
     a = ap.parse_args(argv)
     a.func(a)
 
