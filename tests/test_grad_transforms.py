@@ -43,6 +43,12 @@ LOOSE = {"rigid-landmarks": (1e-3, 1e-5), "rigid-scale-free": (3e-4, 3e-5)}
 #: full optimisation: central differences at h = 1e-5 ... 3e-4 agree with the derivative to
 #: 2e-8 relative, while the 2h = 2e-3 point is 1e-3 off and Richardson lands 3.1e-4 away
 W_STEP = {"nonrigid-x_cov": 1e-4}
+#: ... and at that step the loss's own roughness shows: the loop stops at the rounding level,
+#: ~1e-9 of the loss (~3e-9) from the fixed point, at an iteration that varies with w (66 to 400
+#: here), which divided by 4h = 4e-4 is up to ~1e-4 relative of dloss/dw.  Measured with XLA's
+#: optimisations mostly off (the README's slow command): 2.3e-4 for w, 1.7e-7 for Y, 6.5e-9
+#: for X; so w's bound is 1e-3 for this case, X's and Y's stay at BOUND
+W_BOUND = {"nonrigid-x_cov": 1e-3}
 
 
 @pytest.fixture(scope="module")
@@ -111,15 +117,16 @@ def _params():
     for cid, opts, quick, modes in CASES:
         for mode in modes:
             marks = () if (quick and mode == modes[0]) else (pytest.mark.slow,)
-            out.append(pytest.param(mode, opts, LOOSE.get(cid, (BOUND,))[0],
-                                    W_STEP.get(cid, 1e-3), id=f"{mode}-{cid}", marks=marks))
+            bound = LOOSE.get(cid, (BOUND,))[0]
+            out.append(pytest.param(mode, opts, bound, W_STEP.get(cid, 1e-3),
+                                    W_BOUND.get(cid, bound), id=f"{mode}-{cid}", marks=marks))
     return out
 
 
-@pytest.mark.parametrize("mode,opts,bound,w_step", _params())
-def test_gradient_matches_finite_differences(case, mode, opts, bound, w_step):
+@pytest.mark.parametrize("mode,opts,bound,w_step,w_bound", _params())
+def test_gradient_matches_finite_differences(case, mode, opts, bound, w_step, w_bound):
     errs, pairs, _ = _fd_errors(case, grad_mode=mode, w_step=w_step, **opts)
-    assert max(errs.values()) < bound, (errs, pairs)
+    assert max(errs["X"], errs["Y"]) < bound and errs["w"] < w_bound, (errs, pairs)
     assert all(abs(a) > 1e-6 for a, _ in pairs.values()), pairs  # the check is not vacuous
 
 
