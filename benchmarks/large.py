@@ -6,6 +6,7 @@
     python benchmarks/large.py --sizes 1000000 --methods ours-aniso-ds,ours-iso-ds,bcpd++
     python benchmarks/large.py --sizes 5000 --methods ours-aniso-k100,ours-iso-k100,rcpd,biocpd,bcpd-A
     python benchmarks/large.py --sizes 5000 --coarse-size 2000 --methods ours-aniso-k100,ours-aniso-k100-c2000
+    python benchmarks/large.py --sizes 100000 --methods ours-aniso-ds,bcpd++ --compile-cache /tmp/c  # twice
 
 Data (``aniso_cpd_jax.datasets.synthetic_case``, the same as ``bench_transform.py``): the 3-D
 "blob" surface with M points, its smooth deformation (the noise-free truth) and an observation
@@ -161,6 +162,9 @@ def worker_ours(a):
     if a.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     import aniso_cpd_jax as acpd
+
+    if a.compile_cache:  # JAX's persistent cache: a later run's processes load the programs
+        acpd.enable_compile_cache(a.compile_cache)
 
     d = np.load(a.data)
     X, Y = d["X"].astype(a.dtype), d["Y"].astype(a.dtype)
@@ -366,6 +370,10 @@ def main():
     ap.add_argument("--coarse-size", type=int, default=None,
                     help="also run the full-resolution rows with Starts(coarse=K) (keys "
                          "ours-{aniso,iso}-k100-cK)")
+    ap.add_argument("--compile-cache", default=None, metavar="DIR",
+                    help="our processes use JAX's persistent compilation cache in DIR "
+                         "(acpd.enable_compile_cache): run twice, and the second run's rows "
+                         "are processes that find their programs there")
     # worker mode
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--data", default=None, help=argparse.SUPPRESS)
@@ -499,6 +507,8 @@ def main():
                                 "--refine", str(extra.get("refine", 0)),
                                 "--coarse", extra.get("coarse", "auto"),
                                 "--dtype", extra.get("dtype", "float64")]
+                        if a.compile_cache:
+                            cmd += ["--compile-cache", a.compile_cache]
                     rc, wall, rss, tail = run_child(cmd, a.timeout)
                     if rc == 0:
                         info = json.loads(js.read_text())
