@@ -9,7 +9,7 @@ configuration, each in a fresh process (empty in-memory caches; no persistent ca
     python benchmarks/compile.py --cache /tmp/acpd-cache --only defaults   # run twice: hits
     python benchmarks/compile.py --only defaults_jit,vmap_grad \
         --xla-option xla_cpu_use_fusion_emitters=false   # per-program XLA options of jax.jit
-    python benchmarks/compile.py --threads             # does XLA use both cores? (see threads())
+    python benchmarks/compile.py --threads --repeat 2  # does XLA use both cores? (see threads())
     git worktree add /tmp/before <commit>                        # an earlier version of the package
     python benchmarks/compile.py --compare /tmp/before --repeat 2   # before/after, interleaved
 
@@ -304,7 +304,8 @@ def main():
     ap.add_argument("--list", action="store_true", help="list the configurations")
     ap.add_argument("--float32", action="store_true", help="JAX's default dtype (else float64)")
     ap.add_argument("--cache", default=None, help="persistent compilation cache folder")
-    ap.add_argument("--repeat", type=int, default=1, help="fresh processes per configuration")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="fresh processes per configuration (with --threads: rounds)")
     ap.add_argument("--threads", action="store_true",
                     help="two programs compiled one after the other and in two threads")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -324,7 +325,7 @@ def main():
         print(json.dumps(child(a.child, a.float32, a.cache, xla_options)))
         return
     if a.threads:
-        threads(repeat=a.repeat if a.repeat > 1 else 2)
+        threads(repeat=a.repeat)
         return
     if a.list:
         for k, (n, kw, mode) in CONFIGS.items():

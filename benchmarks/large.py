@@ -193,7 +193,7 @@ def worker_ours(a):
     detail = [int(i) for i in np.asarray(r.start_iters)]
     if r.coarse_n_iter is not None:  # refine: the kept points' starts, then all points
         detail.append(int(r.n_iter))
-    kept = None if r.y_index is None else int(np.asarray(r.y_index).shape[0])
+    kept = None if r.y_index is None else int(r.y_index.shape[0])
     return dict(cold=cold, warm=warm, iters=int(np.sum(detail)), iters_detail=detail,
                 fallback=bool(r.isotropic_fallback), refined=r.coarse_n_iter is not None,
                 kept=kept,

@@ -351,9 +351,8 @@ def coarse(a):
     R = datasets.random_rotation(3, np.random.default_rng(0))
     full = dict(starts=acpd.Starts(coarse=None))
     iso = dict(noise="isotropic")  # one start: "auto" leaves it at full resolution
-    K = a.coarse_size
-    dflt = {} if K is None else dict(starts=acpd.Starts(coarse=K))
-    K = 5000 if K is None else K
+    K = a.coarse_size or 5000  # the isotropic rows' K; "auto" for the default unless given
+    dflt = {} if a.coarse_size is None else dict(starts=acpd.Starts(coarse=K))
     configs = {"default": (dflt, full),
                "noise=isotropic": (dict(iso, starts=acpd.Starts(coarse=K)), dict(full, **iso))}
     print(f"{'n':>6} {'sampling':12} {'noise':6} {'configuration':28} {'s':>7} {'iters':>16} "
